@@ -1,0 +1,1 @@
+"""Calibrated pinhole cameras, projection, Plücker rays, calibration I/O."""

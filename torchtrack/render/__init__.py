@@ -1,0 +1,1 @@
+"""Headless moderngl/EGL renderer: shaded RGB, silhouette, depth, triangle ids."""

@@ -1,0 +1,1 @@
+"""Retrieval: relational features, motion templates, subsequence DTW, classification, MT priors."""

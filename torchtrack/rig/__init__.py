@@ -1,0 +1,1 @@
+"""Humanoid rig: URDF -> pytorch-kinematics chain, pose vector, named points, tree Jacobians, surface mesh."""
