@@ -1,0 +1,75 @@
+"""Contact sheet of a data set: all views of a few frames (from each labelled segment), with the
+ground-truth markers and the skeleton drawn, as one PNG a person can look at."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from torchtrack.core import atomic_write_bytes
+
+# Marker pairs drawn as bones (HumanEva 15-marker names).
+BONES = [("pelvis", "thorax"), ("thorax", "head"), ("thorax", "lshoulder"), ("lshoulder", "lelbow"),
+         ("lelbow", "lwrist"), ("thorax", "rshoulder"), ("rshoulder", "relbow"), ("relbow", "rwrist"),
+         ("pelvis", "lhip"), ("lhip", "lknee"), ("lknee", "lankle"), ("pelvis", "rhip"), ("rhip", "rknee"),
+         ("rknee", "rankle")]
+
+
+def pick_frames(labels: np.ndarray, per_segment: int = 2) -> list[int]:
+    """Evenly spaced frames inside each run of equal labels (``per_segment`` from each)."""
+    frames, start = [], 0
+    for t in range(1, len(labels) + 1):
+        if t == len(labels) or labels[t] != labels[start]:
+            n = t - start
+            frames += [start + int(round((k + 1) * n / (per_segment + 1))) for k in range(per_segment)]
+            start = t
+    return sorted(set(min(f, len(labels) - 1) for f in frames))
+
+
+def contact_sheet(dataset, markers: np.ndarray, marker_names: list[str], labels: np.ndarray, frames: list[int],
+                  out: str | Path, scale: float = 0.5, overlay: dict[str, np.ndarray] | None = None) -> Path:
+    """Write a PNG grid: one row per frame, one column per camera; ground-truth markers (and, optionally,
+    other marker sets in ``overlay``: name -> (T, 15, 3)) projected and drawn.
+
+    Args: dataset: a ``torchtrack.data.Dataset``; markers (T, 15, 3) metres; labels (T,).
+    """
+    import io
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+
+    cams = dataset.cameras
+    C, R = len(cams), len(frames)
+    W, H = cams[0].width, cams[0].height
+    fig, axes = plt.subplots(R, C, figsize=(C * W * scale / 100, R * H * scale / 100 + 0.3 * R), dpi=100,
+                             squeeze=False)
+    idx = {n: i for i, n in enumerate(marker_names)}
+    sets = {"ground truth": (markers, "#00ff66")}
+    for k, (name, m) in enumerate((overlay or {}).items()):
+        sets[name] = (m, ["#ff3366", "#33ccff", "#ffcc00"][k % 3])
+    for r, t in enumerate(frames):
+        for c, cam in enumerate(cams):
+            ax = axes[r][c]
+            ax.imshow(dataset.image(c, t).numpy())
+            for name, (m, colour) in sets.items():
+                uv, _ = cam.project(torch.as_tensor(m[t], dtype=torch.float64))
+                uv = uv.numpy()
+                for a, b in BONES:
+                    ax.plot(uv[[idx[a], idx[b]], 0], uv[[idx[a], idx[b]], 1], "-", color=colour, lw=1.2)
+                ax.plot(uv[:, 0], uv[:, 1], "o", color=colour, ms=2.5)
+            ax.set_xlim(0, W - 1)
+            ax.set_ylim(H - 1, 0)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_title(f"{cam.name}  frame {t}  [{labels[t]}]", fontsize=8)
+    if len(sets) > 1:
+        handles = [plt.Line2D([], [], color=col, lw=2, label=n) for n, (_, col) in sets.items()]
+        fig.legend(handles=handles, loc="lower center", ncol=len(sets), fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return atomic_write_bytes(out, buf.getvalue())
