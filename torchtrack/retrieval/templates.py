@@ -1,0 +1,292 @@
+"""Motion templates (Müller & Röder, SCA 2006; retrieval.md §4): learning by iterated DTW warping and weighted
+averaging with length re-balancing, quantization into {0, 1, *}, left/right mirroring, expansion for matching,
+the automatic marking of MT priors (§6), and (de)serialisation of a template database.
+
+Feature matrices are (f, n) float tensors (rows = features, columns = 30 Hz frames) with values in [0, 1];
+column weights are (n,) float tensors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from torchtrack.retrieval.dtw import global_dtw_batched
+from torchtrack.retrieval.features import FEATURE_NAMES, MIRROR_PERMUTATION, feature_number, mirror_feature_rows
+
+STAR = 0.5  # the value that stores '*' in a quantized template
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Length re-balancing (§4 step 4)
+
+def round_half_away(x: torch.Tensor) -> torch.Tensor:
+    """Round half away from zero (§4, ours)."""
+    return torch.sign(x) * torch.floor(x.abs() + 0.5)
+
+
+def expand_weighted_sequence(V: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Expand column i into max(1, round(w_i)) copies of weight w_i / copies.
+
+    V (f, n), w (n,) -> V' (f, n'), w' (n',), origin (n',) long (source column of each output column)."""
+    counts = round_half_away(w).clamp_min(1).long()
+    origin = torch.repeat_interleave(torch.arange(w.shape[0]), counts)
+    return V[:, origin], (w / counts)[origin], origin
+
+
+def contract_weighted_sequence(V: torch.Tensor, w: torch.Tensor, min_weight: float = 0.75) -> tuple[torch.Tensor,
+                                                                                                     torch.Tensor]:
+    """Merge runs of light columns: scanning left to right, a column of weight >= ``min_weight`` is kept; a lighter
+    one starts a group that takes the following columns until the group's weight reaches ``min_weight``; the
+    group becomes one column (weighted mean, summed weight). A trailing group that never reaches it merges into
+    the output column before it (§4, ours). V (f, n), w (n,) -> V' (f, n'), w' (n',)."""
+    n = w.shape[0]
+    cols: list[torch.Tensor] = []   # weighted sums
+    ws: list[float] = []
+    i = 0
+    wl = w.tolist()
+    while i < n:
+        if wl[i] >= min_weight:
+            cols.append(V[:, i] * wl[i])
+            ws.append(wl[i])
+            i += 1
+            continue
+        j, s = i, wl[i]
+        while s < min_weight and j + 1 < n:
+            j += 1
+            s += wl[j]
+        acc = (V[:, i:j + 1] * w[i:j + 1]).sum(dim=1)
+        if s < min_weight and cols:   # hit the right border: merge into the previous output column
+            cols[-1] = cols[-1] + acc
+            ws[-1] += s
+        else:
+            cols.append(acc)
+            ws.append(s)
+        i = j + 1
+    wt = torch.tensor(ws, dtype=w.dtype)
+    return torch.stack(cols, dim=1) / wt, wt
+
+
+def rebalance_weighted_sequence(V: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Expand, contract, expand again (§4 step 4)."""
+    V, w, _ = expand_weighted_sequence(V, w)
+    V, w = contract_weighted_sequence(V, w)
+    V, w, _ = expand_weighted_sequence(V, w)
+    return V, w
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Learning (§4 steps 1–3)
+
+def compute_weighted_cost_matrices(X: list[torch.Tensor], W: list[torch.Tensor], pairs: torch.Tensor) -> tuple[
+        torch.Tensor, torch.Tensor, torch.Tensor]:
+    """C(i, j) = mean_f |X_k(f, i) - X_l(f, j)| · (w_k(i) + w_l(j)) / 2 for the pairs (k, l) (§4 step 1).
+
+    Returns the padded costs (B, N, M) and the valid sizes n (B,), m (B,)."""
+    lengths = torch.tensor([x.shape[1] for x in X])
+    nmax, f = int(lengths.max()), X[0].shape[0]
+    A = torch.zeros(len(X), nmax, f, dtype=torch.float64)
+    Wp = torch.zeros(len(X), nmax, dtype=torch.float64)
+    for k, (x, w) in enumerate(zip(X, W)):
+        A[k, : x.shape[1]] = x.T
+        Wp[k, : x.shape[1]] = w
+    k, l = pairs[:, 0], pairs[:, 1]
+    C = torch.cdist(A[k], A[l], p=1) / f * (Wp[k][:, :, None] + Wp[l][:, None, :]) / 2
+    return C, lengths[k], lengths[l]
+
+
+def warp_onto_reference(x_l: torch.Tensor, w_l: torch.Tensor, path: torch.Tensor, n_ref: int) -> tuple[
+        torch.Tensor, torch.Tensor]:
+    """§4 step 2: each column of X_l matched to r reference columns gives each of them 1/r of its weight; a
+    reference column gets the weighted sum of its matched columns. Returns the weighted column sums (f, n_ref)
+    (= ww·Xwarp) and the weights ww (n_ref,)."""
+    i, j = path[:, 0], path[:, 1]
+    r = torch.bincount(j, minlength=x_l.shape[1]).to(w_l.dtype)
+    share = w_l[j] / r[j]
+    ww = torch.zeros(n_ref, dtype=w_l.dtype).index_add_(0, i, share)
+    num = torch.zeros(x_l.shape[0], n_ref, dtype=x_l.dtype).index_add_(1, i, x_l[:, j] * share)
+    return num, ww
+
+
+@dataclass
+class TemplateLearningResult:
+    """The template built on the first reference, its weights, and the run's history."""
+    values: torch.Tensor          # (f, n) in [0, 1]
+    weights: torch.Tensor         # (n,)
+    errors: list[float]           # error after each iteration
+    n_iterations: int
+    all_values: list[torch.Tensor] = field(default_factory=list)   # the K templates of the last iteration
+    all_weights: list[torch.Tensor] = field(default_factory=list)
+
+
+def learn_motion_template(features: list[torch.Tensor], weights: list[torch.Tensor] | None = None,
+                          max_iterations: int = 10, tolerance: float = 0.005) -> TemplateLearningResult:
+    """Iterative warping and averaging of §4.
+
+    Each iteration, for every reference k: align every other X_l to X_k by global DTW on the weighted cost
+    (step 1), warp it onto X_k (step 2), average with the reference (step 3: T(:,i) = Σ_l ww_l(i)·Xwarp_l(:,i)
+    / Σ_l ww_l(i), W(i) = Σ_l ww_l(i) / K) and re-balance the length (step 4). All K inputs are then replaced by
+    their templates; error = max over pairs (k, l) of DTW cost / Σ W_k (the reference's new weights). Stops after
+    ``max_iterations`` or when the error is ≤ ``tolerance`` or unchanged.
+
+    Args:
+        features: K matrices (f, n_k), Boolean or in [0, 1].
+        weights: K column weights (n_k,), default 1.
+    """
+    K = len(features)
+    if K == 0:
+        raise ValueError("learn_motion_template: no feature matrices")
+    X = [x.to(torch.float64) for x in features]
+    W = [torch.ones(x.shape[1], dtype=torch.float64) for x in X] if weights is None else [
+        w.to(torch.float64) for w in weights]
+    if K == 1:
+        return TemplateLearningResult(X[0], W[0], [0.0], 0, X, W)
+    pairs = torch.tensor([(k, l) for k in range(K) for l in range(K) if k != l])
+    errors: list[float] = []
+    it = 0
+    for it in range(1, max_iterations + 1):
+        C, n, m = compute_weighted_cost_matrices(X, W, pairs)
+        totals, paths = global_dtw_batched(C, n, m)
+        newX, newW = [], []
+        for k in range(K):
+            num, den = X[k] * W[k], W[k].clone()
+            for b in torch.nonzero(pairs[:, 0] == k)[:, 0].tolist():
+                l = int(pairs[b, 1])
+                nl, wl = warp_onto_reference(X[l], W[l], paths[b], X[k].shape[1])
+                num, den = num + nl, den + wl
+            Tk, Wk = rebalance_weighted_sequence(num / den, den / K)
+            newX.append(Tk)
+            newW.append(Wk)
+        ref_weight = torch.tensor([float(newW[int(k)].sum()) for k in pairs[:, 0]], dtype=torch.float64)
+        err = float((totals / ref_weight).max())
+        X, W = newX, newW
+        unchanged = bool(errors) and abs(err - errors[-1]) < 1e-12
+        errors.append(err)
+        if err <= tolerance or unchanged:
+            break
+    return TemplateLearningResult(X[0], W[0], errors, it, X, W)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Quantization, priors, the template object
+
+def quantize_template(values: torch.Tensor, delta: float = 0.1) -> torch.Tensor:
+    """§4: value ≤ δ -> 0, ≥ 1-δ -> 1, otherwise '*' (stored as ``STAR`` = 0.5). (f, n) -> (f, n)."""
+    q = torch.full_like(values, STAR)
+    q[values <= delta] = 0.0
+    q[values >= 1.0 - delta] = 1.0
+    return q
+
+
+# kind -> (feature name for the right side, for the left side, consistent value); §6.
+PRIOR_KINDS = {
+    "foot_on_ground": ("footRHighVel", "footLHighVel", 0.0),
+    "foot_to_front": ("footRMovesToFront", "footLMovesToFront", 1.0),
+    "hand_to_front": ("handRToFrontRelTorso", "handLToFrontRelTorso", 1.0),
+    "elbow_bent": ("elbowRBent", "elbowLBent", 1.0),
+}
+
+
+@dataclass(frozen=True)
+class MTPrior:
+    """A marked region of a quantized MT (§6): feature row ``feature`` (1-based) equals ``value`` on template
+    columns [start, end] (inclusive, unexpanded columns)."""
+    kind: str
+    side: str     # "right" | "left"
+    feature: int
+    start: int
+    end: int
+
+    def to_dict(self) -> dict:
+        return {"kind": self.kind, "side": self.side, "feature": self.feature, "start": self.start, "end": self.end}
+
+
+def mark_mt_priors(quantized: torch.Tensor, min_columns: int = 3) -> list[MTPrior]:
+    """Maximal runs of at least ``min_columns`` columns where the prior's feature row has its consistent value
+    (§6, ours). quantized (41, n) -> list of MTPrior, ordered by kind, side, start."""
+    out = []
+    for kind, (right, left, value) in PRIOR_KINDS.items():
+        for side, name in (("right", right), ("left", left)):
+            f = feature_number(name)
+            row = (quantized[f - 1] == value).tolist() + [False]
+            start = None
+            for c, on in enumerate(row):
+                if on and start is None:
+                    start = c
+                elif not on and start is not None:
+                    if c - start >= min_columns:
+                        out.append(MTPrior(kind, side, f, start, c - 1))
+                    start = None
+    return out
+
+
+def mirror_class_name(name: str) -> str:
+    """walk2StepsL <-> walk2StepsR (the trailing L/R letter)."""
+    if name.endswith("L"):
+        return name[:-1] + "R"
+    if name.endswith("R"):
+        return name[:-1] + "L"
+    return name
+
+
+@dataclass
+class MotionTemplate:
+    """A learned MT: averaged feature values (f, n) in [0, 1], column weights (n,), its quantization and
+    marked priors."""
+    name: str
+    values: torch.Tensor
+    weights: torch.Tensor
+    delta: float = 0.1
+    priors: list[MTPrior] = field(default_factory=list)
+    info: dict = field(default_factory=dict)
+
+    @property
+    def quantized(self) -> torch.Tensor:
+        return quantize_template(self.values, self.delta)
+
+    @property
+    def n_columns(self) -> int:
+        return int(self.values.shape[1])
+
+    def expanded(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The quantized MT expanded by its weights for matching (§5): (f, n') values, (n',) weights,
+        (n',) origin column."""
+        return expand_weighted_sequence(self.quantized, self.weights)
+
+    def mirrored(self) -> "MotionTemplate":
+        """Left/right mirror: rows permuted by ``MIRROR_PERMUTATION``, priors' sides swapped, L <-> R name."""
+        swap = {"right": "left", "left": "right"}
+        priors = [MTPrior(p.kind, swap[p.side], MIRROR_PERMUTATION[p.feature - 1], p.start, p.end)
+                  for p in self.priors]
+        return MotionTemplate(mirror_class_name(self.name), mirror_feature_rows(self.values, dim=0),
+                              self.weights.clone(), self.delta, priors, dict(self.info))
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "delta": self.delta, "weights": [round(float(w), 6) for w in self.weights],
+                "values": [[round(float(v), 6) for v in row] for row in self.values],
+                "priors": [p.to_dict() for p in self.priors], "info": self.info}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "MotionTemplate":
+        values = torch.tensor(d["values"], dtype=torch.float64)
+        weights = torch.tensor(d["weights"], dtype=torch.float64)
+        if values.dim() != 2 or values.shape[0] != len(FEATURE_NAMES) or weights.shape != (values.shape[1],):
+            raise ValueError(f"template {d.get('name')!r}: expected values (41, n) and weights (n,), got "
+                             f"{tuple(values.shape)} and {tuple(weights.shape)}")
+        priors = [MTPrior(p["kind"], p["side"], int(p["feature"]), int(p["start"]), int(p["end"]))
+                  for p in d.get("priors", [])]
+        return cls(d["name"], values, weights, float(d.get("delta", 0.1)), priors, dict(d.get("info", {})))
+
+
+def learn_class_template(name: str, features: list[torch.Tensor], delta: float = 0.1, max_iterations: int = 10,
+                         tolerance: float = 0.005, prior_min_columns: int = 3) -> MotionTemplate:
+    """Learn one class's MT (§4) and mark its priors (§6) on the quantization."""
+    res = learn_motion_template([f.to(torch.float64) for f in features], max_iterations=max_iterations,
+                                tolerance=tolerance)
+    mt = MotionTemplate(name, res.values, res.weights, delta, info={
+        "n_training": len(features), "iterations": res.n_iterations, "errors": [round(e, 6) for e in res.errors],
+        "training_lengths": [int(f.shape[1]) for f in features]})
+    mt.priors = mark_mt_priors(mt.quantized, prior_min_columns)
+    return mt
+
