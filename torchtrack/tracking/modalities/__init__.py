@@ -1,0 +1,13 @@
+"""Residual sources for the solver: point-to-line incidence (here), region contours and priors (later).
+
+Every modality follows the ``torchtrack.tracking.modality.Modality`` protocol.
+"""
+
+from torchtrack.tracking.modalities.points import (
+    PointToLineModality,
+    incidence_residual,
+    pixel_scale_from_depth,
+    plucker_through,
+)
+
+__all__ = ["PointToLineModality", "incidence_residual", "pixel_scale_from_depth", "plucker_through"]
