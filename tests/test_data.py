@@ -175,6 +175,7 @@ def test_groundtruth_round_trip_and_validation(tmp_path):
     gt = load_groundtruth(tmp_path)
     assert gt.n_frames == T and gt.marker_names == mnames and gt.param_names == NAMES and gt.labels == labels
     assert torch.allclose(gt.markers, torch.tensor(markers, dtype=torch.float32)) and gt.fps == 60.0
+    assert gt["labels"] == labels and gt["fps"] == 60.0 and set(gt.keys()) >= {"markers", "pose"}
     # a file written by someone else with one bad field
     good = dict(np.load(p))
     for key, value, message in [("markers", good["markers"][:, :, :2], "expected shape"),

@@ -38,6 +38,15 @@ class GroundTruth:
     def n_frames(self) -> int:
         return self.markers.shape[0]
 
+    def __getitem__(self, key: str):
+        """Mapping-style access, ``gt["markers"]``, as for the npz file's arrays."""
+        if key not in _FIELDS:
+            raise KeyError(key)
+        return getattr(self, key)
+
+    def keys(self) -> tuple[str, ...]:
+        return _FIELDS
+
 
 def save_groundtruth(path: str | os.PathLike, markers, marker_names: Sequence[str], pose,
                      param_names: Sequence[str], labels: Sequence[str], fps: float) -> Path:
