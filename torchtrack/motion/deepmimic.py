@@ -20,6 +20,7 @@ from scipy.spatial.transform import Rotation
 
 from torchtrack.core import InputError
 from torchtrack.rig import PARAM_NAMES
+from torchtrack.motion.rotations import unwrap_angles
 
 FRAME_WIDTH = 44
 C_YUP_TO_ZUP = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
@@ -111,7 +112,7 @@ def frames_to_pose(frames: np.ndarray) -> torch.Tensor:
             pose[:, [PARAM_NAMES.index(f"{joint}_{a}") for a in "zxy"]] = e
         else:
             pose[:, PARAM_NAMES.index(joint)] = frames[:, col]
-    return torch.from_numpy(pose)
+    return unwrap_angles(torch.from_numpy(pose))
 
 
 def frame_times(frames: np.ndarray) -> np.ndarray:
@@ -120,12 +121,13 @@ def frame_times(frames: np.ndarray) -> np.ndarray:
 
 
 def native_fps(frames: np.ndarray) -> float:
-    dt = float(np.median(frames[:-1, 0]))
-    fps = 1.0 / dt
-    return float(round(fps)) if abs(fps - round(fps)) < 1e-3 else fps
+    """The clip's rate: 1 / median dt, rounded to an integer when within 0.5 % (the files store 1/30 s as
+    0.033332 or 0.0333333015)."""
+    fps = 1.0 / float(np.median(frames[:-1, 0]))
+    return float(round(fps)) if abs(fps - round(fps)) < 5e-3 * fps else fps
 
 
 def is_uniform(frames: np.ndarray) -> bool:
+    """True when all frame durations agree to 0.1 % (then frame k is taken to be at k / native_fps)."""
     dt = frames[:-1, 0]
-    return bool(np.allclose(dt, dt[0], rtol=1e-6, atol=1e-9)) and math.isclose(1 / dt[0], native_fps(frames),
-                                                                                 rel_tol=1e-6)
+    return bool(np.all(np.abs(dt - np.median(dt)) <= 1e-3 * np.median(dt)))

@@ -42,8 +42,18 @@ def split_pose(pose: torch.Tensor) -> PoseParts:
     return PoseParts(pose[:, ROOT_T].clone(), quats, pose[:, HINGES].clone())
 
 
+ROT_COLUMNS = [i for _, idx, _ in ROT_GROUPS for i in idx]
+
+
+def unwrap_angles(pose: torch.Tensor) -> torch.Tensor:
+    """Make every Euler column continuous along T (adding 2π to one Euler angle keeps the rotation)."""
+    pose = pose.clone()
+    pose[:, ROT_COLUMNS] = torch.from_numpy(np.unwrap(pose[:, ROT_COLUMNS].numpy(), axis=0))
+    return pose
+
+
 def join_pose(parts: PoseParts) -> torch.Tensor:
-    """PoseParts -> (T, P) float64 pose."""
+    """PoseParts -> (T, P) float64 pose, Euler angles unwrapped along T."""
     T = parts.trans.shape[0]
     pose = torch.zeros(T, len(PARAM_NAMES), dtype=torch.float64)
     pose[:, ROOT_T] = parts.trans.to(torch.float64)
@@ -51,7 +61,7 @@ def join_pose(parts: PoseParts) -> torch.Tensor:
     q = parts.quats.detach().cpu().numpy()
     for g, (_, idx, seq) in enumerate(ROT_GROUPS):
         pose[:, idx] = torch.from_numpy(Rotation.from_quat(q[:, g]).as_euler(seq))
-    return pose
+    return unwrap_angles(pose)
 
 
 def make_continuous(q: torch.Tensor) -> torch.Tensor:
