@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
+from torchtrack.retrieval.threads import single_threaded
 # Subsequence DTW steps (Δi, Δj) and weights of §5, in order of preference on ties (first wins, as librosa).
 SUBSEQ_STEPS = ((1, 1), (1, 2), (2, 1))
 SUBSEQ_WEIGHTS = (1.0, 1.0, 2.0)
@@ -28,6 +29,7 @@ def _shift_right_long(x: torch.Tensor, k: int) -> torch.Tensor:
     return torch.cat([pad, x[..., :-k]], dim=-1) if x.shape[-1] > k else pad[..., : x.shape[-1]]
 
 
+@single_threaded
 def compute_accumulated_cost_subsequence_dtw(cost: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor,
                                                                            torch.Tensor]:
     """Accumulated cost of subsequence DTW (§5), with the step taken and the start of each best path.
@@ -148,6 +150,7 @@ def select_hits(delta: torch.Tensor, starts: torch.Tensor, tau: float,
 # ----------------------------------------------------------------------------------------------------------
 # Global DTW for MT learning (§4, step 1).
 
+@single_threaded
 def global_dtw_batched(cost: torch.Tensor, n: torch.Tensor, m: torch.Tensor) -> tuple[torch.Tensor,
                                                                                       list[torch.Tensor]]:
     """Plain global DTW with steps (1,1), (0,1), (1,0) of weight 1, both ends fixed, ties preferring the diagonal

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import torch
 
 from torchtrack.core import check_finite, check_shape
+from torchtrack.retrieval.threads import single_threaded
 
 # The 24 points of §1, in this order. lclavicle = rclavicle = neck in the rig.
 POINT_NAMES = (
@@ -218,6 +219,7 @@ def _check_points(points: torch.Tensor, fps: float, up: int) -> torch.Tensor:
     return points.to(torch.float64)
 
 
+@single_threaded
 def compute_feature_values(points: torch.Tensor, fps: float, up: int = 2) -> tuple[torch.Tensor, torch.Tensor]:
     """The real-valued quantity of each feature of §3 and the unit of its threshold.
 
@@ -317,6 +319,7 @@ def apply_hysteresis(lenient: torch.Tensor, strict: torch.Tensor) -> torch.Tenso
     return state & (last >= 0)
 
 
+@single_threaded
 def compute_relational_features(points: torch.Tensor, fps: float, up: int = 2) -> torch.Tensor:
     """All 41 features at the capture rate. points (B, T, 24, 3) -> (B, 41, T) bool (row r = feature r+1)."""
     values, units = compute_feature_values(points, fps, up)

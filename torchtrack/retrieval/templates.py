@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import torch
 
 from torchtrack.retrieval.dtw import global_dtw_batched
+from torchtrack.retrieval.threads import single_threaded
 from torchtrack.retrieval.features import FEATURE_NAMES, MIRROR_PERMUTATION, feature_number, mirror_feature_rows
 
 STAR = 0.5  # the value that stores '*' in a quantized template
@@ -120,6 +121,7 @@ class TemplateLearningResult:
     all_weights: list[torch.Tensor] = field(default_factory=list)
 
 
+@single_threaded
 def learn_motion_template(features: list[torch.Tensor], weights: list[torch.Tensor] | None = None,
                           max_iterations: int = 10, tolerance: float = 0.005) -> TemplateLearningResult:
     """Iterative warping and averaging of §4.

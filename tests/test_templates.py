@@ -1,0 +1,128 @@
+"""Motion templates (retrieval.md §4, §6): learning, re-balancing, quantization, mirroring, priors."""
+
+import pytest
+import torch
+
+from torchtrack.retrieval.features import MIRROR_PERMUTATION, feature_number
+from torchtrack.retrieval.templates import (
+    STAR, MotionTemplate, contract_weighted_sequence, expand_weighted_sequence, learn_class_template,
+    learn_motion_template, mark_mt_priors, quantize_template, rebalance_weighted_sequence, warp_onto_reference,
+)
+
+
+def motion(seed=0, n=33, f=41):
+    """A Boolean feature matrix (f, n) made of runs of 3-8 frames (like real features at 30 Hz)."""
+    g = torch.Generator().manual_seed(seed)
+    X = torch.zeros(f, n)
+    for r in range(f):
+        c, v = 0, bool(torch.rand(1, generator=g) < 0.5)
+        while c < n:
+            k = int(torch.randint(3, 9, (1,), generator=g))
+            X[r, c: c + k] = float(v)
+            c, v = c + k, not v
+    return X
+
+
+def time_warp(X, n, power=1.0):
+    """Resample the columns of X to n columns along a (possibly non-linear) monotone warp."""
+    u = torch.linspace(0, 1, n) ** power
+    return X[:, torch.round(u * (X.shape[1] - 1)).long()]
+
+
+def test_template_of_identical_copies_is_that_motion():
+    X = motion(1)
+    res = learn_motion_template([X.clone() for _ in range(6)])
+    assert torch.equal(res.values, X.double()) and torch.equal(res.weights, torch.ones(33, dtype=torch.float64))
+    assert res.errors == [0.0] and res.n_iterations == 1
+
+
+def test_time_warped_copies_give_the_original_length_class():
+    X = motion(2)
+    copies = [time_warp(X, n, p) for n, p in [(26, 1.0), (30, 1.2), (33, 1.0), (36, 0.85), (40, 1.0), (33, 1.3)]]
+    res = learn_motion_template(copies)
+    total = float(res.weights.sum())
+    assert abs(total - 33) <= 2 and 30 <= res.values.shape[1] <= 36
+    # and it still looks like X: aligned, the template quantizes back to X nearly everywhere
+    q = quantize_template(res.values)
+    assert ((q == STAR).float().mean() < 0.1)
+
+
+def test_noisy_copies_average_and_converge():
+    X = motion(3)
+    g = torch.Generator().manual_seed(0)
+    copies = []
+    for k in range(8):
+        Y = time_warp(X, 28 + k)
+        flip = torch.rand(Y.shape, generator=g) < 0.05
+        copies.append(torch.where(flip, 1 - Y, Y))
+    res = learn_motion_template(copies)
+    assert 1 <= res.n_iterations <= 10 and len(res.errors) == res.n_iterations
+    assert res.errors[-1] <= res.errors[0] + 1e-12
+    # the averaged template is fractional where copies disagree, and its quantization recovers most of X
+    q = quantize_template(res.values)
+    Xw = time_warp(X, q.shape[1])
+    agree = ((q == Xw) | (q == STAR)).float().mean()
+    assert agree > 0.9 and (res.values > 0).logical_and(res.values < 1).any()
+
+
+def test_rebalancing():
+    V = torch.ones(1, 7)
+    w = torch.tensor([1, 0.5, 0.125, 0.125, 1, 0.25, 0.4], dtype=torch.float64)
+    Vc, wc = contract_weighted_sequence(V, w)
+    assert wc.tolist() == pytest.approx([1, 0.75, 1.65])         # the trailing 0.65 merges into the column before
+    V = torch.tensor([[0.0, 1.0, 1.0]], dtype=torch.float64)
+    Ve, we, origin = expand_weighted_sequence(V, torch.tensor([2.5, 0.4, 1.49], dtype=torch.float64))
+    assert origin.tolist() == [0, 0, 0, 1, 2] and we.tolist() == pytest.approx([2.5 / 3] * 3 + [0.4, 1.49])
+    Vb, wb = rebalance_weighted_sequence(torch.tensor([[0.0, 1.0, 0.0, 1.0]], dtype=torch.float64),
+                                         torch.tensor([0.5, 0.5, 2.0, 1.0], dtype=torch.float64))
+    assert wb.tolist() == pytest.approx([1.0, 1.0, 1.0, 1.0]) and Vb.tolist() == [[0.5, 0.0, 0.0, 1.0]]
+    assert float(wb.sum()) == pytest.approx(4.0)
+
+
+def test_warping_shares_weight_of_a_column_matched_twice():
+    x_l = torch.tensor([[0.0, 1.0]], dtype=torch.float64)
+    path = torch.tensor([[0, 0], [1, 1], [2, 1]])     # column 1 of l matched to reference columns 1 and 2
+    num, ww = warp_onto_reference(x_l, torch.ones(2, dtype=torch.float64), path, 3)
+    assert ww.tolist() == [1.0, 0.5, 0.5] and (num / ww).tolist() == [[0.0, 1.0, 1.0]]
+
+
+def test_quantization():
+    v = torch.tensor([[0.0, 0.1, 0.11, 0.5, 0.89, 0.9, 1.0]], dtype=torch.float64)
+    assert quantize_template(v, 0.1).tolist() == [[0, 0, STAR, STAR, STAR, 1, 1]]
+
+
+def _template(seed=4):
+    X = motion(seed)
+    return learn_class_template("walk2StepsL", [X, time_warp(X, 30), time_warp(X, 36)])
+
+
+def test_mirroring_twice_is_identity():
+    mt = _template()
+    mm = mt.mirrored()
+    assert mm.name == "walk2StepsR"
+    assert torch.equal(mm.values[0], mt.values[1]) and torch.equal(mm.values[24], mt.values[25])
+    assert torch.equal(mm.values[8], mt.values[8])        # F9 has no side
+    back = mm.mirrored()
+    assert back.name == mt.name and torch.equal(back.values, mt.values) and back.priors == mt.priors
+    # mirrored priors are the priors of the mirrored template
+    assert sorted(mm.priors, key=str) == sorted(mark_mt_priors(mm.quantized), key=str)
+    assert len(MIRROR_PERMUTATION) == 41
+
+
+def test_priors_are_maximal_runs_of_the_consistent_value():
+    q = torch.full((41, 12), STAR, dtype=torch.float64)
+    r = feature_number("footRHighVel") - 1
+    q[r] = torch.tensor([0, 0, 0, 1, 1, 0, 0, STAR, 0, 0, 0, 0])
+    q[feature_number("elbowLBent") - 1, 2:9] = 1
+    pri = mark_mt_priors(q, min_columns=3)
+    assert [(p.kind, p.side, p.start, p.end) for p in pri] == [
+        ("foot_on_ground", "right", 0, 2), ("foot_on_ground", "right", 8, 11), ("elbow_bent", "left", 2, 8)]
+
+
+def test_serialisation_round_trip():
+    mt = _template(5)
+    back = MotionTemplate.from_dict(mt.to_dict())
+    assert back.name == mt.name and back.priors == mt.priors
+    assert torch.allclose(back.values, mt.values, atol=1e-6) and torch.equal(back.quantized, mt.quantized)
+    with pytest.raises(ValueError):
+        MotionTemplate.from_dict({"name": "x", "values": [[0.0]], "weights": [1.0]})

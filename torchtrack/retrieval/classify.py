@@ -1,0 +1,164 @@
+"""MT-based local classification (retrieval.md §5; Baak et al. 2009, Sect. 3.2, Eqs. 5–7).
+
+Given a template database (one quantized MT per class) and a feature sequence, compute the MT cost matrices
+c^Q (Eq. 5 with the toolbox's length normalisation), the distance functions Δ_p = D_p[n_p - 1, :] by subsequence
+DTW, Δ^min and Δ^arg (Eqs. 6, 7), the hits, and per-frame labels at the capture rate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from torchtrack.retrieval.dtw import (
+    backtrack_subsequence_path, compute_accumulated_cost_subsequence_dtw, compute_delta_min, select_hits,
+)
+from torchtrack.retrieval.features import compute_relational_features, subsample_indices
+from torchtrack.retrieval.templates import STAR, MotionTemplate
+from torchtrack.retrieval.threads import single_threaded
+
+
+def compute_mt_cost(template_values: torch.Tensor, template_weights: torch.Tensor,
+                    features: torch.Tensor) -> torch.Tensor:
+    """Local cost between an expanded quantized MT and a Boolean feature sequence (§5):
+
+    c(i, j) = #{f: T(f,i) ≠ * and T(f,i) ≠ Y(f,j)} / max(1, #{f: T(f,i) ≠ *}) · (w_T(i) + 1)/2 / n.
+
+    Args:
+        template_values: (f, n) in {0, 1, STAR}; template_weights: (n,); features: (..., f, L) bool.
+    Returns:
+        (..., n, L) float64.
+    """
+    T = template_values.to(torch.float64)
+    care = (T != STAR).to(torch.float64)                          # (f, n)
+    Y = features.to(torch.float64)
+    ones = care * (T == 1.0)
+    zeros = care * (T == 0.0)
+    # mismatches: template 1 where Y is 0, or template 0 where Y is 1
+    mism = ones.T @ (1.0 - Y) + zeros.T @ Y                       # (..., n, L)
+    n = T.shape[1]
+    scale = (template_weights.to(torch.float64) + 1.0) / 2.0 / n / care.sum(0).clamp_min(1.0)
+    return mism * scale[:, None]
+
+
+@dataclass
+class Hit:
+    """A classified segment. Frames are capture frames (inclusive); ``*30`` are the 30 Hz columns.
+
+    ``path`` (K, 2) aligns expanded template columns (col 0) with 30 Hz sequence columns (col 1); ``origin``
+    (n,) maps expanded template columns to the template's columns; ``frame_ranges`` (L30, 2) gives the first
+    and last capture frame each 30 Hz column stands for."""
+    class_name: str
+    class_index: int
+    start: int
+    end: int
+    cost: float
+    start30: int
+    end30: int
+    path: np.ndarray = field(repr=False)
+    origin: np.ndarray = field(repr=False)
+    frame_ranges: np.ndarray = field(repr=False)
+
+    def to_dict(self) -> dict:
+        return {"class": self.class_name, "start": self.start, "end": self.end, "cost": round(self.cost, 6),
+                "start30": self.start30, "end30": self.end30}
+
+
+@dataclass
+class Classification:
+    """Everything classification computes (libfmp style: the intermediates are returned)."""
+    class_names: list[str]
+    deltas: torch.Tensor        # (P, L30) Δ_p
+    starts: torch.Tensor        # (P, L30) start column of the best path ending at j
+    delta_min: torch.Tensor     # (L30,) Eq. 6
+    delta_arg: torch.Tensor     # (L30,) Eq. 7
+    hits: list[Hit]
+    labels: np.ndarray          # (T,) int: class index of the hit covering each capture frame, -1 for none
+    tau: float
+    fps: float
+    frames30: np.ndarray        # (L30,) capture frame of each 30 Hz column
+
+
+def frame_ranges_for(n_frames: int, fps: float) -> tuple[np.ndarray, np.ndarray]:
+    """30 Hz columns -> capture frames: (kept (L30,), ranges (L30, 2)); column j stands for capture frames
+    [kept[j], kept[j+1] - 1] (the last one up to the end)."""
+    kept = subsample_indices(n_frames, fps).numpy()
+    last = np.append(kept[1:] - 1, n_frames - 1)
+    return kept, np.stack([kept, np.maximum(kept, last)], axis=1)
+
+
+@single_threaded
+def compute_delta_functions(templates: list[MotionTemplate], features30: torch.Tensor) -> dict:
+    """Δ_p for every template over one 30 Hz feature sequence.
+
+    Args:
+        templates: P MTs; features30: (41, L) bool.
+    Returns:
+        dict with deltas (P, L), starts (P, L), steps (list of (n_p, L) int8), origins (list of (n_p,) long),
+        costs (list of (n_p, L)).
+    """
+    expanded = [t.expanded() for t in templates]
+    n_max = max(e[0].shape[1] for e in expanded)
+    L = features30.shape[-1]
+    # Pad each cost matrix at the bottom: rows beyond n_p never influence rows < n_p, so one batched DTW serves
+    # templates of different lengths; Δ_p is read at row n_p - 1.
+    C = torch.zeros(len(templates), n_max, L, dtype=torch.float64)
+    costs = []
+    for p, (vals, w, _) in enumerate(expanded):
+        c = compute_mt_cost(vals, w, features30)
+        C[p, : c.shape[0]] = c
+        costs.append(c)
+    D, step, start = compute_accumulated_cost_subsequence_dtw(C)
+    rows = torch.tensor([e[0].shape[1] - 1 for e in expanded])
+    pidx = torch.arange(len(templates))
+    return {"deltas": D[pidx, rows], "starts": start[pidx, rows],
+            "steps": [step[p, : rows[p] + 1] for p in range(len(templates))],
+            "origins": [e[2] for e in expanded], "costs": costs}
+
+
+@single_threaded
+def classify_features(templates: list[MotionTemplate], features: torch.Tensor, fps: float,
+                      tau: float) -> Classification:
+    """Classify a capture-rate feature sequence (41, T) bool: sub-sample to 30 Hz, Δ_p, Δ^min/Δ^arg, hits (§5),
+    per-frame labels (a frame belongs to the lowest-cost hit covering it)."""
+    T = features.shape[-1]
+    kept, ranges = frame_ranges_for(T, fps)
+    f30 = features[..., torch.from_numpy(kept)]
+    out = compute_delta_functions(templates, f30)
+    deltas, starts = out["deltas"], out["starts"]
+    dmin, darg = compute_delta_min(deltas)
+    start_min = torch.gather(starts, 0, darg[None])[0]
+    raw = select_hits(dmin, start_min, tau, darg)
+    hits, labels = [], np.full(T, -1, dtype=np.int64)
+    for h in raw:
+        path = backtrack_subsequence_path(out["steps"][h.class_index], h.end).numpy()
+        assert path[0, 1] == h.start
+        s, e = int(ranges[h.start, 0]), int(ranges[h.end, 1])
+        hits.append(Hit(templates[h.class_index].name, h.class_index, s, e, h.cost, h.start, h.end, path,
+                        out["origins"][h.class_index].numpy(), ranges))
+        free = labels[s: e + 1] < 0
+        labels[s: e + 1][free] = h.class_index
+    return Classification([t.name for t in templates], deltas, starts, dmin, darg, hits, labels, float(tau),
+                          float(fps), kept)
+
+
+def classify_points(templates: list[MotionTemplate], points: torch.Tensor, fps: float, tau: float,
+                    up: int = 2) -> Classification:
+    """Classify one motion given as points (T, 24, 3) (see ``features.POINT_NAMES``)."""
+    F = compute_relational_features(points[None], fps, up)[0]
+    return classify_features(templates, F, fps, tau)
+
+
+def coverage(labels: np.ndarray, truth: np.ndarray, want: dict[str, set[int]]) -> dict[str, float]:
+    """Fraction of the frames of each ground-truth segment kind covered by a hit of an accepted class.
+
+    labels (T,) class indices (-1 none); truth (T,) segment names; want: segment name -> accepted class indices.
+    """
+    out = {}
+    for kind, ok in want.items():
+        m = truth == kind
+        out[kind] = float(np.isin(labels[m], list(ok)).mean()) if m.any() else math.nan
+    return out
