@@ -1,6 +1,7 @@
 """Time the renderer: 4 views at 656×490 of a ~5k-triangle capsule figure, per set of outputs.
 
-Usage: .venv/bin/python scripts/bench_render.py [--out bench_render.json] [--repeats 20]
+Usage: .venv/bin/python scripts/bench_render.py [--out bench_render.json] [--repeats 20] [--rig]
+``--rig`` also times the bundled rig's surface mesh (rest pose, feet on the ground) with all outputs.
 Writes a JSON record (median and min milliseconds per render call of all views) and prints it.
 """
 
@@ -9,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import platform
 import statistics
 import time
@@ -44,6 +46,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="bench_render.json")
     ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--rig", action="store_true", help="also time the bundled rig's mesh")
     args = ap.parse_args()
     W, H = 656, 490
     verts, faces = capsule_figure()
@@ -68,7 +71,22 @@ def main() -> None:
             times.append(1e3 * (time.perf_counter() - t))
         results[name] = {"outputs": list(outputs), "median_ms": round(statistics.median(times), 2),
                          "min_ms": round(min(times), 2)}
-    record = {"views": 4, "width": W, "height": H, "vertices": len(verts), "triangles": len(faces),
+    if args.rig:
+        from torchtrack.rig import Rig
+        rig = Rig.load()
+        rv = rig.mesh_vertices(torch.zeros(len(rig.param_names))).float()
+        rv = rv - torch.tensor([0.0, 0.0, rv[:, 2].min().item()])
+        rf = rig.mesh.faces
+        rc = torch.rand(len(rv), 3)
+        r.render(rv, rf, cams, colors=rc, background=bg)
+        times = []
+        for _ in range(args.repeats):
+            t = time.perf_counter()
+            r.render(rv, rf, cams, colors=rc, background=bg)
+            times.append(1e3 * (time.perf_counter() - t))
+        results["rig_mesh_all"] = {"outputs": list(cases["all"]), "vertices": len(rv), "triangles": len(rf),
+                                   "median_ms": round(statistics.median(times), 2), "min_ms": round(min(times), 2)}
+    record = {"load_average_1min": round(os.getloadavg()[0], 2), "views": 4, "width": W, "height": H, "vertices": len(verts), "triangles": len(faces),
               "context_s": round(t_ctx, 3), "repeats": args.repeats, "torch_threads": torch.get_num_threads(),
               "gl_renderer": r.ctx.info["GL_RENDERER"], "machine": platform.processor() or platform.machine(),
               "results": results}
