@@ -134,7 +134,9 @@ def normal_equations(blocks: Sequence[Residuals], modalities: Sequence[Modality]
                      dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
     """IRLS Gauss–Newton system H = Σ weight Jᵀ diag(wω) J (B, P, P) and g = Σ weight Jᵀ diag(wω) r (B, P).
 
-    The products run in the Jacobian's dtype, per block and per chunk of rows, and are accumulated in ``dtype``.
+    Computed as (SJ)ᵀ(SJ) and (SJ)ᵀ(Sr) with S = diag(√(weight·w·ω)) (weights are ≥ 0), in the Jacobian's
+    dtype, per block and per chunk of rows (no concatenation over modalities), accumulated in ``dtype``.
+    A negative modality weight is not a least-squares term and is clamped to 0.
     """
     H = g = None
     for blk, mod in zip(blocks, modalities):
@@ -145,14 +147,14 @@ def normal_equations(blocks: Sequence[Residuals], modalities: Sequence[Modality]
         if blk.group > 1:
             omega = omega.repeat_interleave(blk.group, dim=1)
         c = omega if blk.w is None else omega * blk.w.clamp_min(0)
-        c = c * _modality_weight(mod, c.shape[0], c)[:, None]                      # (B, M)
+        sq = (c * _modality_weight(mod, c.shape[0], c)[:, None]).clamp_min(0).sqrt()   # (B, M)
         for a in range(0, blk.r.shape[1], _ROW_CHUNK):
-            J = blk.J[:, a:a + _ROW_CHUNK]                                         # (B, m, P)
-            cJt = (J * c[:, a:a + _ROW_CHUNK, None]).transpose(1, 2)               # (B, P, m)
-            Hk = torch.bmm(cJt, J).to(dtype)
-            gk = torch.bmm(cJt, blk.r[:, a:a + _ROW_CHUNK, None]).squeeze(-1).to(dtype)
+            sJ = blk.J[:, a:a + _ROW_CHUNK] * sq[:, a:a + _ROW_CHUNK, None]            # (B, m, P)
+            sJt = sJ.transpose(1, 2)                                                   # (B, P, m)
+            Hk = torch.bmm(sJt, sJ).to(dtype)
+            gk = torch.bmm(sJt, (blk.r[:, a:a + _ROW_CHUNK] * sq[:, a:a + _ROW_CHUNK])[..., None])
             H = Hk if H is None else H + Hk
-            g = gk if g is None else g + gk
+            g = gk.squeeze(-1).to(dtype) if g is None else g + gk.squeeze(-1).to(dtype)
     return H, g
 
 

@@ -5,9 +5,10 @@ Every modality follows the ``torchtrack.tracking.modality.Modality`` protocol.
 
 from torchtrack.tracking.modalities.points import (
     PointToLineModality,
+    cross_columns,
     incidence_residual,
     pixel_scale_from_depth,
     plucker_through,
 )
 
-__all__ = ["PointToLineModality", "incidence_residual", "pixel_scale_from_depth", "plucker_through"]
+__all__ = ["PointToLineModality", "cross_columns", "incidence_residual", "pixel_scale_from_depth", "plucker_through"]
