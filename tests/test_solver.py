@@ -273,3 +273,22 @@ def test_bad_arguments_raise():
 
     with pytest.raises(ValueError, match="wrong: J must be"):
         levenberg_marquardt(torch.zeros(2, 5), [WrongShape(A, b)])
+
+
+def test_wrong_jacobian_is_rejected_until_stalled_and_pose_is_unchanged():
+    """A modality whose Jacobian has the wrong sign proposes only uphill steps: LM rejects every one, λ grows
+    past damping_max, the problem stops as stalled (not converged) and keeps its start pose."""
+    from torchtrack.tracking.solver import STALLED
+
+    A, b, w = _linear_problem(B=2)
+
+    class Flipped(LinearModality):
+        def residuals(self, pose, with_jacobian=True):
+            res = super().residuals(pose, with_jacobian)
+            return Residuals(res.r, None if res.J is None else -res.J, res.w, self.name)
+
+    x0 = torch.randn(2, 5)
+    x, info = levenberg_marquardt(x0, [Flipped(A, b, w)], 100, damping_max=1e6, step_tol=0.0)
+    assert torch.equal(x, x0) and (info.accepted == 0).all()
+    assert (info.status == STALLED).all() and not info.converged.any()
+    assert torch.equal(info.final_cost, info.initial_cost)
