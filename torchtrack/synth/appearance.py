@@ -1,4 +1,4 @@
-"""Appearance of the S4-synth scene: procedural textured backgrounds, clothing colours, image noise, and the
+"""Appearance of the S4-synth scene: the procedural textured room behind the subject, clothing colours, image noise, and the
 clothing-like surface displacement of the rendered subject (benchmark.md, "Appearance", "Model mismatch")."""
 
 from __future__ import annotations
@@ -7,58 +7,76 @@ import numpy as np
 import torch
 
 
-def value_noise(h: int, w: int, octaves: int, rng: np.random.Generator, base_cells: int = 3) -> np.ndarray:
-    """Multi-octave value noise in [0, 1], shape (h, w): bilinear upsampling of random grids, amplitude halving
-    per octave (a plain fractal texture; no external noise library)."""
-    out = np.zeros((h, w))
-    amp, total = 1.0, 0.0
-    for o in range(octaves):
-        cells = base_cells * 2**o
-        gh, gw = cells + 1, int(np.ceil(cells * w / h)) + 1
-        grid = rng.random((gh, gw))
-        ys = np.linspace(0, cells, h)
-        xs = np.linspace(0, cells * w / h, w)
-        y0 = np.floor(ys).astype(int).clip(0, gh - 2)
-        x0 = np.floor(xs).astype(int).clip(0, gw - 2)
-        fy = (ys - y0)[:, None]
-        fx = (xs - x0)[None, :]
-        fy, fx = fy * fy * (3 - 2 * fy), fx * fx * (3 - 2 * fx)  # smoothstep
-        g00 = grid[y0][:, x0]
-        g01 = grid[y0][:, x0 + 1]
-        g10 = grid[y0 + 1][:, x0]
-        g11 = grid[y0 + 1][:, x0 + 1]
-        out += amp * ((g00 * (1 - fx) + g01 * fx) * (1 - fy) + (g10 * (1 - fx) + g11 * fx) * fy)
-        total += amp
-        amp *= 0.5
-    return out / total
+class LatticeNoise:
+    """Seeded multi-octave value noise evaluated at arbitrary 2D coordinates (metres), values in [0, 1]."""
+
+    def __init__(self, rng: np.random.Generator, size: int = 256):
+        self.table = rng.random((size, size))
+        self.size = size
+
+    def __call__(self, x: np.ndarray, y: np.ndarray, freq: float, octaves: int = 1) -> np.ndarray:
+        out, amp, total = np.zeros_like(x, dtype=np.float64), 1.0, 0.0
+        for o in range(octaves):
+            f = freq * 2**o
+            xs, ys = x * f + 17.3 * o, y * f + 5.1 * o
+            x0, y0 = np.floor(xs), np.floor(ys)
+            fx, fy = xs - x0, ys - y0
+            fx, fy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
+            i0, j0 = x0.astype(np.int64) % self.size, y0.astype(np.int64) % self.size
+            i1, j1 = (i0 + 1) % self.size, (j0 + 1) % self.size
+            t = self.table
+            out += amp * ((t[j0, i0] * (1 - fx) + t[j0, i1] * fx) * (1 - fy) + (t[j1, i0] * (1 - fx) + t[j1, i1] * fx) * fy)
+            total += amp
+            amp *= 0.5
+        return out / total
 
 
-def make_background(h: int, w: int, palette: np.ndarray, weights: np.ndarray, octaves: int, floor_rows: float,
-                    rng: np.random.Generator) -> np.ndarray:
-    """A textured background image (h, w, 3) uint8.
+def _region_colours(noise_fields: list, palette: np.ndarray, choice: np.ndarray, x: np.ndarray, y: np.ndarray,
+                    freq: float) -> np.ndarray:
+    """Soft regions (argmax of competing noise fields) each painted with one palette colour, (..., 3)."""
+    region = np.stack([f(x, y, freq, 2) for f in noise_fields]).argmax(0)
+    return palette[choice[region]]
 
-    The image is split into soft regions by competing noise fields; each region takes one palette colour
-    (chosen with probability ``weights``) modulated by fine texture. The lower ``floor_rows`` of the image get
-    a floor-like tiled pattern of the same palette, so that the subject's feet stand on texture too.
+
+def make_room_background(camera, palette: np.ndarray, weights: np.ndarray, octaves: int, room: tuple[float, float],
+                         rng: np.random.Generator) -> np.ndarray:
+    """The empty capture room seen by ``camera``: a tiled, textured floor (z = 0) and textured walls of a box
+    room (half-sizes ``room`` in x and y), ray-cast per pixel, (H, W, 3) uint8.
+
+    Colours come from ``palette`` (chosen with probability ``weights``); the same seeded room is seen
+    consistently by every camera when they share ``rng`` state at the call (pass a fresh generator per scene).
     """
+    H, W = camera.height, camera.width
+    uv = camera.pixel_grid(dtype=torch.float64).reshape(-1, 2)
+    origin, d = camera.pixel_rays(uv)
+    o, d = origin.numpy(), d.numpy()
+    hx, hy = room
+    # distance to the floor and to each wall along the ray
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_floor = np.where(d[:, 2] < -1e-9, -o[2] / d[:, 2], np.inf)
+        tx = np.where(d[:, 0] > 0, (hx - o[0]) / d[:, 0], np.where(d[:, 0] < 0, (-hx - o[0]) / d[:, 0], np.inf))
+        ty = np.where(d[:, 1] > 0, (hy - o[1]) / d[:, 1], np.where(d[:, 1] < 0, (-hy - o[1]) / d[:, 1], np.inf))
+    t_wall = np.minimum(tx, ty)
+    floor = t_floor < t_wall
+    t = np.where(floor, t_floor, t_wall)
+    p = o[None] + t[:, None] * d
     k = len(palette)
-    n_regions = 14
-    fields = np.stack([value_noise(h, w, 3, rng, base_cells=2) for _ in range(n_regions)])
-    region = fields.argmax(0)
-    colour_of_region = rng.choice(k, size=n_regions, p=weights / weights.sum())
-    img = palette[colour_of_region[region]]
-    detail = value_noise(h, w, octaves, rng, base_cells=6)[..., None]
-    img = img * (0.75 + 0.5 * detail)
-    fr = int(round(floor_rows * h))
-    if fr > 0:
-        yy, xx = np.mgrid[0:fr, 0:w]
-        # perspective-like tiles: rows get wider towards the bottom of the image
-        depth = (yy + 8.0) / (fr + 8.0)
-        tile = ((np.floor(xx / (18 + 50 * depth)) + np.floor(np.sqrt(yy + 1) * 1.6)) % 2)[..., None]
-        c0, c1 = palette[rng.choice(k, p=weights / weights.sum())], palette[rng.choice(k, p=weights / weights.sum())]
-        floor = np.where(tile > 0, c0, c1) * (0.8 + 0.3 * value_noise(fr, w, octaves, rng, base_cells=8)[..., None])
-        img[h - fr:] = floor
-    return (np.clip(img, 0, 1) * 255).round().astype(np.uint8)
+    p_norm = weights / weights.sum()
+    fields = [LatticeNoise(rng) for _ in range(10)]
+    detail = LatticeNoise(rng)
+    choice_wall = rng.choice(k, size=len(fields), p=p_norm)
+    c_tiles = palette[rng.choice(k, size=2, p=p_norm, replace=False)]
+    img = np.zeros((H * W, 3))
+    # walls: coordinate along the wall (perimeter) and height
+    wx = np.where(tx <= ty, p[:, 1] + 3 * np.sign(p[:, 0]) * hy, p[:, 0] + 7 * np.sign(p[:, 1]) * hx)
+    wz = p[:, 2]
+    wall_col = _region_colours(fields, palette, choice_wall, wx, wz, 0.45)
+    img[~floor] = wall_col[~floor] * (0.75 + 0.5 * detail(wx, wz, 3.0, octaves)[~floor, None])
+    # floor: 0.5 m tiles of two palette colours with a fine texture
+    tile = ((np.floor(p[:, 0] / 0.5) + np.floor(p[:, 1] / 0.5)) % 2)[:, None]
+    floor_col = np.where(tile > 0, c_tiles[0], c_tiles[1]) * (0.8 + 0.35 * detail(p[:, 0], p[:, 1], 2.0, octaves)[:, None])
+    img[floor] = floor_col[floor]
+    return (np.clip(img, 0, 1) * 255).round().astype(np.uint8).reshape(H, W, 3)
 
 
 def subject_colors(vertex_group: torch.Tensor, group_names: list[str], colors: dict[str, list[float]],
@@ -85,16 +103,6 @@ def cloth_displacement(vertices_local: torch.Tensor, vertex_link: torch.Tensor, 
     s = torch.sin(vertices_local.float() @ k.T + phase[vertex_link]).mean(-1)
     s = (s - s.min()) / (s.max() - s.min()).clamp_min(1e-9)
     return lo_m + (hi_m - lo_m) * s
-
-
-def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """Area-weighted vertex normals, (..., V, 3) for vertices (..., V, 3) and faces (F, 3)."""
-    v0, v1, v2 = (vertices[..., faces[:, i], :] for i in range(3))
-    fn = torch.cross(v1 - v0, v2 - v0, dim=-1)
-    n = torch.zeros_like(vertices)
-    for i in range(3):
-        n.index_add_(-2, faces[:, i], fn)
-    return torch.nn.functional.normalize(n, dim=-1)
 
 
 def add_noise(img: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:

@@ -35,7 +35,7 @@ class Subject:
     def surface(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """World vertices (V, 3) and normals (V, 3) of the clothed subject at one pose (P,)."""
         v = self.rig.mesh_vertices(pose)
-        n = app.vertex_normals(v, self.rig.mesh.faces)
+        n = self.rig.mesh_normals(pose)
         return v + self.displacement[:, None] * n, n
 
 
@@ -85,8 +85,10 @@ def make_backgrounds(cfg: dict, cams: list[Camera], rng: np.random.Generator) ->
     share = float(b["clothing_share"])
     palette = np.concatenate([scene, cloth])
     weights = np.concatenate([np.full(len(scene), (1 - share) / len(scene)), np.full(len(cloth), share / len(cloth))])
-    return np.stack([app.make_background(c.height, c.width, palette, weights, int(b["octaves"]),
-                                         float(b["floor_rows"]), rng) for c in cams])
+    room = (float(b["room_half_x"]), float(b["room_half_y"]))
+    room_seed = int(rng.integers(2**31))  # one room, seen consistently by every camera
+    return np.stack([app.make_room_background(c, palette, weights, int(b["octaves"]), room,
+                                              np.random.default_rng(room_seed)) for c in cams])
 
 
 def synthesize(out: str | Path, cfg: dict, progress: bool = True, overwrite: bool = False) -> dict:

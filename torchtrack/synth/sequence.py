@@ -120,7 +120,7 @@ def balance_motion(rig: Rig, start: torch.Tensor, n_frames: int, fps: float, cfg
     """Procedural balancing (T, P): from a stand, lift one leg and hold, lower it, then the other.
 
     The stance foot is pinned: each frame the root is shifted so that the pinned point (the stance ankle, or
-    the midpoint of both ankles in double support) does not move, and root z keeps the stance sole on z = 0.
+    the midpoint of both ankles in double support) does not move, and root z keeps the lowest sole on z = 0.
     """
     names = rig.param_names
     ix = {n: i for i, n in enumerate(names)}
@@ -176,9 +176,7 @@ def balance_motion(rig: Rig, start: torch.Tensor, n_frames: int, fps: float, cfg
         cur_pts = rig.points(pose[k:k + 1].float(), ["lankle", "rankle"]).double()[0]
         drift = cur_pts[sel, :2].mean(0) - prev_pts[sel, :2].mean(0)
         pose[k:, :2] -= drift
-    for k, side in enumerate(pinned):
-        pose[k] = _on_ground(rig, pose[k:k + 1], None if side == "both" else side)[0]
-    return pose
+    return _on_ground(rig, pose)  # the lowest sole point of either foot on z = 0
 
 
 def build_s4_motion(cfg: dict, rig: Rig, rng: np.random.Generator) -> tuple[Motion, list[str]]:
