@@ -59,6 +59,14 @@ def table_path_for(urdf_path: Path) -> Path:
     return urdf_path.with_name(urdf_path.stem + ".rig.json")
 
 
+def _transform_points(T: torch.Tensor, link_idx: torch.Tensor, local: torch.Tensor) -> torch.Tensor:
+    """X = R[link] · local + t[link].  T: (..., L, 4, 4), link_idx: (N,), local: (N, 3) or (..., N, 3)
+    -> (..., N, 3). Written as broadcast products (tiny batched matmuls are slow on the CPU)."""
+    T = T[..., link_idx, :3, :]                               # (..., N, 3, 4)
+    local = local.to(T.dtype)
+    return (T[..., :3] * local.unsqueeze(-2)).sum(-1) + T[..., 3]
+
+
 class Rig:
     """Kinematic humanoid; see the module docstring for the pose vector.
 
@@ -273,10 +281,7 @@ class Rig:
         Returns:
             X: (..., N, 3).
         """
-        T = self.link_transforms(pose)                       # (..., L, 4, 4)
-        T = T[..., link_idx, :, :]                           # (..., N, 4, 4)
-        local = local.to(T.dtype)
-        return (T[..., :3, :3] @ local.unsqueeze(-1)).squeeze(-1) + T[..., :3, 3]
+        return _transform_points(self.link_transforms(pose), link_idx, local)
 
     def points(self, pose: torch.Tensor, names: list[str] | tuple[str, ...] | None = None) -> torch.Tensor:
         """World positions of named points (``point_names``; default the 24 feature points).
@@ -320,16 +325,26 @@ class Rig:
             local = local.unsqueeze(0)
         check_shape(local, (None, link_idx.shape[0], 3), "local")
         T = self.link_transforms(pose).detach()              # (B, L, 4, 4)
-        Tp = T[:, link_idx]                                  # (B, N, 4, 4)
-        X = (Tp[..., :3, :3] @ local.to(T.dtype).unsqueeze(-1)).squeeze(-1) + Tp[..., :3, 3]
-        Tj = T[:, self._joint_frame]                         # (B, P, 4, 4)
-        axis = (Tj[..., :3, :3] @ self._joint_axis.to(T.dtype).unsqueeze(-1)).squeeze(-1)  # (B, P, 3)
-        origin = Tj[..., :3, 3]                              # (B, P, 3)
-        a = axis.unsqueeze(1).expand(B, X.shape[1], self.n_params, 3)
-        rev = torch.linalg.cross(a, X.unsqueeze(2) - origin.unsqueeze(1))  # (B, N, P, 3)
-        col = torch.where(self._joint_prismatic.view(1, 1, -1, 1), a, rev)
-        col = col * self._ancestor_mask[link_idx].view(1, -1, self.n_params, 1).to(T.dtype)
-        return X, col.transpose(-1, -2)
+        X = _transform_points(T, link_idx, local)             # (B, N, 3)
+        Tj = T[:, self._joint_frame]                          # (B, P, 4, 4)
+        A = (Tj[..., :3, :3] @ self._joint_axis.to(T.dtype).unsqueeze(-1)).squeeze(-1)  # (B, P, 3) world axes
+        o = Tj[..., :3, 3]                                    # (B, P, 3) joint origins
+        # revolute: a × (X − o) = −[X]× a + o × a;  prismatic: a.  Per point, all P columns at once:
+        # J_n (3, P) = [−[X_n]× | I] (3, 6) @ [A_rev; C] (6, P) -- one batched matmul writes J once.
+        prism = self._joint_prismatic.view(1, -1, 1)
+        C = torch.where(prism, A, torch.linalg.cross(o, A))   # (B, P, 3)
+        Ar = torch.where(prism, torch.zeros_like(A), A)      # (B, P, 3)
+        M = torch.cat([Ar, C], dim=2).transpose(1, 2)        # (B, 6, P)
+        N = X.shape[1]
+        S = X.new_zeros(B, N, 3, 6)
+        x, y, z = X.unbind(-1)                                # (B, N)
+        S[..., 0, 1], S[..., 0, 2] = z, -y
+        S[..., 1, 0], S[..., 1, 2] = -z, x
+        S[..., 2, 0], S[..., 2, 1] = y, -x
+        S[..., 0, 3] = S[..., 1, 4] = S[..., 2, 5] = 1.0
+        J = torch.bmm(S.view(B, N * 3, 6), M).view(B, N, 3, self.n_params)
+        J.mul_(self._ancestor_mask[link_idx].to(J.dtype).unsqueeze(1))  # ancestors only
+        return X, J
 
     # --- surface ------------------------------------------------------------------------------------------
     @property
