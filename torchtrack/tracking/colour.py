@@ -1,0 +1,209 @@
+"""Colour models of the region modality: per-camera foreground densities per appearance group and one
+background density, estimated from inside / outside the projected mesh and kept over time.
+
+This is the p1 / p2 of the seed tracker's region energy (Schmaltz, Rosenhahn, Brox et al. 2007; tracking.md
+§1) in the form SRT3D / M3T use it (tracking.md §2): joint colour histograms (``bins`` per channel, so
+``bins³`` cells), updated with a temporal learning rate
+
+    h_t = (1 − α) h_{t−1} + α ĥ_t,                 α = 1 at the first frame (initialisation),
+
+where ĥ_t is the normalised histogram of the current split (the mesh projected at the tracked pose), and
+the pixel posterior of a model k against the background
+
+    p_f(y) = h_k(y) / (h_k(y) + h_b(y)).
+
+The models of one problem are a table (C, G + 1, bins³): G foreground groups (the rig mesh's appearance
+groups: skin, shirt, trousers, shoes — links that look alike share one model, as in M3T) and the background
+in the last row. Foreground pixels are taken from the interior of each group's projection (its own
+one-pixel border dropped: it mixes colours); background pixels from a band of ``bg_band_px`` pixels around
+the silhouette (RBOT's observation that local statistics beat global ones), never from background images.
+
+Images are low-pass filtered before quantisation (``blur_sigma``, kornia); this matters for the noise variant
+(i.i.d. σ = 40 noise makes single-pixel colours nearly uninformative at 16 bins per channel).
+
+Shapes: B problems, C cameras, images (B, C, H, W, 3) uint8, labels (B, C, H, W) long group id or −1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import kornia
+import torch
+import torch.nn.functional as F
+
+COLOUR_SPACES = ("rgb", "lab")
+
+
+@dataclass
+class ColourConfig:
+    """Parameters of ``ColourModel`` (``[colour]`` in configs/track.toml).
+
+    Attributes:
+        space: "rgb" or "lab" (CIELAB via kornia, as the seed paper uses).
+        bins: cells per channel (16–32).
+        blur_sigma: Gaussian pre-filter of the images in pixels (0 = none).
+        learn_fg, learn_bg: temporal learning rates α of the foreground / background models.
+        bg_band_px: width of the background band around the silhouette, pixels.
+        smooth_sigma: Gaussian smoothing of the 3-D histograms, in cells (0 = none).
+        prior: uniform mass mixed into each normalised histogram (keeps unseen colours from p = 0).
+    """
+
+    space: str = "rgb"
+    bins: int = 16
+    blur_sigma: float = 1.0
+    learn_fg: float = 0.2
+    learn_bg: float = 0.2
+    bg_band_px: int = 40
+    smooth_sigma: float = 0.5
+    prior: float = 1e-3
+
+    def __post_init__(self):
+        if self.space not in COLOUR_SPACES:
+            raise ValueError(f"colour.space must be one of {COLOUR_SPACES}, got {self.space!r}")
+        if not 2 <= int(self.bins) <= 64:
+            raise ValueError(f"colour.bins must lie in [2, 64], got {self.bins}")
+        for k in ("learn_fg", "learn_bg"):
+            if not 0.0 < float(getattr(self, k)) <= 1.0:
+                raise ValueError(f"colour.{k} must lie in (0, 1], got {getattr(self, k)}")
+
+
+def quantise_images(images: torch.Tensor, cfg: ColourConfig) -> torch.Tensor:
+    """Histogram cell of every pixel.
+
+    Args:
+        images: (..., H, W, 3) uint8 RGB.
+    Returns:
+        (..., H, W) long in [0, bins³): cell index (c0·bins + c1)·bins + c2 of the (blurred) colour.
+    """
+    lead, (H, W) = images.shape[:-3], images.shape[-3:-1]
+    x = images.reshape(-1, H, W, 3).permute(0, 3, 1, 2).float() / 255.0              # (N, 3, H, W)
+    if cfg.blur_sigma > 0:
+        k = 2 * int(round(2.5 * cfg.blur_sigma)) + 1
+        x = kornia.filters.gaussian_blur2d(x, (k, k), (cfg.blur_sigma, cfg.blur_sigma), border_type="replicate")
+    if cfg.space == "lab":
+        lab = kornia.color.rgb_to_lab(x.clamp(0, 1))                                 # L ∈ [0,100], a,b ≈ ±128
+        x = torch.stack([lab[:, 0] / 100.0, (lab[:, 1] + 128.0) / 256.0, (lab[:, 2] + 128.0) / 256.0], 1)
+    q = (x * cfg.bins).long().clamp_(0, cfg.bins - 1)                                # (N, 3, H, W)
+    cell = (q[:, 0] * cfg.bins + q[:, 1]) * cfg.bins + q[:, 2]
+    return cell.reshape(*lead, H, W)
+
+
+def _smooth3d(h: torch.Tensor, bins: int, sigma: float) -> torch.Tensor:
+    """Separable Gaussian smoothing of histograms (N, bins³) viewed as (N, bins, bins, bins)."""
+    if sigma <= 0:
+        return h
+    r = max(1, int(round(2 * sigma)))
+    t = torch.arange(-r, r + 1, dtype=h.dtype)
+    k = torch.exp(-0.5 * (t / sigma) ** 2)
+    k = k / k.sum()
+    x = h.reshape(-1, 1, bins, bins, bins)
+    for shape in ((-1, 1, 1), (1, -1, 1), (1, 1, -1)):
+        pad = [0, 0, 0, 0, 0, 0]
+        axis = (shape.index(-1))
+        pad[2 * (2 - axis)] = pad[2 * (2 - axis) + 1] = r
+        x = F.conv3d(F.pad(x, pad, mode="replicate"), k.reshape(1, 1, *[2 * r + 1 if s == -1 else 1 for s in shape]))
+    return x.reshape(h.shape)
+
+
+def split_pixels(labels: torch.Tensor, n_groups: int, bg_band_px: int) -> torch.Tensor:
+    """Which model each pixel feeds: group g (interior of its projection), G (background band) or −1 (none).
+
+    Args:
+        labels: (N, H, W) long appearance group of the visible surface, −1 on background.
+    Returns:
+        (N, H, W) long in {−1, 0..G}.
+    """
+    fg = labels >= 0
+    # interior: all 4-neighbours carry the same label (the border pixel mixes two colours)
+    p = F.pad(labels[:, None].float(), (1, 1, 1, 1), mode="replicate")[:, 0]
+    same = ((p[:, :-2, 1:-1] == labels) & (p[:, 2:, 1:-1] == labels) & (p[:, 1:-1, :-2] == labels)
+            & (p[:, 1:-1, 2:] == labels))
+    out = torch.where(fg & same, labels, torch.full_like(labels, -1))
+    # background band: within bg_band_px of the silhouette but outside it (and one pixel off it)
+    k = 2 * bg_band_px + 1
+    m = fg[:, None].float()
+    near = F.max_pool2d(F.max_pool2d(m, (1, k), 1, (0, bg_band_px)), (k, 1), 1, (bg_band_px, 0))[:, 0] > 0
+    off = F.max_pool2d(m, 3, 1, 1)[:, 0] == 0
+    return torch.where(near & off, torch.full_like(labels, n_groups), out)
+
+
+class ColourModel:
+    """Temporally updated colour histograms of B problems × C cameras × (G foreground groups + background).
+
+    Args:
+        n_groups: G, appearance groups of the mesh.
+        cfg: ``ColourConfig``.
+    Attributes:
+        hist: (B, C, G + 1, bins³) float32 normalised densities (row G = background), None before ``update``.
+    """
+
+    def __init__(self, n_groups: int, cfg: ColourConfig | None = None):
+        self.cfg = cfg or ColourConfig()
+        self.n_groups = int(n_groups)
+        self.hist: torch.Tensor | None = None
+
+    @property
+    def n_cells(self) -> int:
+        return self.cfg.bins ** 3
+
+    def estimate(self, cells: torch.Tensor, labels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Normalised, smoothed histograms of the current split, and the pixel count behind each.
+
+        Args:
+            cells: (B, C, H, W) long colour cell of every pixel (``quantise_images``).
+            labels: (B, C, H, W) long appearance group of the rendered mesh, −1 on background.
+        Returns:
+            hist (B, C, G + 1, bins³) float32 (rows summing to 1), count (B, C, G + 1) float32.
+        """
+        B, C, H, W = cells.shape
+        G1, K = self.n_groups + 1, self.n_cells
+        model = split_pixels(labels.reshape(B * C, H, W), self.n_groups, self.cfg.bg_band_px).reshape(B, C, H * W)
+        slot = (torch.arange(B * C).reshape(B, C, 1) * G1 + model)                    # (B, C, HW)
+        use = model >= 0
+        idx = slot[use] * K + cells.reshape(B, C, H * W)[use]
+        counts = torch.bincount(idx, minlength=B * C * G1 * K).reshape(B * C * G1, K).float()
+        n = counts.sum(-1)
+        h = _smooth3d(counts, self.cfg.bins, self.cfg.smooth_sigma)
+        h = h / h.sum(-1, keepdim=True).clamp_min(1e-12)
+        h = (1 - self.cfg.prior) * h + self.cfg.prior / K
+        return h.reshape(B, C, G1, K), n.reshape(B, C, G1)
+
+    def update(self, cells: torch.Tensor, labels: torch.Tensor, reset: bool = False) -> None:
+        """h ← (1 − α) h + α ĥ per model (α = 1 where ``reset`` or no model yet; models with no pixels in this
+        split keep their previous histogram)."""
+        h_new, n = self.estimate(cells, labels)
+        if self.hist is None or reset:
+            self.hist = h_new
+            return
+        alpha = torch.full(n.shape, self.cfg.learn_fg)
+        alpha[..., -1] = self.cfg.learn_bg
+        alpha = torch.where(n > 0, alpha, torch.zeros_like(alpha))[..., None]
+        self.hist = (1 - alpha) * self.hist + alpha * h_new
+
+    def posterior(self, cells: torch.Tensor, cam: torch.Tensor, fg_model: torch.Tensor, bg_model: torch.Tensor
+                  ) -> torch.Tensor:
+        """p_f = h_fg(y) / (h_fg(y) + h_bg(y)) for samples of problem b.
+
+        Args:
+            cells: (B, N, S) long colour cells of S samples along each of N lines.
+            cam: (N,) long camera of each line.  fg_model, bg_model: (B, N) long model rows (0..G).
+        Returns:
+            (B, N, S) float32 posterior of the foreground model.
+        """
+        if self.hist is None:
+            raise RuntimeError("ColourModel.posterior before the first update")
+        B, N, S = cells.shape
+        K = self.n_cells
+        G1 = self.n_groups + 1
+        flat = self.hist.reshape(-1)
+        base = (torch.arange(B)[:, None] * cells.new_tensor(self.hist.shape[1]) + cam[None]) * G1   # (B, N)
+        hf = flat[((base + fg_model) * K)[..., None] + cells]
+        hb = flat[((base + bg_model) * K)[..., None] + cells]
+        return hf / (hf + hb)
+
+    def state_dict(self) -> dict:
+        return {"hist": None if self.hist is None else self.hist.clone()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.hist = None if state["hist"] is None else state["hist"].clone()

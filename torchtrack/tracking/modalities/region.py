@@ -1,0 +1,524 @@
+"""Region-based contour correspondences (Schmaltz, Rosenhahn, Brox et al. 2007) on correspondence lines
+(SRT3D / M3T, Stoiber et al.), fed to the pose estimation of Baak et al. 2009, Eqs. 1–4.
+
+One correspondence update (``update_correspondences``) at the current pose χ, for B problems × C views:
+
+1. Render triangle ids and depth; map triangles to body links (label image) and appearance groups.
+2. Contour pixels of link k (tracking.md §3): a pixel of k with a 4-neighbour not of k; kept when that
+   neighbour is background or a clearly farther link (depth + ``depth_margin``) of another appearance group,
+   dropped when any neighbour of another link is nearer or ambiguous (that edge belongs to the occluder).
+   At most ``lines_per_link`` per link and view (a deterministic pseudo-random pick), giving a fixed slot
+   layout (C, L, lines_per_link) shared by the batch, so that ``rig.jacobian`` runs once for all problems.
+3. Normal n (outward, unit) = −∇(G_σ ∗ 1[label = k]) at the pixel: the gradient of the smoothed own-link mask,
+   evaluated only at the chosen pixels (a Gaussian-weighted sum over a window of the label image).
+4. X = the front surface point behind the pixel centre (``render.surface_points``), in its link's frame
+   (barycentric combination of the hit triangle's link-local vertices).
+5. Along the line c + t n, pixel posteriors p_f = h_k / (h_k + h_out) (``colour.ColourModel``; h_out is the
+   background, or the farther link's appearance for an inner contour) are combined per segment of s pixels
+   (product of pixel likelihoods, i.e. summed log-odds), and the contour's displacement d along the line gets
+   the discrete distribution (SRT3D)
+
+       p(d | line) ∝ Π_i [ h(x_i − d) p_i + (1 − h(x_i − d)) (1 − p_i) ],  h(x) = ½ − α tanh(x / 2ς),
+
+   over segment boundaries d; its mean μ and variance σ_d² (in pixels) give the target q = c + μ n (the
+   seed tracker's force, estimated by a search along the normal rather than by a single log-ratio).
+6. q → Plücker line L = (n_q, m_q) through the camera centre C (Eq. 2); the pose must bring X onto it:
+   X × n_q − m_q = 0 (Eq. 3).
+
+Residuals (``residuals``), summed over all lines and views as in Eq. 4, with weight w = 1/(σ_d² + σ_it²)
+(σ_it the per-iteration uncertainty of SRT3D; similar colours flatten the distribution and so down-weight
+the line) and a robust loss on r·√w:
+
+- ``residual = "normal"`` (default): the across-contour component of the incidence residual in pixels,
+      r = s · ⟨a, X × n_q − m_q⟩,  a = e × n_q,
+  with e the unit world direction ⊥ n_q that projects onto the image normal at q and s = f / depth the
+  pixel scale. Since ‖X × n − m‖ is the point-to-line distance and n × (X × n − m) is the offset vector, this
+  is the offset along e: the part of Eq. 3 that the contour observes (the tangential part slides with the
+  contour generator and is unobservable). One row per line.
+- ``residual = "full"``: the incidence vector itself, s · (X × n_q − m_q), three rows per line (robust unit
+  = the point-to-line distance), exactly Eqs. 3–4.
+
+The Jacobian chains through ``rig.jacobian``: ∂r/∂χ = s · aᵀ (∂X/∂χ × n_q) = s · eᵀ ∂X/∂χ.
+
+Coarse to fine: the line scale s (pixels per segment) and σ_it follow ``scales`` / ``sigmas`` over the
+correspondence iterations of a frame (``set_iteration``); links named in ``link_scale`` use a multiple of
+it (thinner lines for forearms and hands).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Optional, Sequence
+
+import torch
+
+from torchtrack.camera import CameraSet
+from torchtrack.render import Renderer, surface_points
+from torchtrack.tracking.colour import ColourConfig, ColourModel, quantise_images
+from torchtrack.tracking.modality import Modality, Residuals
+
+INNER_CONTOURS = ("none", "other_group", "all")
+RESIDUALS = ("normal", "full")
+
+
+@dataclass
+class RegionConfig:
+    """Parameters of ``RegionModality`` (``[region]`` in configs/track.toml; pixel values at full resolution).
+
+    Attributes:
+        lines_per_link: most correspondence lines per link and view.
+        segments: segments on each side of the contour along a line (the search range is ± segments·s px).
+        scales: pixels per segment over the correspondence iterations of a frame (last repeated).
+        sigmas: per-iteration uncertainty σ_it in pixels (last repeated).
+        link_scale: link name → multiplier of the scale (e.g. forearms and hands 0.5).
+        step_amplitude, step_slope: α and ς (in segments) of the smoothed step h.
+        normal_radius, normal_sigma: window half size and Gaussian σ (pixels) of the mask-gradient normal.
+        depth_margin: metres by which a neighbouring link must be farther for an inner contour to count.
+        inner_contours: "none" (silhouette only), "other_group" (also against farther links of another
+            appearance group) or "all".
+        posterior_clip: pixel posteriors are clipped to [ε, 1 − ε] before combining.
+        residual: "normal" or "full" (module docstring).
+        loss, loss_scale: robust loss on the whitened residual r/σ (``robust.LOSSES``).
+    """
+
+    lines_per_link: int = 24
+    segments: int = 8
+    scales: Sequence[float] = (6, 4, 2, 1)
+    sigmas: Sequence[float] = (15.0, 5.0, 3.5, 1.5)
+    link_scale: dict = field(default_factory=dict)
+    step_amplitude: float = 0.43
+    step_slope: float = 0.5
+    normal_radius: int = 3
+    normal_sigma: float = 1.5
+    depth_margin: float = 0.03
+    inner_contours: str = "other_group"
+    posterior_clip: float = 0.02
+    residual: str = "normal"
+    loss: str = "huber"
+    loss_scale: float = 2.0
+
+    def __post_init__(self):
+        if self.inner_contours not in INNER_CONTOURS:
+            raise ValueError(f"region.inner_contours must be one of {INNER_CONTOURS}, got {self.inner_contours!r}")
+        if self.residual not in RESIDUALS:
+            raise ValueError(f"region.residual must be one of {RESIDUALS}, got {self.residual!r}")
+        if not self.scales or not self.sigmas or min(self.scales) <= 0:
+            raise ValueError("region.scales and region.sigmas must be non-empty and positive")
+        if self.lines_per_link < 1 or self.segments < 2:
+            raise ValueError("region.lines_per_link must be ≥ 1 and region.segments ≥ 2")
+
+
+@dataclass
+class Correspondences:
+    """The lines of one update, in the fixed slot layout (N = C · L · lines_per_link slots).
+
+    Attributes:
+        local: (B, N, 3) model points in link coordinates (0 in empty slots).
+        n, m: (B, N, 3) Plücker lines through the targets q (Eq. 2).
+        e: (B, N, 3) unit world direction ⊥ n that projects onto the image normal (the observed direction).
+        scale: (B, N) pixels per metre at X (f / depth).
+        weight: (B, N) 1/(σ_d² + σ_it²) (0 in empty slots).
+        mu: (B, N) contour displacement μ in pixels; sigma: (B, N) σ_d in pixels.
+        uv: (B, N, 2) contour pixel c; normal: (B, N, 2) image normal.
+        valid: (B, N) bool.
+    """
+
+    local: torch.Tensor
+    n: torch.Tensor
+    m: torch.Tensor
+    e: torch.Tensor
+    scale: torch.Tensor
+    weight: torch.Tensor
+    mu: torch.Tensor
+    sigma: torch.Tensor
+    uv: torch.Tensor
+    normal: torch.Tensor
+    valid: torch.Tensor
+
+
+def _shift(x: torch.Tensor, dv: int, du: int, fill) -> torch.Tensor:
+    """y[..., v, u] = x[..., v + dv, u + du] (``fill`` outside), for x (..., H, W)."""
+    H, W = x.shape[-2:]
+    y = torch.full_like(x, fill)
+    ys = slice(max(0, -dv), H - max(0, dv))
+    xs = slice(max(0, -du), W - max(0, du))
+    yd = slice(max(0, dv), H - max(0, -dv))
+    xd = slice(max(0, du), W - max(0, -du))
+    y[..., ys, xs] = x[..., yd, xd]
+    return y
+
+
+_NEIGHBOURS = ((-1, 0), (1, 0), (0, -1), (0, 1))
+
+
+def contour_pixels(label: torch.Tensor, group: torch.Tensor, depth: torch.Tensor, n_groups: int,
+                   depth_margin: float, inner: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Visible contour pixels of each link and the colour model on their outer side.
+
+    Args:
+        label: (N, H, W) long body link of the visible surface, −1 on background.
+        group: (N, H, W) long appearance group of the visible surface (a link may carry several), −1 on background.
+        depth: (N, H, W) z_cam (+inf on background).
+        n_groups: G; model G is the background.
+        depth_margin: metres a neighbouring link must be farther for an inner contour.
+        inner: ``RegionConfig.inner_contours``.
+    Returns:
+        is_contour (N, H, W) bool, outside_model (N, H, W) long (G = background, else the group of the farther
+        neighbouring link; meaningful where is_contour).
+    """
+    fg = label >= 0
+    grp = group
+    any_bg = torch.zeros_like(fg)
+    any_far = torch.zeros_like(fg)
+    any_near = torch.zeros_like(fg)
+    far_group = torch.full_like(label, n_groups)
+    for dv, du in _NEIGHBOURS:
+        nl = _shift(label, dv, du, -1)
+        nd = _shift(depth, dv, du, math.inf)
+        ng = _shift(grp, dv, du, -1)
+        other = fg & (nl != label)
+        bg = other & (nl < 0)
+        link = other & (nl >= 0)
+        far = link & (nd > depth + depth_margin)
+        if inner == "other_group":
+            usable = far & (ng != grp)
+        elif inner == "all":
+            usable = far
+        else:
+            usable = torch.zeros_like(far)
+        any_bg |= bg
+        any_near |= link & ~far
+        far_group = torch.where(usable & ~any_far, ng, far_group)
+        any_far |= usable
+    is_contour = (any_bg | any_far) & ~any_near
+    outside = torch.where(any_bg, torch.full_like(label, n_groups), far_group)
+    return is_contour, outside
+
+
+def _hash(x: torch.Tensor) -> torch.Tensor:
+    """Deterministic pseudo-random 31-bit integers from int64 keys (an integer hash; batch-independent)."""
+    x = (x * 2654435761 + 0x9E3779B9) % 2147483647
+    x = (x ^ (x >> 13)) * 1274126177 % 2147483647
+    return x
+
+
+class RegionModality(Modality):
+    """Region-based contour residuals for B problems seen by C calibrated views (module docstring).
+
+    Args:
+        rig: ``torchtrack.rig.Rig`` (mesh, mesh_vertices, jacobian).
+        cameras: the C cameras (one image size).
+        cfg: ``RegionConfig``; colour: ``ColourConfig``.
+        renderer: a ``Renderer`` of the cameras' image size (created if None).
+        (name, weight): see ``Modality``; loss and scale come from ``cfg``.
+
+    Use: ``set_images(images)`` each frame, ``update_colours(pose, reset=True)`` at the first frame (and
+    without reset after each tracked frame), then the solver loop of the tracker: ``set_iteration(k)``,
+    ``update_correspondences(pose)``, LM steps that call ``residuals``.
+    """
+
+    def __init__(self, rig, cameras, cfg: Optional[RegionConfig] = None, colour: Optional[ColourConfig] = None,
+                 renderer: Optional[Renderer] = None, name: str = "region", weight: float | torch.Tensor = 1.0):
+        cfg = cfg or RegionConfig()
+        super().__init__(name, weight, cfg.loss, cfg.loss_scale)
+        self.cfg = cfg
+        self.rig = rig
+        self.cams = CameraSet.of(cameras)
+        self.W, self.H = self.cams.image_size
+        self.renderer = renderer if renderer is not None else Renderer(self.W, self.H)
+        mesh = rig.mesh
+        self.faces = mesh.faces
+        # body links (those carrying surface), compact index l ∈ [0, L) <-> rig link index
+        self.body_links = torch.unique(mesh.vertex_link)                            # (L,) rig link indices
+        compact = torch.full((len(rig.link_names),), -1, dtype=torch.long)
+        compact[self.body_links] = torch.arange(len(self.body_links))
+        fv = mesh.faces[:, 0]
+        self.face_link = compact[mesh.vertex_link[fv]]                              # (F,) compact link
+        self.face_group = mesh.vertex_group[fv]                                     # (F,)
+        self.n_groups = len(mesh.group_names)
+        L = len(self.body_links)
+        self.link_names = [rig.link_names[i] for i in self.body_links.tolist()]
+        mult = torch.ones(L)
+        for nm, f in dict(cfg.link_scale).items():
+            if nm not in self.link_names:
+                raise ValueError(f"region.link_scale: unknown body link {nm!r}; expected one of {self.link_names}")
+            mult[self.link_names.index(nm)] = float(f)
+        self.link_mult = mult
+        self.colour = ColourModel(self.n_groups, colour)
+        # slot layout: (C, L, K) -> slot index; the rig link of every slot
+        C, K = len(self.cams), cfg.lines_per_link
+        self.n_slots = C * L * K
+        self.slot_cam = torch.arange(C).repeat_interleave(L * K)                   # (N,)
+        self.slot_link = torch.arange(L).repeat_interleave(K).repeat(C)             # (N,) compact
+        self.slot_rig_link = self.body_links[self.slot_link]                        # (N,) rig link index
+        K64, R64 = self.cams._K64, self.cams._R64
+        self._Kinv = torch.linalg.inv(K64).float()                                  # (C, 3, 3)
+        self._Rt = R64.transpose(1, 2).float()                                      # (C, 3, 3) camera -> world
+        self._centers = self.cams.centers.float()                                   # (C, 3)
+        self._focal = ((K64[:, 0, 0] + K64[:, 1, 1]) / 2).float()                   # (C,)
+        self.cells: Optional[torch.Tensor] = None
+        self.corr: Optional[Correspondences] = None
+        self.iteration = 0
+        self.stats: dict = {}
+
+    # ------------------------------------------------------------------ per frame
+    def set_images(self, images: torch.Tensor) -> None:
+        """Images of the current frame, (B, C, H, W, 3) uint8 (quantised to colour cells once here)."""
+        if images.dim() != 5 or tuple(images.shape[1:]) != (len(self.cams), self.H, self.W, 3) \
+                or images.dtype != torch.uint8:
+            raise ValueError(f"{self.name}: images must be uint8 (B, C={len(self.cams)}, H={self.H}, W={self.W}, 3),"
+                             f" got {images.dtype} {tuple(images.shape)}")
+        self.cells = quantise_images(images, self.colour.cfg)                       # (B, C, H, W)
+
+    def render(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Render every problem: tri_id (B, C, H, W) int64 (−1 background), depth (B, C, H, W), world vertices
+        (B, V, 3)."""
+        verts = self.rig.mesh_vertices(pose.detach().float())                      # (B, V, 3)
+        tris, depths = [], []
+        for b in range(pose.shape[0]):
+            out = self.renderer.render(verts[b], self.faces, self.cams, outputs=("depth", "tri_id"))
+            tris.append(out["tri_id"].long())
+            depths.append(out["depth"])
+        return torch.stack(tris), torch.stack(depths), verts
+
+    def update_colours(self, pose: torch.Tensor, reset: bool = False) -> None:
+        """Re-estimate the colour models from the split at ``pose`` (B, P) in the current images (α = 1 with
+        ``reset``, i.e. the initialisation at frame 0 from the given initial pose)."""
+        if self.cells is None:
+            raise RuntimeError(f"{self.name}: set_images before update_colours")
+        tri, _, _ = self.render(pose)
+        groups = torch.where(tri >= 0, self.face_group[tri.clamp_min(0)], torch.full_like(tri, -1))
+        self.colour.update(self.cells, groups, reset=reset)
+
+    def set_iteration(self, k: int) -> None:
+        """Select the line scale and uncertainty of correspondence iteration ``k`` (0-based) of a frame."""
+        self.iteration = int(k)
+
+    def _schedule(self) -> tuple[float, float]:
+        s = self.cfg.scales[min(self.iteration, len(self.cfg.scales) - 1)]
+        sig = self.cfg.sigmas[min(self.iteration, len(self.cfg.sigmas) - 1)]
+        return float(s), float(sig)
+
+    # ------------------------------------------------------------------ correspondences
+    def _crops(self, tri: torch.Tensor, depth: torch.Tensor, margin: int):
+        """Cut every view to one window size that holds its silhouette plus ``margin`` pixels.
+
+        Args: tri, depth: (N, H, W). Returns tri, depth crops (N, h, w), and the window origins y0, x0 (N,)."""
+        N, H, W = tri.shape
+        fg = tri >= 0
+        rows, cols = fg.any(2), fg.any(1)                                           # (N, H), (N, W)
+        ar_h, ar_w = torch.arange(H), torch.arange(W)
+        big = max(H, W)
+        y_lo = torch.where(rows, ar_h, big).amin(1)
+        y_hi = torch.where(rows, ar_h, -1).amax(1)
+        x_lo = torch.where(cols, ar_w, big).amin(1)
+        x_hi = torch.where(cols, ar_w, -1).amax(1)
+        empty = y_hi < 0
+        y_lo, y_hi = torch.where(empty, 0, y_lo), torch.where(empty, 0, y_hi)
+        x_lo, x_hi = torch.where(empty, 0, x_lo), torch.where(empty, 0, x_hi)
+        h = int(min(H, (y_hi - y_lo).max() + 1 + 2 * margin))
+        w = int(min(W, (x_hi - x_lo).max() + 1 + 2 * margin))
+        y0 = (y_lo - margin).clamp(0, H - h)
+        x0 = (x_lo - margin).clamp(0, W - w)
+        r = (y0[:, None] + torch.arange(h))[:, :, None]
+        c = (x0[:, None] + torch.arange(w))[:, None, :]
+        n = torch.arange(N)[:, None, None]
+        return tri[n, r, c], depth[n, r, c], y0, x0
+
+    def update_correspondences(self, pose: torch.Tensor) -> None:
+        """Render at ``pose`` (B, P), pick contour lines, estimate the contour displacements (module docstring,
+        steps 1–6) and store them as ``self.corr``."""
+        if self.cells is None or self.colour.hist is None:
+            raise RuntimeError(f"{self.name}: set_images and update_colours before update_correspondences")
+        cfg = self.cfg
+        B = pose.shape[0]
+        C = len(self.cams)
+        L, K, N = len(self.body_links), cfg.lines_per_link, self.n_slots
+        tri_full, depth_full, verts = self.render(pose)
+        # 1. everything below runs on per-view windows around the silhouettes
+        tri, depth, y0, x0 = self._crops(tri_full.reshape(B * C, self.H, self.W),
+                                         depth_full.reshape(B * C, self.H, self.W), cfg.normal_radius + 1)
+        h, w = tri.shape[1:]
+        bgd = torch.full_like(tri, -1)
+        label = torch.where(tri >= 0, self.face_link[tri.clamp_min(0)], bgd)        # (BC, h, w)
+        group_img = torch.where(tri >= 0, self.face_group[tri.clamp_min(0)], bgd)
+
+        # 2. contour pixels and their slots
+        is_c, outside = contour_pixels(label, group_img, depth, self.n_groups, cfg.depth_margin, cfg.inner_contours)
+        flat = is_c.reshape(-1).nonzero().squeeze(1)                                # (M,) into (BC, h, w)
+        pix = flat % (h * w)
+        bc = flat // (h * w)
+        lab = label.reshape(-1)[flat]
+        v, u = pix // w + y0[bc], pix % w + x0[bc]                                  # full-image pixel
+        group = bc * L + lab                                                        # (b, c, l) key
+        key = group * (1 << 31) + _hash(v * self.W + u)
+        order = torch.argsort(key)
+        flat, pix, bc, lab, group, u, v = (x[order] for x in (flat, pix, bc, lab, group, u, v))
+        counts = torch.bincount(group, minlength=B * C * L)
+        starts = torch.cumsum(counts, 0) - counts
+        rank = torch.arange(flat.shape[0]) - starts[group]
+        keep = rank < K
+        flat, pix, bc, lab, rank, u, v = (x[keep] for x in (flat, pix, bc, lab, rank, u, v))
+        b_idx, c_idx = bc // C, bc % C
+        slot = (c_idx * L + lab) * K + rank                                         # (M',) slot within problem
+        in_model = group_img.reshape(-1)[flat]
+        out_model = outside.reshape(-1)[flat]
+
+        # 3. normals: −∇(G_σ ∗ 1[label = own link]) at the pixel (window inside the crop, whose border is bg)
+        r = cfg.normal_radius
+        off = torch.arange(-r, r + 1)
+        dv, du = torch.meshgrid(off, off, indexing="ij")
+        dv, du = dv.reshape(-1), du.reshape(-1)
+        gw = torch.exp(-(dv ** 2 + du ** 2).float() / (2 * cfg.normal_sigma ** 2))
+        vc, uc = pix // w, pix % w
+        vv = (vc[:, None] + dv).clamp(0, h - 1)
+        uu = (uc[:, None] + du).clamp(0, w - 1)
+        inside = (label.reshape(B * C, h * w)[bc[:, None], vv * w + uu] == lab[:, None]).float()
+        g = torch.stack([(inside * gw * du).sum(1), (inside * gw * dv).sum(1)], 1)  # (M', 2) in (u, v)
+        gn = g.norm(dim=1, keepdim=True)
+        ok = gn[:, 0] > 1e-3
+        nrm = -g / gn.clamp_min(1e-6)
+
+        # 4. surface points behind the contour pixels, in link coordinates
+        uvf = torch.stack([u, v], 1).float()
+        X0 = torch.zeros(flat.shape[0], 3)
+        local = torch.zeros(flat.shape[0], 3)
+        tri_sel = tri.reshape(-1)[flat]
+        mesh_v = self.rig.mesh.vertices.float()
+        for b in range(B):
+            sel = (b_idx == b).nonzero().squeeze(1)
+            if sel.numel() == 0:
+                continue
+            sp = surface_points(self.cams, c_idx[sel], uvf[sel], tri_sel[sel], verts[b], self.faces)
+            X0[sel] = sp.X
+            local[sel] = (sp.bary[:, :, None] * mesh_v[self.faces[tri_sel[sel]]]).sum(1)
+            ok[sel] &= sp.valid
+
+        # 5. contour displacement along the normal line
+        s_base, sig_it = self._schedule()
+        s_line = (s_base * self.link_mult[lab]).clamp_min(1.0)                      # (M',) px per segment
+        mu, var = self._line_distribution(b_idx, c_idx, bc, lab, in_model, out_model, uvf, nrm, s_line,
+                                          label, group_img, y0, x0)
+
+        # 6. targets, Plücker lines, observed direction, pixel scale
+        q = uvf + mu[:, None] * nrm                                                 # (M', 2)
+        Kinv, Rt, Cc = self._Kinv[c_idx], self._Rt[c_idx], self._centers[c_idx]
+
+        def ray(px):
+            d = Rt @ (Kinv @ torch.cat([px, torch.ones_like(px[:, :1])], 1)[..., None])
+            d = d[..., 0]
+            return d / d.norm(dim=1, keepdim=True)
+
+        n_q = ray(q)
+        e = ray(q + nrm) - n_q
+        e = e - (e * n_q).sum(1, keepdim=True) * n_q
+        e = e / e.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        m_q = torch.linalg.cross(Cc, n_q, dim=1)
+        scale = self._focal[c_idx] / ((X0 - Cc) * n_q).sum(1).clamp_min(1e-3)
+        weight = torch.where(ok, 1.0 / (var + sig_it ** 2), torch.zeros_like(var))
+
+        def scatter(x, fill=0.0):
+            out = torch.full((B * N,) + x.shape[1:], fill, dtype=x.dtype)
+            out[b_idx * N + slot] = x
+            return out.reshape(B, N, *x.shape[1:])
+
+        unit = torch.zeros(1, 3)
+        unit[0, 2] = 1.0
+        self.corr = Correspondences(
+            local=scatter(local), n=torch.where(scatter(ok)[..., None], scatter(n_q), unit),
+            m=scatter(m_q), e=scatter(e), scale=scatter(scale), weight=scatter(weight), mu=scatter(mu),
+            sigma=scatter(var.sqrt()), uv=scatter(uvf), normal=scatter(nrm), valid=scatter(ok))
+        nv = self.corr.valid.sum(1).float()
+        self.stats = {"lines": nv, "abs_mu_px": (self.corr.mu.abs() * self.corr.valid).sum(1) / nv.clamp_min(1),
+                      "scale_px": s_base}
+
+    def _line_distribution(self, b_idx, c_idx, bc, lab, in_model, out_model, uv, nrm, s_line, label, group_img,
+                           y0, x0):
+        """Mean and variance (pixels, pixels²) of the contour displacement on M lines (module docstring, 5).
+
+        A sample says nothing about this contour — and counts as p = ½ — where the render at the current pose
+        explains it by another part of the body: on the inner side, a pixel not of the line's own link (the
+        far side of a thin limb, an occluder); on the outer side, a pixel of another link unless it is the
+        farther link whose appearance is the line's outer model.
+
+        Args: b_idx, c_idx, bc, lab, in_model, out_model: (M,) long problem, camera, problem·C + camera, link,
+            inner and outer colour model; uv (M, 2) contour pixel; nrm (M, 2) outward normal; s_line (M,) pixels
+            per segment; label, group_img (BC, h, w) rendered link and group crops with origins y0, x0 (BC,).
+        """
+        cfg = self.cfg
+        M = uv.shape[0]
+        n_seg = cfg.segments
+        P = int(math.ceil(max(float(s_line.max()), 1.0))) if M else 1              # samples per segment
+        H, W, C = self.H, self.W, len(self.cams)
+        h, w = label.shape[1:]
+        i = torch.arange(2 * n_seg, dtype=torch.float32)
+        p = (torch.arange(P, dtype=torch.float32) + 0.5) / P
+        t_unit = (i[:, None] - n_seg + p[None, :]).reshape(-1)                      # (S,) segments from the boundary
+        t = 0.5 + t_unit[None, :] * s_line[:, None]                                 # (M, S) px from the pixel centre
+        pos = uv[:, None, :] + t[..., None] * nrm[:, None, :]                       # (M, S, 2)
+        ui, vi = pos[..., 0].round().long(), pos[..., 1].round().long()
+        in_img = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
+        lin = ((b_idx[:, None] * C + c_idx[:, None]) * H + vi.clamp(0, H - 1)) * W + ui.clamp(0, W - 1)
+        cells = self.cells.reshape(-1)[lin]                                         # (M, S)
+        # rendered link / group at the samples (outside the crop: background)
+        uc, vc = ui - x0[bc][:, None], vi - y0[bc][:, None]
+        in_crop = (uc >= 0) & (uc < w) & (vc >= 0) & (vc < h)
+        cidx = (bc[:, None] * h + vc.clamp(0, h - 1)) * w + uc.clamp(0, w - 1)
+        r_lab = torch.where(in_crop, label.reshape(-1)[cidx], -1)
+        r_grp = torch.where(in_crop, group_img.reshape(-1)[cidx], -1)
+        own = r_lab == lab[:, None]
+        outer = t_unit[None, :] > 0
+        ok_out = own | (r_lab < 0) | (r_grp == out_model[:, None])
+        usable = in_img & torch.where(outer, ok_out, own)
+        # posterior of the inner model against the outer model, looked up per problem and view
+        hist = self.colour.hist                                                     # (B, C, G+1, K)
+        Kc, G1 = hist.shape[-1], hist.shape[2]
+        base = (b_idx * C + c_idx) * G1
+        flat_h = hist.reshape(-1)
+        hf = flat_h[((base + in_model) * Kc)[:, None] + cells]
+        hb = flat_h[((base + out_model) * Kc)[:, None] + cells]
+        eps = cfg.posterior_clip
+        pf = (hf / (hf + hb)).clamp(eps, 1 - eps)
+        logit = torch.where(usable, torch.log(pf) - torch.log1p(-pf), torch.zeros_like(pf))
+        # segment log-odds: product of the s pixel likelihoods (P samples stand for s pixels)
+        seg = logit.reshape(M, 2 * n_seg, P).sum(-1) * (s_line[:, None] / P)        # (M, 2n)
+        pseg = torch.sigmoid(seg)
+        x = i - n_seg + 0.5                                                         # segment centres
+        d = torch.arange(-(n_seg - 1), n_seg, dtype=torch.float32)                  # candidate boundaries
+        hstep = 0.5 - cfg.step_amplitude * torch.tanh((x[None, :] - d[:, None]) / (2 * cfg.step_slope))  # (D, 2n)
+        like = hstep[None] * pseg[:, None, :] + (1 - hstep[None]) * (1 - pseg[:, None, :])  # (M, D, 2n)
+        logp = torch.log(like).sum(-1)                                              # (M, D)
+        prob = torch.softmax(logp, dim=1)
+        mu_seg = (prob * d).sum(1)
+        var_seg = (prob * (d[None] - mu_seg[:, None]) ** 2).sum(1)
+        mu = mu_seg * s_line
+        var = (var_seg + 1.0 / 12.0) * s_line ** 2                                  # + discretisation
+        return mu, var
+
+    # ------------------------------------------------------------------ residuals (Eqs. 3–4)
+    def residuals(self, pose: torch.Tensor, with_jacobian: bool = True) -> Residuals:
+        if self.corr is None:
+            raise RuntimeError(f"{self.name}: update_correspondences before residuals")
+        c = self.corr
+        B, dt = pose.shape[0], pose.dtype
+        if c.local.shape[0] != B:
+            raise ValueError(f"{self.name}: correspondences for B={c.local.shape[0]} problems, pose has B={B}")
+        local = c.local.to(dt)
+        if with_jacobian:
+            X, JX = self.rig.jacobian(pose, self.slot_rig_link, local)             # (B,N,3), (B,N,3,P)
+        else:
+            X, JX = self.rig.bound_points(pose, self.slot_rig_link, local), None
+        n, m, e, s = c.n.to(dt), c.m.to(dt), c.e.to(dt), c.scale.to(dt)
+        rvec = torch.linalg.cross(X, n, dim=-1) - m                                 # Eq. 3, (B, N, 3)
+        w = c.weight.to(dt)
+        if self.cfg.residual == "normal":
+            a = torch.linalg.cross(e, n, dim=-1)
+            r = s * (a * rvec).sum(-1)                                              # (B, N)
+            J = None if JX is None else s[..., None] * torch.einsum("bnk,bnkp->bnp", e, JX)
+            return Residuals(r=r, J=J, w=w, name=self.name, group=1)
+        r = (s[..., None] * rvec).reshape(B, -1)
+        J = None
+        if JX is not None:
+            J = (s[..., None, None] * torch.linalg.cross(JX, n[..., None].expand_as(JX), dim=2)).reshape(B, -1, JX.shape[-1])
+        return Residuals(r=r, J=J, w=w.repeat_interleave(3, dim=1), name=self.name, group=3)

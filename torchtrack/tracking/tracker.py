@@ -1,0 +1,182 @@
+"""The per-frame tracker (Baak et al. 2009, Sect. 2 "initial step"; M3T's tracker schedule).
+
+Per frame t, for B independent problems at once:
+
+1. Prediction: constant velocity from the previous two estimates, χ̂_t = χ_{t−1} + v·(χ_{t−1} − χ_{t−2})
+   (v = ``velocity``; only χ_{t−1} at the second frame), clamped into the joint limits.
+2. K correspondence iterations (coarse to fine: each modality with a ``set_iteration`` hook picks its line
+   scale), each: every modality re-establishes its correspondences at the current pose (the region modality
+   re-renders), then ``update_iters`` Levenberg–Marquardt steps of the shared solver over *all* modalities
+   (Eq. 4 summed over views, plus whatever priors were added as further modalities), with the rig's joint
+   limits and a Tikhonov term on the update (M3T regularises its Newton step the same way).
+3. The colour models are updated from the tracked pose (temporal learning rate; ``colour.py``).
+
+The tracker never sees ground truth; the first frame's pose is given (HumanEva's protocol allows it).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Optional, Sequence
+
+import torch
+
+from torchtrack.tracking.colour import ColourConfig
+from torchtrack.tracking.modalities.region import RegionConfig, RegionModality
+from torchtrack.tracking.modality import Modality
+from torchtrack.tracking.solver import levenberg_marquardt
+
+
+@dataclass
+class TrackerConfig:
+    """Schedule and solver settings (``[tracker]`` in configs/track.toml).
+
+    Attributes:
+        correspondence_iters: K re-renders per frame.
+        update_iters: LM iterations per correspondence iteration.
+        velocity: factor of the constant-velocity prediction (0 = start from the previous pose).
+        damping_init: LM λ at the start of every frame (then warm-started across its correspondence iterations).
+        tikhonov_rot, tikhonov_trans: diagonal on the update per radian² (angles) / per metre² (root
+            translation), in cost units.
+        step_tol, cost_tol: LM tolerances.
+    """
+
+    correspondence_iters: int = 4
+    update_iters: int = 2
+    velocity: float = 1.0
+    damping_init: float = 1e-3
+    tikhonov_rot: float = 100.0
+    tikhonov_trans: float = 1000.0
+    step_tol: float = 1e-5
+    cost_tol: float = 1e-6
+
+
+@dataclass
+class FrameInfo:
+    """What one ``Tracker.step`` did, per problem (tensors with B first).
+
+    Attributes:
+        lm_iterations: (B,) LM iterations summed over the correspondence iterations.
+        cost: (B,) final cost of the last LM run; initial_cost: (B,) cost of the first run at the prediction.
+        lines: (B,) correspondence lines in the last update; abs_mu_px: (B,) their mean |μ| (pixels).
+        ms: wall-clock milliseconds of the step (all problems together).
+        timing: dict stage → milliseconds (render+correspondences, solve, colour update).
+    """
+
+    lm_iterations: torch.Tensor
+    cost: torch.Tensor
+    initial_cost: torch.Tensor
+    lines: torch.Tensor
+    abs_mu_px: torch.Tensor
+    ms: float
+    timing: dict = field(default_factory=dict)
+
+
+def config_from_dict(cfg: dict) -> tuple[TrackerConfig, RegionConfig, ColourConfig]:
+    """Build the three configs from a parsed configs/track.toml (sections tracker, region, colour)."""
+    def pick(cls, sec):
+        d = dict(cfg.get(sec, {}))
+        names = set(cls.__dataclass_fields__)
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"[{sec}]: unknown keys {unknown}; expected some of {sorted(names)}")
+        return cls(**d)
+
+    return pick(TrackerConfig, "tracker"), pick(RegionConfig, "region"), pick(ColourConfig, "colour")
+
+
+class Tracker:
+    """Track B problems frame by frame with a region modality and any further modalities.
+
+    Args:
+        rig: ``torchtrack.rig.Rig``.
+        cameras: the C cameras (shared by the B problems).
+        cfg, region, colour: configs (defaults if None).
+        modalities: extra modalities (priors, soft constraints) added to the energy; the region modality
+            comes first.
+        renderer: optional shared ``Renderer``.
+        callback: optional LM callback (``solver.LMIterate``), e.g. for TensorBoard.
+        free_mask: optional (P,) bool, parameters to estimate (default all); e.g. the root only for a rigid body.
+    """
+
+    def __init__(self, rig, cameras, cfg: Optional[TrackerConfig] = None, region: Optional[RegionConfig] = None,
+                 colour: Optional[ColourConfig] = None, modalities: Sequence[Modality] = (), renderer=None,
+                 callback: Optional[Callable] = None, free_mask: Optional[torch.Tensor] = None):
+        self.rig = rig
+        self.cfg = cfg or TrackerConfig()
+        self.region = RegionModality(rig, cameras, region, colour, renderer=renderer)
+        self.modalities: list[Modality] = [self.region, *modalities]
+        self.callback = callback
+        self.free_mask = free_mask
+        P = rig.n_params
+        rot = torch.tensor([not n.startswith("root_t") for n in rig.param_names])
+        self.tikhonov = torch.where(rot, torch.full((P,), self.cfg.tikhonov_rot),
+                                    torch.full((P,), self.cfg.tikhonov_trans)).double()
+        self.lower, self.upper = rig.lower.float(), rig.upper.float()
+        self.history: list[torch.Tensor] = []
+
+    def clamp(self, pose: torch.Tensor) -> torch.Tensor:
+        return torch.minimum(torch.maximum(pose, self.lower), self.upper)
+
+    def start(self, pose0: torch.Tensor, images: torch.Tensor) -> torch.Tensor:
+        """Begin at frame 0 with the given pose (B, P) and images (B, C, H, W, 3) uint8: the colour models are
+        initialised from the split at ``pose0``. Returns the (clamped) pose."""
+        pose0 = self.clamp(pose0.float())
+        self.region.set_images(images)
+        self.region.update_colours(pose0, reset=True)
+        self.history = [pose0]
+        return pose0
+
+    def predict(self) -> torch.Tensor:
+        """Constant-velocity prediction (B, P) from the last two poses."""
+        if not self.history:
+            raise RuntimeError("Tracker.start before predict")
+        x1 = self.history[-1]
+        if len(self.history) < 2 or self.cfg.velocity == 0:
+            return x1
+        return self.clamp(x1 + self.cfg.velocity * (x1 - self.history[-2]))
+
+    def step(self, images: torch.Tensor) -> tuple[torch.Tensor, FrameInfo]:
+        """Track the next frame from its images (B, C, H, W, 3) uint8; returns the pose (B, P) and a FrameInfo."""
+        t0 = time.perf_counter()
+        self.region.set_images(images)
+        pose = self.predict()
+        pose, info = self.solve(pose)
+        t1 = time.perf_counter()
+        self.region.update_colours(pose)
+        info.timing["colour_ms"] = 1000 * (time.perf_counter() - t1)
+        self.history = [self.history[-1], pose]
+        info.ms = 1000 * (time.perf_counter() - t0)
+        return pose, info
+
+    def solve(self, pose: torch.Tensor) -> tuple[torch.Tensor, FrameInfo]:
+        """K correspondence iterations × ``update_iters`` LM steps from ``pose`` (B, P) on the current images."""
+        cfg = self.cfg
+        B = pose.shape[0]
+        lam = torch.full((B,), cfg.damping_init, dtype=torch.float64)
+        iters = torch.zeros(B, dtype=torch.long)
+        t_corr = t_solve = 0.0
+        initial_cost = None
+        for k in range(cfg.correspondence_iters):
+            ta = time.perf_counter()
+            for m in self.modalities:
+                if hasattr(m, "set_iteration"):
+                    m.set_iteration(k)
+                m.update_correspondences(pose)
+            tb = time.perf_counter()
+            pose, lm = levenberg_marquardt(pose, self.modalities, cfg.update_iters, damping_init=lam,
+                                           tikhonov=self.tikhonov, lower=self.lower, upper=self.upper,
+                                           step_tol=cfg.step_tol, cost_tol=cfg.cost_tol, free_mask=self.free_mask,
+                                           callback=self.callback)
+            t_solve += time.perf_counter() - tb
+            t_corr += tb - ta
+            lam = lm.damping
+            iters += lm.iterations
+            if initial_cost is None:
+                initial_cost = lm.initial_cost
+        st = self.region.stats
+        info = FrameInfo(lm_iterations=iters, cost=lm.final_cost, initial_cost=initial_cost,
+                         lines=st.get("lines", torch.zeros(B)), abs_mu_px=st.get("abs_mu_px", torch.zeros(B)),
+                         ms=0.0, timing={"correspondence_ms": 1000 * t_corr, "solve_ms": 1000 * t_solve})
+        return pose, info
