@@ -18,17 +18,6 @@ SUBSEQ_STEPS = ((1, 1), (1, 2), (2, 1))
 SUBSEQ_WEIGHTS = (1.0, 1.0, 2.0)
 
 
-def _shift_right(x: torch.Tensor, k: int) -> torch.Tensor:
-    """x[..., j-k] along the last axis, +inf where j-k < 0."""
-    pad = torch.full(x.shape[:-1] + (k,), math.inf, dtype=x.dtype, device=x.device)
-    return torch.cat([pad, x[..., :-k]], dim=-1) if x.shape[-1] > k else pad[..., : x.shape[-1]]
-
-
-def _shift_right_long(x: torch.Tensor, k: int) -> torch.Tensor:
-    pad = torch.zeros(x.shape[:-1] + (k,), dtype=x.dtype, device=x.device)
-    return torch.cat([pad, x[..., :-k]], dim=-1) if x.shape[-1] > k else pad[..., : x.shape[-1]]
-
-
 @single_threaded
 def compute_accumulated_cost_subsequence_dtw(cost: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor,
                                                                            torch.Tensor]:
@@ -50,27 +39,36 @@ def compute_accumulated_cost_subsequence_dtw(cost: torch.Tensor) -> tuple[torch.
     if torch.isnan(cost).any():
         raise ValueError("cost: contains NaN")
     n, L = cost.shape[-2:]
-    D = torch.empty_like(cost)
-    step = torch.full(cost.shape, -1, dtype=torch.int8, device=cost.device)
-    start = torch.zeros(cost.shape, dtype=torch.long, device=cost.device)
-    D[..., 0, :] = cost[..., 0, :]
-    start[..., 0, :] = torch.arange(L, device=cost.device)
-    inf_row = torch.full(cost.shape[:-2] + (L,), math.inf, dtype=cost.dtype, device=cost.device)
+    lead = cost.shape[:-2]
+    # D and the start indices padded with two columns on the left (+inf / 0), so that the shifted predecessors
+    # D(i-1, j-1), D(i-1, j-2), D(i-2, j-1) are plain slices.
+    Dp = torch.full(lead + (n, L + 2), math.inf, dtype=cost.dtype, device=cost.device)
+    Sp = torch.zeros(lead + (n, L + 2), dtype=torch.long, device=cost.device)
+    step = torch.zeros(lead + (n, L), dtype=torch.int8, device=cost.device)
+    Dp[..., 0, 2:] = cost[..., 0, :]
+    Sp[..., 0, 2:] = torch.arange(L, device=cost.device)
     for i in range(1, n):
         c = cost[..., i, :]
-        prev2 = D[..., i - 2, :] if i >= 2 else inf_row
-        cand = torch.stack([_shift_right(D[..., i - 1, :], 1) + SUBSEQ_WEIGHTS[0] * c,
-                            _shift_right(D[..., i - 1, :], 2) + SUBSEQ_WEIGHTS[1] * c,
-                            _shift_right(prev2, 1) + SUBSEQ_WEIGHTS[2] * c], dim=-1)       # (..., L, 3)
-        best, arg = cand.min(dim=-1)          # first minimum on ties
-        D[..., i, :] = best
-        reachable = torch.isfinite(best)
-        step[..., i, :] = torch.where(reachable, arg.to(torch.int8), torch.full_like(arg, -1, dtype=torch.int8))
-        s_prev = torch.stack([_shift_right_long(start[..., i - 1, :], 1),
-                              _shift_right_long(start[..., i - 1, :], 2),
-                              _shift_right_long(start[..., i - 2, :], 1) if i >= 2 else start[..., 0, :] * 0],
-                             dim=-1)
-        start[..., i, :] = torch.gather(s_prev, -1, arg[..., None])[..., 0]
+        best = Dp[..., i - 1, 1:-1] + SUBSEQ_WEIGHTS[0] * c          # step (1, 1)
+        s = Sp[..., i - 1, 1:-1]
+        cand = Dp[..., i - 1, :-2] + SUBSEQ_WEIGHTS[1] * c           # step (1, 2)
+        take = cand < best                                           # strict: the earlier step wins ties
+        best = torch.where(take, cand, best)
+        s = torch.where(take, Sp[..., i - 1, :-2], s)
+        st = take.to(torch.int8)
+        if i >= 2:
+            cand = Dp[..., i - 2, 1:-1] + SUBSEQ_WEIGHTS[2] * c      # step (2, 1)
+            take = cand < best
+            best = torch.where(take, cand, best)
+            s = torch.where(take, Sp[..., i - 2, 1:-1], s)
+            st = torch.where(take, torch.full_like(st, 2), st)
+        Dp[..., i, 2:] = best
+        Sp[..., i, 2:] = s
+        step[..., i, :] = st
+    D = Dp[..., 2:]
+    step[..., 0, :] = -1
+    step[~torch.isfinite(D)] = -1
+    start = Sp[..., 2:]
     return D, step, start
 
 

@@ -1,0 +1,80 @@
+"""Classify a motion with the motion templates (retrieval.md §5; Baak et al. 2009, Sect. 3.2).
+
+INPUT is a ``groundtruth.npz`` (or its data-set folder) or a tracking run's ``poses.npz``: ``pose (T, P)``,
+``param_names``, ``fps``. Features are computed from the poses through the nominal rig. Writes, for
+``--out STEM`` (a trailing .json is dropped): STEM.json (hits with class/start/end/cost in capture frames, tau,
+per-frame labels, the MT priors transferred along each hit), STEM.npz (Δ_p, Δ^min, Δ^arg), STEM_fig9.png
+(Δ^min with the hits, like the paper's Fig. 9) and STEM_fig4.png (a quantized MT with its priors, Fig. 4)."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from torchtrack.core import apply_overrides, load_config
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("input", help="groundtruth.npz, a data-set folder holding one, or a run's poses.npz")
+    p.add_argument("--out", required=True, help="output stem: writes STEM.json, STEM.npz, STEM_fig9.png, "
+                                                "STEM_fig4.png")
+    p.add_argument("--templates", default=None, help="template database JSON (default: the config's, i.e. the "
+                                                     "shipped assets/templates.json)")
+    p.add_argument("--tau", type=float, default=None, help="hit threshold τ (default: the config's)")
+    p.add_argument("--mt-class", default=None, help="class whose MT Fig. 4 shows (default: most hits)")
+    p.add_argument("--config", default=None, help="TOML config (default: configs/retrieval.toml)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNGs")
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from torchtrack.core import InputError
+    from torchtrack.retrieval.classify import classify_features
+    from torchtrack.retrieval.database import load_database
+    from torchtrack.retrieval.features import compute_features_from_poses
+    from torchtrack.retrieval.io import plot_fig4, plot_fig9, read_pose_file, write_classification
+    from torchtrack.retrieval.priors import transfer_all_priors
+    from torchtrack.retrieval.threads import intra_op_threads
+    from torchtrack.rig import Rig
+
+    cfg = apply_overrides(load_config(args.config, "retrieval.toml"), args.set)
+    tau = float(args.tau if args.tau is not None else cfg["classify"]["tau"])
+    if not tau > 0:
+        raise InputError("--tau", None, f"must be positive, got {tau}")
+    tpath = args.templates or (None if cfg["classify"]["templates"] == "default" else cfg["classify"]["templates"])
+    db = load_database(tpath)
+    rig = Rig.load(dtype=torch.float64)
+    data = read_pose_file(args.input, tuple(rig.param_names))
+    t0 = time.perf_counter()
+    with intra_op_threads(1):
+        F = compute_features_from_poses(rig, data["pose"][None], data["fps"])[0]
+    result = classify_features(db.templates, F, data["fps"], tau)
+    dt = time.perf_counter() - t0
+    priors = transfer_all_priors(result.hits, db.templates)
+
+    stem = Path(args.out)
+    if stem.suffix == ".json":
+        stem = stem.with_suffix("")
+    written = write_classification(stem, result, {"input": data["source"], "templates": str(tpath or "default")},
+                                   priors)
+    if not args.no_figures:
+        written.append(plot_fig9(stem.with_name(stem.name + "_fig9.png"), result, data.get("labels"),
+                                 title=f"{Path(data['source']).name}: Δ^min, τ = {tau}"))
+        counts = {n: sum(h.class_name == n for h in result.hits) for n in db.class_names}
+        name = args.mt_class or max(db.class_names, key=lambda n: counts[n])
+        try:
+            mt = db[name]
+        except KeyError:
+            raise InputError("--mt-class", name, f"not a class of the database: {db.class_names}") from None
+        written.append(plot_fig4(stem.with_name(stem.name + "_fig4.png"), mt))
+    by_class = {}
+    for h in result.hits:
+        by_class[h.class_name] = by_class.get(h.class_name, 0) + 1
+    print(f"{data['source']}: {F.shape[-1]} frames at {data['fps']:g} fps, {len(result.hits)} hits (τ = {tau}) "
+          f"in {1000 * dt:.0f} ms: " + (", ".join(f"{k} {v}" for k, v in by_class.items()) or "none"))
+    for p in written:
+        print(f"  wrote {p}")
+    return 0

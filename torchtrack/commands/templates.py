@@ -1,0 +1,54 @@
+"""Build or inspect the motion-template database (benchmark.md "template database"; retrieval.md §4, §6).
+
+``templates build --out FILE`` generates varied training clips from the DeepMimic training cycles only
+(humanoid3d_walk, humanoid3d_run slowed to jogging), cuts two-step units at the foot lifts, learns one MT per
+class (walk2StepsL/R, jog2StepsL/R, walk2jogL/R), marks its MT priors and writes a JSON database; deterministic
+for a config and seed. The shipped default is assets/templates.json, made with the defaults of
+configs/retrieval.toml: ``torchtrack templates build --out assets/templates.json``.
+``templates show [FILE]`` prints a database's classes, lengths and priors."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from torchtrack.core import apply_overrides, load_config
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    b = sub.add_parser("build", help="build a template database")
+    b.add_argument("--out", required=True, help="output JSON file")
+    b.add_argument("--seed", type=int, default=None, help="random seed (default: the config's)")
+    b.add_argument("--units", type=int, default=None, help="training units per class (default: the config's)")
+    b.add_argument("--config", default=None, help="TOML config (default: configs/retrieval.toml)")
+    b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value")
+    s = sub.add_parser("show", help="print a database's classes and priors")
+    s.add_argument("file", nargs="?", default=None, help="database JSON (default: assets/templates.json)")
+
+
+def database_config(cfg: dict) -> dict:
+    """The [database] and [templates] sections merged: what ``build_database`` takes."""
+    return {**cfg["database"], **cfg["templates"]}
+
+
+def run(args: argparse.Namespace) -> int:
+    from torchtrack.retrieval.database import build_database, load_database
+
+    if args.action == "show":
+        db = load_database(args.file)
+        for t in db.templates:
+            pri = ", ".join(f"{p.kind}/{p.side} {p.start}-{p.end}" for p in t.priors)
+            print(f"{t.name:12s} {t.n_columns:3d} columns (weight {float(t.weights.sum()):.1f}), "
+                  f"{t.info.get('n_training', '?')} units; priors: {pri}")
+        return 0
+    cfg = apply_overrides(load_config(args.config, "retrieval.toml"), args.set)
+    if args.seed is not None:
+        cfg["database"]["seed"] = args.seed
+    if args.units is not None:
+        cfg["database"]["units_per_class"] = args.units
+    t0 = time.perf_counter()
+    db = build_database(database_config(cfg), log=lambda m: print("  " + m))
+    path = db.save(args.out)
+    print(f"wrote {path}: {len(db.templates)} templates in {time.perf_counter() - t0:.0f} s")
+    return 0

@@ -1,0 +1,298 @@
+"""The motion-template database (benchmark.md "template database"; retrieval.md §4 "training units").
+
+Six classes — walk2StepsL/R, jog2StepsL/R, walk2jogL/R — learned from two-step units cut out of varied
+training clips generated ONLY from the DeepMimic training cycles ``humanoid3d_walk`` and ``humanoid3d_run``
+(the latter slowed to jogging speed). Every clip has its own recorded seed; its variation is a speed change, a
+smooth non-uniform time warp, a joint-angle amplitude scale, smoothed joint-angle noise, optional left/right
+mirroring and limb proportions (``rig.with_proportions``). Walk-to-jog clips blend a tiled walk into a tiled jog
+at a matching gait phase.
+
+Step segmentation (§4, ours): a lift is a rising edge of footHighVel (F25 right, F26 left) at 30 Hz preceded by
+at least 3 zero frames; a unit runs from a lift of one foot to the next lift of the same foot, columns [a, b).
+"L" classes start with a lift of the left foot.
+
+``build_database(cfg)`` is deterministic for a given config (seed included). The default database is shipped as
+``assets/templates.json`` (built by ``torchtrack templates build --out assets/templates.json``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchtrack.core import InputError, atomic_write_json
+from torchtrack.retrieval.features import compute_relational_features, feature_number, subsample_indices
+from torchtrack.retrieval.templates import MotionTemplate, learn_class_template
+from torchtrack.retrieval.threads import intra_op_threads, single_threaded
+
+CLASS_NAMES = ("walk2StepsL", "walk2StepsR", "jog2StepsL", "jog2StepsR", "walk2jogL", "walk2jogR")
+DEFAULT_PATH = Path(__file__).resolve().parents[2] / "assets" / "templates.json"
+FORMAT = "torchtrack-motion-templates/1"
+
+
+@dataclass
+class TemplateDatabase:
+    """The class MTs and how they were made (config, per-unit provenance)."""
+    templates: list[MotionTemplate]
+    info: dict = field(default_factory=dict)
+
+    @property
+    def class_names(self) -> list[str]:
+        return [t.name for t in self.templates]
+
+    def __getitem__(self, name: str) -> MotionTemplate:
+        for t in self.templates:
+            if t.name == name:
+                return t
+        raise KeyError(name)
+
+    def to_dict(self) -> dict:
+        return {"format": FORMAT, "info": self.info, "templates": [t.to_dict() for t in self.templates]}
+
+    def save(self, path: str | Path) -> Path:
+        return atomic_write_json(path, self.to_dict(), indent=1)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "TemplateDatabase":
+        path = Path(path)
+        if not path.is_file():
+            raise InputError(str(path), None, "template database not found")
+        try:
+            d = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise InputError(str(path), None, f"not valid JSON: {e}") from None
+        if d.get("format") != FORMAT:
+            raise InputError(str(path), "format", f"expected {FORMAT!r}, got {d.get('format')!r}")
+        try:
+            templates = [MotionTemplate.from_dict(t) for t in d["templates"]]
+        except (KeyError, ValueError, TypeError) as e:
+            raise InputError(str(path), "templates", f"malformed template: {e}") from None
+        if not templates:
+            raise InputError(str(path), "templates", "no templates")
+        return cls(templates, d.get("info", {}))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Step segmentation
+
+def find_lifts(foot_high_vel: torch.Tensor, min_zeros: int = 3) -> list[int]:
+    """Rising edges of a 30 Hz footHighVel row (L,) preceded by at least ``min_zeros`` zero frames."""
+    x = foot_high_vel.to(torch.bool).tolist()
+    return [t for t in range(min_zeros, len(x)) if x[t] and not any(x[t - min_zeros: t])]
+
+
+def two_step_units(features30: torch.Tensor, min_zeros: int = 3) -> dict[str, list[tuple[int, int]]]:
+    """Units [a, b) from a lift of one foot to the next lift of the same foot: {"L": [...], "R": [...]}."""
+    out = {}
+    for side, name in (("R", "footRHighVel"), ("L", "footLHighVel")):
+        lifts = find_lifts(features30[feature_number(name) - 1], min_zeros)
+        out[side] = list(zip(lifts[:-1], lifts[1:]))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Clip generation (needs torchtrack.rig and torchtrack.motion)
+
+def _joint_columns(param_names) -> list[int]:
+    return [i for i, n in enumerate(param_names) if not n.startswith("root_")]
+
+
+def _lift_frames(rig, motion, side: str = "R") -> list[int]:
+    """Capture frames of the lifts of one foot (30 Hz lifts mapped back) on the nominal rig."""
+    with intra_op_threads(1):
+        pts = rig.points(motion.pose)
+    F = compute_relational_features(pts[None], motion.fps)[0]
+    kept = subsample_indices(F.shape[-1], motion.fps)
+    f = feature_number("footRHighVel" if side == "R" else "footLHighVel")
+    return [int(kept[t]) for t in find_lifts(F[f - 1, kept])]
+
+
+def blend_motions(a, b, i0: int, j0: int, n_blend: int):
+    """``a`` up to frame i0, then a raised-cosine cross-fade over ``n_blend`` frames into ``b`` from frame j0 on
+    (b moved on the floor so that its frame j0 has a's root position and heading at i0); then ``b``.
+    Both at the same fps. Rotations are slerped, translations and hinges blended linearly."""
+    from torchtrack.motion.motion import Motion, heading
+    from torchtrack.motion.rotations import PoseParts, join_pose, quat_mul, slerp, split_pose, yaw_quat
+
+    if a.fps != b.fps:
+        raise ValueError("blend_motions: different frame rates")
+    if i0 + n_blend > a.n_frames or j0 >= b.n_frames:
+        raise ValueError("blend_motions: blend runs past the end of a clip")
+    A, B = split_pose(a.pose), split_pose(b.pose[j0:])
+    dyaw = float(heading(a.pose)[i0] - heading(b.pose)[j0])
+    c, s = math.cos(dyaw), math.sin(dyaw)
+    R = torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
+    Bt = B.trans.clone()
+    Bt[:, :2] = (B.trans[:, :2] - B.trans[0, :2]) @ R.T + A.trans[i0, :2]
+    Bq = B.quats.clone()
+    Bq[:, 0] = quat_mul(yaw_quat(torch.full((len(Bq),), dyaw, dtype=torch.float64)), Bq[:, 0])
+    k = torch.arange(n_blend, dtype=torch.float64)
+    w = 0.5 * (1 - torch.cos(math.pi * (k + 1) / (n_blend + 1)))              # (n_blend,) in (0, 1)
+    sl = slice(i0, i0 + n_blend)
+    mid_t = A.trans[sl] + (Bt[:n_blend] - A.trans[sl]) * w[:, None]
+    mid_h = A.hinge[sl] + (B.hinge[:n_blend] - A.hinge[sl]) * w[:, None]
+    mid_q = slerp(A.quats[sl], Bq[:n_blend], w[:, None].expand(-1, A.quats.shape[1]))
+    parts = PoseParts(torch.cat([A.trans[:i0], mid_t, Bt[n_blend:]]),
+                      torch.cat([A.quats[:i0], mid_q, Bq[n_blend:]]),
+                      torch.cat([A.hinge[:i0], mid_h, B.hinge[n_blend:]]))
+    return Motion(join_pose(parts), a.fps, a.param_names, f"blend({a.name},{b.name})")
+
+
+def vary_motion(motion, rng: np.random.Generator, cfg: dict) -> tuple[object, dict]:
+    """Non-uniform time warp, joint-angle amplitude, smoothed noise and optional mirroring of one clip.
+    Returns the new Motion and the drawn parameters."""
+    from torchtrack.motion.motion import Motion, interpolate_pose, mirror
+
+    T, fps = motion.n_frames, motion.fps
+    t = torch.arange(T, dtype=torch.float64) / fps
+    period = float(rng.uniform(0.8, 1.6))
+    warp = float(rng.uniform(-cfg["time_warp_s"], cfg["time_warp_s"]))
+    warp = math.copysign(min(abs(warp), 0.9 * period / (2 * math.pi)), warp)    # keep the warp monotone
+    t_src = t + warp * torch.sin(2 * math.pi * t / period + float(rng.uniform(0, 2 * math.pi)))
+    pose = interpolate_pose(motion.pose, t, t_src.clamp(0, float(t[-1])))
+    cols = _joint_columns(motion.param_names)
+    amp = float(rng.uniform(1 - cfg["amplitude"], 1 + cfg["amplitude"]))
+    mean = pose[:, cols].mean(0)
+    pose[:, cols] = mean + amp * (pose[:, cols] - mean)
+    noise = torch.from_numpy(rng.normal(0.0, math.radians(cfg["noise_deg"]), (T, len(cols))))
+    win = max(1, int(round(cfg["noise_smooth_s"] * fps))) | 1      # odd, centred
+    kernel = torch.ones(1, 1, win, dtype=torch.float64) / win
+    noise = torch.nn.functional.conv1d(noise.T[:, None], kernel, padding="same")[:, 0].T * math.sqrt(win)
+    pose[:, cols] += noise
+    out = Motion(pose, fps, motion.param_names, motion.name)
+    mirrored = bool(rng.uniform() < cfg["mirror_probability"])
+    if mirrored:
+        out = mirror(out)
+    return out, {"warp_s": round(warp, 4), "warp_period_s": round(period, 4), "amplitude": round(amp, 4),
+                 "mirrored": mirrored}
+
+
+PROPORTION_GROUPS = {"thigh": ("right_hip", "left_hip"), "shin": ("right_knee", "left_knee"),
+                     "upper_arm": ("right_shoulder", "left_shoulder"), "forearm": ("right_elbow", "left_elbow"),
+                     "torso": ("root", "chest"), "neck": ("neck",)}
+
+
+def _draw_proportions(rng, spread: float) -> dict[str, float]:
+    return {g: round(float(rng.uniform(1 - spread, 1 + spread)), 4) for g in PROPORTION_GROUPS}
+
+
+def _rig_with(rig, groups: dict[str, float]):
+    return rig.with_proportions({link: s for g, s in groups.items() for link in PROPORTION_GROUPS[g]})
+
+
+def generate_clip(kind: str, rig, base: dict, rng: np.random.Generator, cfg: dict) -> tuple[torch.Tensor, dict]:
+    """One varied training clip of ``kind`` in {"walk", "jog", "walk2jog"} -> (features (41, T30) bool at 30 Hz,
+    provenance dict; for walk2jog it includes the blend's 30 Hz columns)."""
+    from torchtrack.motion.motion import tile_cycles, with_speed
+
+    fps = cfg["fps"]
+    info: dict = {"kind": kind}
+    walk_speed = float(rng.uniform(*cfg["walk_speed"]))
+    jog_speed = float(rng.uniform(*cfg["jog_speed"]))
+    if kind in ("walk", "walk2jog"):
+        walk = tile_cycles(with_speed(base["walk"], walk_speed), cfg["cycles"])
+        info["walk_speed"] = round(walk_speed, 4)
+    if kind in ("jog", "walk2jog"):
+        jog = tile_cycles(with_speed(base["jog"], jog_speed), cfg["cycles"])
+        info["jog_speed"] = round(jog_speed, 4)
+    if kind == "walk":
+        motion = walk
+    elif kind == "jog":
+        motion = jog
+    else:
+        # blend at a matching gait phase: phase φ after a right-foot lift in both clips
+        lw, lj = _lift_frames(rig, walk), _lift_frames(rig, jog)
+        cyc_w, cyc_j = lw[1] - lw[0], lj[1] - lj[0]
+        phi = float(rng.uniform(0, 1))
+        i0 = lw[1] + int(round(phi * cyc_w))
+        j0 = lj[0] + int(round(phi * cyc_j))
+        n_blend = max(1, int(round(cfg["blend_s"] * fps)))
+        motion = blend_motions(walk, jog, i0, j0, n_blend)
+        k = fps / 30.0
+        info.update(phase=round(phi, 4), blend_frames=[i0, i0 + n_blend - 1],
+                    blend30=[int(math.floor(i0 / k)), int(math.ceil((i0 + n_blend - 1) / k))])
+    motion, var = vary_motion(motion, rng, cfg)
+    props = _draw_proportions(rng, cfg["proportion"])
+    info.update(var, proportions=props)
+    with intra_op_threads(1):
+        pts = _rig_with(rig, props).points(motion.pose)
+    F = compute_relational_features(pts[None], fps)[0]
+    return F[:, subsample_indices(F.shape[-1], fps)], info
+
+
+def select_units(kind: str, features30: torch.Tensor, info: dict, cfg: dict) -> dict[str, list[tuple[int, int]]]:
+    """The usable two-step units of a clip per starting foot. Walk/jog: up to ``units_per_clip`` per foot with
+    plausible length. Walk-to-jog: the unit that starts before the blend and ends after it."""
+    units = two_step_units(features30)
+    lo, hi = cfg["unit_columns"]
+    out = {}
+    for side, us in units.items():
+        ok = [(a, b) for a, b in us if lo <= b - a <= hi]
+        if kind == "walk2jog":
+            s0, s1 = info["blend30"]
+            ok = [(a, b) for a, b in ok if a <= s0 and b >= s1][-1:]
+        else:
+            ok = ok[: cfg["units_per_clip"]]
+        out[side] = ok
+    return out
+
+
+def collect_training_units(rig, cfg: dict, log=None) -> tuple[dict[str, list[torch.Tensor]], list[dict]]:
+    """Generate clips until every class has ``units_per_class`` units. Returns the units per class and the
+    provenance records (clip seed, variation, unit columns, class)."""
+    from torchtrack.motion.motion import load_deepmimic
+
+    fps = cfg["fps"]
+    base = {"walk": load_deepmimic(cfg["walk_clip"], fps=fps), "jog": load_deepmimic(cfg["run_clip"], fps=fps)}
+    n = cfg["units_per_class"]
+    units: dict[str, list[torch.Tensor]] = {c: [] for c in CLASS_NAMES}
+    records: list[dict] = []
+    class_of = {"walk": "walk2Steps", "jog": "jog2Steps", "walk2jog": "walk2jog"}
+    for k_idx, kind in enumerate(("walk", "jog", "walk2jog")):
+        names = [class_of[kind] + s for s in ("L", "R")]
+        clip = 0
+        while min(len(units[c]) for c in names) < n:
+            if clip >= cfg["max_clips_per_kind"]:
+                raise RuntimeError(f"database: only {[len(units[c]) for c in names]} {kind} units after "
+                                   f"{clip} clips")
+            seed = [int(cfg["seed"]), k_idx, clip]
+            F, info = generate_clip(kind, rig, base, np.random.default_rng(seed), cfg)
+            for side, us in select_units(kind, F, info, cfg).items():
+                c = class_of[kind] + side
+                for a, b in us:
+                    if len(units[c]) < n:
+                        units[c].append(F[:, a:b])
+                        records.append({"class": c, "seed": seed, "columns": [a, b], **info})
+            clip += 1
+        if log:
+            log(f"{kind}: {clip} clips -> " + ", ".join(f"{c} {len(units[c])}" for c in names))
+    return units, records
+
+
+@single_threaded
+def build_database(cfg: dict, rig=None, log=None) -> TemplateDatabase:
+    """Build the six class templates from ``cfg`` (the [database] and [templates] sections of
+    configs/retrieval.toml, merged). Deterministic for a given config."""
+    if rig is None:
+        from torchtrack.rig import Rig
+        rig = Rig.load(dtype=torch.float64)
+    units, records = collect_training_units(rig, cfg, log)
+    templates = []
+    for c in CLASS_NAMES:
+        mt = learn_class_template(c, units[c], delta=cfg["delta"], max_iterations=cfg["max_iterations"],
+                                  tolerance=cfg["tolerance"], prior_min_columns=cfg["prior_min_columns"])
+        templates.append(mt)
+        if log:
+            log(f"{c}: {len(units[c])} units, {mt.n_columns} columns, {mt.info['iterations']} iterations, "
+                f"error {mt.info['errors'][-1]:.4f}, {len(mt.priors)} priors")
+    return TemplateDatabase(templates, {"config": cfg, "units": records})
+
+
+def load_database(path: str | Path | None = None) -> TemplateDatabase:
+    """Load a database; ``None`` loads the shipped default ``assets/templates.json``."""
+    return TemplateDatabase.load(DEFAULT_PATH if path is None else path)
