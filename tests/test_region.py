@@ -1,0 +1,192 @@
+"""Region modality and colour models: contour selection, line distributions, residuals and their Jacobian,
+on the rig mesh rendered over a textured background (small images)."""
+
+import math
+
+import pytest
+import torch
+
+from torchtrack.camera import look_at
+from torchtrack.render import Renderer
+from torchtrack.rig import Rig
+from torchtrack.tracking.colour import ColourConfig, ColourModel, quantise_images
+from torchtrack.tracking.modalities.region import RegionConfig, RegionModality, contour_pixels
+
+COLOURS = {"skin": [0.80, 0.62, 0.50], "shirt": [0.55, 0.25, 0.20], "trousers": [0.22, 0.26, 0.38],
+           "shoes": [0.15, 0.13, 0.12]}
+W, H = 200, 150
+
+
+def make_cameras(width=W, height=H, n=4):
+    f = 860.0 * width / 656
+    K = torch.tensor([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]], dtype=torch.float64)
+    cams = []
+    for i in range(n):
+        a = math.pi / 4 + 2 * math.pi * i / n
+        eye = torch.tensor([3.9 * math.cos(a), 3.3 * math.sin(a), 2.0], dtype=torch.float64)
+        cams.append(look_at(eye, torch.tensor([0.0, 0.0, 0.85], dtype=torch.float64), K=K, width=width,
+                            height=height, name=f"C{i + 1}"))
+    return cams
+
+
+def make_backgrounds(cams, seed=0):
+    """Blocky textured backgrounds whose palette includes a shirt-like colour (colours overlap)."""
+    g = torch.Generator().manual_seed(seed)
+    C, h, w = len(cams), cams[0].height, cams[0].width
+    pal = torch.tensor([[0.55, 0.52, 0.48], [0.35, 0.40, 0.30], [0.65, 0.60, 0.50], [0.30, 0.30, 0.33],
+                        [0.70, 0.70, 0.72], [0.50, 0.30, 0.25]])
+    idx = torch.randint(0, len(pal), (C, h // 8 + 1, w // 8 + 1), generator=g)
+    img = pal[idx].repeat_interleave(8, 1).repeat_interleave(8, 2)[:, :h, :w]
+    img = img + 0.05 * torch.randn(C, h, w, 3, generator=g)
+    return (img.clamp(0, 1) * 255).round().to(torch.uint8)
+
+
+def base_pose(rig):
+    p = torch.zeros(rig.n_params)
+    names = list(rig.param_names)
+    for n, v in (("root_tz", 0.9), ("root_rz", 0.3), ("left_shoulder_x", 0.5), ("right_shoulder_x", -0.5),
+                 ("left_hip_z", 0.3), ("right_knee", -0.4), ("left_elbow", 0.5), ("right_elbow", 0.3)):
+        p[names.index(n)] = v
+    return p
+
+
+def render_subject(rig, cams, pose, bg, renderer):
+    m = rig.mesh
+    cols = torch.tensor([COLOURS[g] for g in m.group_names])[m.vertex_group]
+    return renderer.render(rig.mesh_vertices(pose), m.faces, cams, colors=cols, background=bg, outputs=("rgb",))["rgb"]
+
+
+def small_region_config(**kw):
+    s = W / 656
+    base = dict(lines_per_link=24, segments=8, scales=(4, 2, 1, 1), sigmas=tuple(x * s for x in (15, 5, 3.5, 1.5)))
+    base.update(kw)
+    return RegionConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    torch.set_num_threads(1)
+    rig = Rig.load()
+    cams = make_cameras()
+    renderer = Renderer(W, H)
+    bg = make_backgrounds(cams)
+    pose = base_pose(rig)
+    img = render_subject(rig, cams, pose, bg, renderer)
+    return rig, cams, renderer, bg, pose, img
+
+
+# ---------------------------------------------------------------------------------------------- contours
+def test_contour_pixels_drop_edges_of_the_occluder():
+    # link 0 (group 0, far) is a 6×6 square; link 1 (group 1, near) overlaps its right part; link 2 (group 0,
+    # farther) touches link 0 on the left
+    label = torch.full((1, 12, 16), -1)
+    depth = torch.full((1, 12, 16), math.inf)
+    label[0, 3:9, 4:10], depth[0, 3:9, 4:10] = 0, 2.0
+    label[0, 3:9, 8:12], depth[0, 3:9, 8:12] = 1, 1.0
+    label[0, 3:9, 1:4], depth[0, 3:9, 1:4] = 2, 3.0
+    group = torch.tensor([0, 1, 0])[label.clamp_min(0)].masked_fill(label < 0, -1)
+    is_c, outside = contour_pixels(label, group, depth, n_groups=2, depth_margin=0.1, inner="other_group")
+    c = is_c[0]
+    assert not c[5, 7], "link 0 pixel next to the nearer link 1 belongs to the occluder's edge"
+    assert c[5, 8] and outside[0, 5, 8] == 0, "link 1's edge over the farther link 0 (other group) is a contour"
+    assert not c[5, 4], "link 0 against the farther link 2 of the same group is no usable contour"
+    assert c[3, 5] and outside[0, 3, 5] == 2, "silhouette edge: outer model = background (G = 2)"
+    assert not c[5, 5], "interior pixel"
+    is_c2, _ = contour_pixels(label, group, depth, n_groups=2, depth_margin=0.1, inner="none")
+    assert not is_c2[0, 5, 8] and is_c2[0, 3, 9]
+
+
+# ---------------------------------------------------------------------------------------------- colour
+def test_colour_model_posterior_and_learning_rate():
+    cfg = ColourConfig(bins=8, blur_sigma=0.0, smooth_sigma=0.0, bg_band_px=3, learn_fg=0.25, learn_bg=0.5)
+    img = torch.zeros(1, 1, 20, 20, 3, dtype=torch.uint8)
+    img[..., 0] = 200                                          # background red
+    img[0, 0, 5:15, 5:15] = torch.tensor([20, 200, 20], dtype=torch.uint8)   # green square
+    labels = torch.full((1, 1, 20, 20), -1)
+    labels[0, 0, 5:15, 5:15] = 0
+    cells = quantise_images(img, cfg)
+    model = ColourModel(1, cfg)
+    model.update(cells, labels, reset=True)
+    pf = model.posterior(cells.reshape(1, 1, -1), torch.zeros(1, dtype=torch.long),
+                         torch.zeros(1, 1, dtype=torch.long), torch.ones(1, 1, dtype=torch.long))[0, 0]
+    pf = pf.reshape(20, 20)
+    assert pf[10, 10] > 0.99 and pf[0, 0] < 0.01
+    h0 = model.hist.clone()
+    img2 = img.clone()
+    img2[0, 0, 5:15, 5:15] = torch.tensor([20, 20, 200], dtype=torch.uint8)  # the square turns blue
+    h_new, _ = model.estimate(quantise_images(img2, cfg), labels)
+    model.update(quantise_images(img2, cfg), labels)
+    torch.testing.assert_close(model.hist[0, 0, 0], 0.75 * h0[0, 0, 0] + 0.25 * h_new[0, 0, 0])
+    torch.testing.assert_close(model.hist[0, 0, 1], 0.5 * h0[0, 0, 1] + 0.5 * h_new[0, 0, 1])
+
+
+# ---------------------------------------------------------------------------------------------- lines
+def test_lines_find_the_contour_at_the_true_pose_and_point_to_a_shift(scene):
+    rig, cams, renderer, bg, pose, img = scene
+    mod = RegionModality(rig, cams, small_region_config(scales=(1,), sigmas=(0.5,)),
+                         ColourConfig(bg_band_px=12, blur_sigma=0.0),
+                         renderer=renderer)
+    mod.set_images(img[None])
+    mod.update_colours(pose[None], reset=True)
+    mod.update_correspondences(pose[None])
+    c = mod.corr
+    v = c.valid[0]
+    assert v.sum() > 600, "lines on every link in four views"
+    assert c.mu[0][v].abs().median() <= 0.5, "at the true pose the contour is where the model is"
+    # model moved by 4 cm along world x: image displacement of the true contour along each normal is known
+    shifted = pose.clone()
+    shifted[0] += 0.04
+    mod.update_correspondences(shifted[None])
+    c = mod.corr
+    v = c.valid[0]
+    cam = mod.slot_cam[v]
+    X = rig.bound_points(shifted, mod.slot_rig_link[v], c.local[0][v])
+    uv_model = torch.stack([cams[k].project(X[i])[0] for i, k in enumerate(cam.tolist())])
+    uv_true = torch.stack([cams[k].project(X[i] - torch.tensor([0.04, 0, 0]))[0] for i, k in enumerate(cam.tolist())])
+    expected = ((uv_true - uv_model) * c.normal[0][v]).sum(-1)
+    mu = c.mu[0][v]
+    strong = expected.abs() > 1.0
+    agree = (torch.sign(mu[strong]) == torch.sign(expected[strong])).float().mean()
+    assert agree > 0.75, f"only {agree:.2f} of the lines move towards the true contour"
+
+
+@pytest.mark.parametrize("kind", ["normal", "full"])
+def test_residual_jacobian_matches_finite_differences(scene, kind):
+    rig, cams, renderer, bg, pose, img = scene
+    mod = RegionModality(rig, cams, small_region_config(residual=kind, lines_per_link=6), ColourConfig(bg_band_px=12),
+                         renderer=renderer)
+    mod.set_images(img[None])
+    mod.update_colours(pose[None], reset=True)
+    p = pose.clone()
+    p[[0, 3, 15, 22]] += torch.tensor([0.02, 0.05, -0.1, 0.1])
+    mod.update_correspondences(p[None])
+    p64 = p.double()[None]
+    res = mod.residuals(p64)
+    assert res.group == (1 if kind == "normal" else 3)
+    eps = 1e-6
+    for j in (0, 2, 3, 5, 6, 12, 15, 22, 30):
+        d = torch.zeros_like(p64)
+        d[0, j] = eps
+        fd = (mod.residuals(p64 + d, with_jacobian=False).r - mod.residuals(p64 - d, with_jacobian=False).r) / (2 * eps)
+        torch.testing.assert_close(res.J[0, :, j], fd[0], atol=1e-5 * (1 + fd.abs().max().item()), rtol=1e-4)
+
+
+def test_full_residual_norm_is_scaled_point_to_line_distance(scene):
+    rig, cams, renderer, bg, pose, img = scene
+    mod = RegionModality(rig, cams, small_region_config(residual="full", lines_per_link=6), ColourConfig(bg_band_px=12),
+                         renderer=renderer)
+    mod.set_images(img[None])
+    mod.update_colours(pose[None], reset=True)
+    mod.update_correspondences(pose[None])
+    c = mod.corr
+    v = c.valid[0]
+    res = mod.residuals(pose[None]).r.reshape(1, -1, 3)[0][v]
+    X = rig.bound_points(pose, mod.slot_rig_link[v], c.local[0][v])
+    C = mod.cams.centers[mod.slot_cam[v]]
+    n = c.n[0][v]
+    d = (X - C) - ((X - C) * n).sum(-1, keepdim=True) * n          # perpendicular offset from the line
+    torch.testing.assert_close(res.norm(dim=-1), c.scale[0][v] * d.norm(dim=-1), atol=1e-3, rtol=1e-3)
+    # with the normal residual: the signed offset along the observed direction e, |r| ≤ the full distance
+    mod.cfg.residual = "normal"
+    r1 = mod.residuals(pose[None]).r[0][v]
+    torch.testing.assert_close(r1, c.scale[0][v] * (d * c.e[0][v]).sum(-1), atol=1e-3, rtol=1e-3)

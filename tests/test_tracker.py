@@ -1,0 +1,212 @@
+"""Tracker: rigid and articulated recovery from rendered images, batch == separate runs, and the `track`
+command's outputs (atomic, with an error naming an unreadable frame). Small images, few frames."""
+
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from torchtrack.camera import look_at, save_cameras
+from torchtrack.render import Renderer
+from torchtrack.rig import Rig
+from torchtrack.tracking.colour import ColourConfig
+from torchtrack.tracking.modalities.region import RegionConfig
+from torchtrack.tracking.tracker import Tracker, TrackerConfig
+
+COLOURS = {"skin": [0.80, 0.62, 0.50], "shirt": [0.55, 0.25, 0.20], "trousers": [0.22, 0.26, 0.38],
+           "shoes": [0.15, 0.13, 0.12]}
+W, H = 200, 150
+
+
+def make_cameras(width=W, height=H, n=4):
+    f = 860.0 * width / 656
+    K = torch.tensor([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]], dtype=torch.float64)
+    return [look_at(torch.tensor([3.9 * math.cos(a), 3.3 * math.sin(a), 2.0], dtype=torch.float64),
+                    torch.tensor([0.0, 0.0, 0.85], dtype=torch.float64), K=K, width=width, height=height,
+                    name=f"C{i + 1}")
+            for i, a in enumerate(math.pi / 4 + 2 * math.pi * k / n for k in range(n))]
+
+
+def make_backgrounds(cams, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    C, h, w = len(cams), cams[0].height, cams[0].width
+    pal = torch.tensor([[0.55, 0.52, 0.48], [0.35, 0.40, 0.30], [0.65, 0.60, 0.50], [0.30, 0.30, 0.33],
+                        [0.70, 0.70, 0.72], [0.50, 0.30, 0.25]])
+    idx = torch.randint(0, len(pal), (C, h // 8 + 1, w // 8 + 1), generator=g)
+    img = pal[idx].repeat_interleave(8, 1).repeat_interleave(8, 2)[:, :h, :w] + 0.05 * torch.randn(C, h, w, 3, generator=g)
+    return (img.clamp(0, 1) * 255).round().to(torch.uint8)
+
+
+def base_pose(rig):
+    p = torch.zeros(rig.n_params)
+    names = list(rig.param_names)
+    for n, v in (("root_tz", 0.9), ("root_rz", 0.3), ("left_shoulder_x", 0.5), ("right_shoulder_x", -0.5),
+                 ("left_hip_z", 0.3), ("right_knee", -0.4), ("left_elbow", 0.5), ("right_elbow", 0.3)):
+        p[names.index(n)] = v
+    return p
+
+
+def render_subject(rig, cams, pose, bg, renderer):
+    m = rig.mesh
+    cols = torch.tensor([COLOURS[g] for g in m.group_names])[m.vertex_group]
+    return renderer.render(rig.mesh_vertices(pose), m.faces, cams, colors=cols, background=bg, outputs=("rgb",))["rgb"]
+
+
+def small_configs(iters=8):
+    s = W / 656
+    region = RegionConfig(lines_per_link=24, segments=8, scales=(4, 2, 1, 1),
+                          sigmas=tuple(x * s for x in (15, 5, 3.5, 1.5)))
+    return TrackerConfig(correspondence_iters=iters), region, ColourConfig(bg_band_px=12)
+
+
+def marker_error_mm(rig, a, b):
+    return 1000 * (rig.markers(a) - rig.markers(b)).norm(dim=-1).mean(-1)
+
+
+JOINT_PERTURBATION = {"right_hip_x": 0.17, "left_knee": -0.17, "right_shoulder_z": 0.17, "left_elbow": 0.17,
+                      "chest_y": 0.10, "left_shoulder_x": -0.17}
+
+
+@pytest.fixture(scope="module")
+def scene():
+    torch.set_num_threads(1)
+    rig = Rig.load()
+    cams = make_cameras()
+    renderer = Renderer(W, H)
+    bg = make_backgrounds(cams)
+    pose = base_pose(rig)
+    return rig, cams, renderer, bg, pose, render_subject(rig, cams, pose, bg, renderer)
+
+
+def test_rigid_body_recovers_a_6dof_offset(scene):
+    rig, cams, renderer, bg, pose, img = scene
+    tc, rc, cc = small_configs(6)
+    tracker = Tracker(rig, cams, tc, rc, cc, renderer=renderer, free_mask=torch.arange(rig.n_params) < 6)
+    tracker.start(pose[None], img[None])
+    start = pose.clone()
+    start[:6] += torch.tensor([0.05, -0.04, 0.03, 0.10, 0.05, -0.05])       # 5 cm, ~6°
+    est, info = tracker.solve(start[None])
+    assert marker_error_mm(rig, start, pose) > 60
+    assert marker_error_mm(rig, est[0], pose) < 8
+    assert (est[0, :3] - pose[:3]).abs().max() < 0.01
+    assert (est[0, 3:6] - pose[3:6]).abs().max() < math.radians(1.5)
+    assert torch.equal(est[0, 6:], start[6:]), "joints outside the free mask stay put"
+    assert info.lm_iterations[0] <= 6 * tc.update_iters
+
+
+def test_articulated_rig_recovers_10_degree_joint_perturbations(scene):
+    rig, cams, renderer, bg, pose, img = scene
+    tc, rc, cc = small_configs(10)
+    tracker = Tracker(rig, cams, tc, rc, cc, renderer=renderer)
+    tracker.start(pose[None], img[None])
+    names = list(rig.param_names)
+    start = pose.clone()
+    start[:6] += torch.tensor([0.03, -0.02, 0.02, 0.05, 0.0, 0.0])
+    for n, v in JOINT_PERTURBATION.items():
+        start[names.index(n)] += v
+    est, _ = tracker.solve(start[None])
+    e0, e1 = marker_error_mm(rig, start, pose), marker_error_mm(rig, est[0], pose)
+    assert e0 > 60
+    assert e1 < 15, f"marker error {e0:.0f} -> {e1:.0f} mm"
+    # the limb ends moved by the perturbed joints come back (joint angles themselves are partly redundant:
+    # a twist about a limb's axis does not change its silhouette)
+    err = dict(zip(rig.marker_names, (1000 * (rig.markers(est[0]) - rig.markers(pose)).norm(dim=-1)).tolist()))
+    moved = dict(zip(rig.marker_names, (1000 * (rig.markers(start) - rig.markers(pose)).norm(dim=-1)).tolist()))
+    for m in ("rknee", "rankle", "lankle", "relbow", "rwrist", "lwrist"):
+        assert err[m] < 25 and err[m] < moved[m] / 2, (m, moved[m], err[m])
+
+
+def test_batch_gives_the_same_result_as_separate_runs(scene):
+    rig, cams, renderer, bg, pose, img = scene
+    names = list(rig.param_names)
+    starts = pose.repeat(2, 1)
+    starts[0, :3] += torch.tensor([0.03, 0.0, -0.02])
+    starts[1, names.index("left_knee")] -= 0.17
+    starts[1, names.index("right_shoulder_z")] += 0.17
+    tc, rc, cc = small_configs(3)
+    # the two problems see different images: problem 1 with image noise
+    noisy = (img.float() + 25 * torch.randn(img.shape, generator=torch.Generator().manual_seed(1))).clamp(0, 255)
+    images = torch.stack([img, noisy.round().to(torch.uint8)])
+
+    def run(p, im):
+        tr = Tracker(rig, cams, tc, rc, cc, renderer=renderer)
+        tr.start(pose.repeat(p.shape[0], 1), im)
+        return tr.solve(p)[0]
+
+    together = run(starts, images)
+    apart = torch.cat([run(starts[:1], images[:1]), run(starts[1:], images[1:])])
+    torch.testing.assert_close(together, apart, atol=2e-5, rtol=0)
+    assert not torch.allclose(together[0], together[1])
+
+
+def test_step_tracks_a_moving_subject_with_constant_velocity(scene):
+    rig, cams, renderer, bg, pose, _ = scene
+    tc, rc, cc = small_configs(4)
+    tracker = Tracker(rig, cams, tc, rc, cc, renderer=renderer)
+    names = list(rig.param_names)
+    truth = []
+    for t in range(4):                                  # walk 3 cm per frame along x, swing the left knee
+        p = pose.clone()
+        p[0] += 0.03 * t
+        p[names.index("left_knee")] -= 0.06 * t
+        truth.append(p)
+    tracker.start(truth[0][None], render_subject(rig, cams, truth[0], bg, renderer)[None])
+    for t in range(1, 4):
+        est, info = tracker.step(render_subject(rig, cams, truth[t], bg, renderer)[None])
+        assert marker_error_mm(rig, est[0], truth[t]) < 15, t
+        assert info.lines[0] > 500 and info.ms > 0
+    pred = tracker.predict()[0]
+    assert abs(float(pred[0] - est[0, 0]) - 0.03) < 0.01, "prediction continues the velocity"
+
+
+# ---------------------------------------------------------------------------------------------- command
+def write_dataset(root, rig, cams, poses, bg, renderer):
+    from torchtrack.data import save_groundtruth, save_init_pose, write_frame_png
+
+    for c in cams:
+        (root / "images" / c.name).mkdir(parents=True)
+    for t, p in enumerate(poses):
+        img = render_subject(rig, cams, p, bg, renderer)
+        for c, cam in enumerate(cams):
+            write_frame_png(root / "images" / cam.name / f"{t:06d}.png", img[c])
+    save_cameras(root / "cameras.json", cams, 60.0)
+    save_init_pose(root / "init_pose.json", poses[0], rig.param_names)
+    save_groundtruth(root, rig.markers(torch.stack(poses)), rig.marker_names, torch.stack(poses), rig.param_names,
+                     ["walk"] * len(poses), 60.0)
+
+
+def test_track_command_writes_outputs_and_keeps_them_on_error(scene, tmp_path, capsys):
+    from torchtrack.cli import main
+
+    rig, cams, renderer, bg, pose, _ = scene
+    poses = [pose + torch.eye(rig.n_params)[0] * 0.02 * t for t in range(3)]
+    ds = tmp_path / "ds"
+    write_dataset(ds, rig, cams, poses, bg, renderer)
+    run = tmp_path / "run"
+    small = ["--set", "region.scales=[4, 2, 1]", "--set", "region.sigmas=[4.5, 1.5, 1.0]",
+             "--set", "colour.bg_band_px=12", "--set", "tracker.correspondence_iters=3"]
+    assert main(["track", str(ds), "--out", str(run), "--no-progress", *small]) == 0
+    with np.load(run / "iter0" / "poses.npz") as z:
+        assert z["pose"].shape == (3, rig.n_params) and list(z["param_names"]) == list(rig.param_names)
+        assert float(z["fps"]) == 60.0
+    with np.load(run / "iter0" / "markers.npz") as z:
+        assert z["markers"].shape == (3, 15, 3) and list(z["marker_names"]) == list(rig.marker_names)
+    metrics = json.loads((run / "metrics.json").read_text())
+    it0 = metrics["iterations"][0]
+    assert it0["iteration"] == 0 and len(it0["per_frame_mm"]) == 3 and it0["max_mm"] < 15
+    assert metrics["timing"]["track_ms_per_frame"] > 0
+    assert any(f.name.startswith("events") for f in (run / "tb").iterdir())
+    capsys.readouterr()
+
+    before = {p: p.read_bytes() for p in (run / "iter0").iterdir()} | {run / "metrics.json": (run / "metrics.json").read_bytes()}
+    bad = ds / "images" / cams[1].name / "000002.png"
+    bad.write_bytes(bad.read_bytes()[:200])            # header intact, data truncated
+    assert main(["track", str(ds), "--out", str(run), "--no-progress", *small]) == 2
+    assert "000002.png" in capsys.readouterr().err
+    after = {p: p.read_bytes() for p in (run / "iter0").iterdir()} | {run / "metrics.json": (run / "metrics.json").read_bytes()}
+    assert after == before, "earlier outputs intact"
+    assert not [f for f in os.listdir(run / "iter0") if f.endswith(".tmp")]
+    assert main(["track", str(ds), "--out", str(run), "--iterations", "1"]) == 2
