@@ -2,8 +2,8 @@
 
 Six classes — walk2StepsL/R, jog2StepsL/R, walk2jogL/R — learned from two-step units cut out of varied
 training clips generated ONLY from the DeepMimic training cycles ``humanoid3d_walk`` and ``humanoid3d_run``
-(the latter slowed to jogging speed). Every clip has its own recorded seed; its variation is a speed change, a
-smooth non-uniform time warp, a joint-angle amplitude scale, smoothed joint-angle noise, optional left/right
+(the latter slowed to jogging speed). Every clip has its own recorded seed; its variation is a cadence change (time scaling), a small
+stride-length change, a smooth non-uniform time warp, a joint-angle amplitude scale, smoothed joint-angle noise, optional left/right
 mirroring and limb proportions (``rig.with_proportions``). Walk-to-jog clips blend a tiled walk into a tiled jog
 at a matching gait phase.
 
@@ -185,21 +185,36 @@ def _rig_with(rig, groups: dict[str, float]):
     return rig.with_proportions({link: s for g, s in groups.items() for link in PROPORTION_GROUPS[g]})
 
 
+def with_cadence_and_stride(motion, cadence: float, stride: float):
+    """Play a cycle ``cadence`` times as fast (time scaling: the legs stay consistent with the ground) and scale
+    its floor progression by ``stride`` (a factor near 1: the stance foot then slips by (1 - stride) of the
+    speed, a small inconsistency that stands in for stride-length variation without inverse kinematics).
+    Speed = the clip's speed × cadence × stride."""
+    from torchtrack.motion.motion import Motion, time_scale
+
+    m = time_scale(motion, cadence)
+    p = m.pose.clone()
+    p[:, :2] = p[:1, :2] + (p[:, :2] - p[:1, :2]) * stride
+    return Motion(p, m.fps, m.param_names, m.name, dict(m.meta))
+
+
 def generate_clip(kind: str, rig, base: dict, rng: np.random.Generator, cfg: dict) -> tuple[torch.Tensor, dict]:
     """One varied training clip of ``kind`` in {"walk", "jog", "walk2jog"} -> (features (41, T30) bool at 30 Hz,
     provenance dict; for walk2jog it includes the blend's 30 Hz columns)."""
-    from torchtrack.motion.motion import tile_cycles, with_speed
+    from torchtrack.motion.motion import mean_speed, tile_cycles
 
     fps = cfg["fps"]
     info: dict = {"kind": kind}
-    walk_speed = float(rng.uniform(*cfg["walk_speed"]))
-    jog_speed = float(rng.uniform(*cfg["jog_speed"]))
+    draws = {g: (float(rng.uniform(*cfg[f"{g}_cadence"])), float(rng.uniform(*cfg[f"{g}_stride"])))
+             for g in ("walk", "jog")}
     if kind in ("walk", "walk2jog"):
-        walk = tile_cycles(with_speed(base["walk"], walk_speed), cfg["cycles"])
-        info["walk_speed"] = round(walk_speed, 4)
+        walk = tile_cycles(with_cadence_and_stride(base["walk"], *draws["walk"]), cfg["cycles"])
+        info.update(walk_cadence=round(draws["walk"][0], 4), walk_stride=round(draws["walk"][1], 4),
+                    walk_speed=round(mean_speed(walk), 3))
     if kind in ("jog", "walk2jog"):
-        jog = tile_cycles(with_speed(base["jog"], jog_speed), cfg["cycles"])
-        info["jog_speed"] = round(jog_speed, 4)
+        jog = tile_cycles(with_cadence_and_stride(base["jog"], *draws["jog"]), cfg["cycles"])
+        info.update(jog_cadence=round(draws["jog"][0], 4), jog_stride=round(draws["jog"][1], 4),
+                    jog_speed=round(mean_speed(jog), 3))
     if kind == "walk":
         motion = walk
     elif kind == "jog":

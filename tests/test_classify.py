@@ -1,0 +1,177 @@
+"""MT classification end to end (retrieval.md §§4–6): the template database, the classify command, prior
+transfer; on DeepMimic training cycles through the real rig."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from torchtrack.cli import main
+from torchtrack.core import InputError, load_config
+from torchtrack.retrieval.classify import classify_features, compute_mt_cost
+from torchtrack.retrieval.database import (
+    CLASS_NAMES, find_lifts, generate_clip, load_database, select_units, two_step_units,
+)
+from torchtrack.retrieval.features import compute_relational_features, feature_number
+from torchtrack.retrieval.io import read_pose_file
+from torchtrack.retrieval.priors import transfer_priors
+from torchtrack.retrieval.templates import STAR
+from torchtrack.retrieval.threads import intra_op_threads
+
+
+@pytest.fixture(scope="module")
+def rig():
+    from torchtrack.rig import Rig
+    return Rig.load(dtype=torch.float64)
+
+
+@pytest.fixture(scope="module")
+def db():
+    return load_database()
+
+
+@pytest.fixture(scope="module")
+def clips():
+    from torchtrack.motion.motion import load_deepmimic, tile_cycles, time_scale
+    walk = tile_cycles(load_deepmimic("humanoid3d_walk", fps=60.0), 4)
+    jog = tile_cycles(time_scale(load_deepmimic("humanoid3d_run", fps=60.0), 0.75), 5)
+    return {"walk": walk, "jog": jog}
+
+
+def features(rig, motion):
+    with intra_op_threads(1):
+        return compute_relational_features(rig.points(motion.pose)[None], motion.fps)[0]
+
+
+def test_lifts_and_units():
+    row = torch.tensor([1, 1, 0, 0, 0, 1, 1, 0, 1, 0, 0, 0, 1, 1, 0, 0, 0, 0, 1], dtype=torch.bool)
+    assert find_lifts(row) == [5, 12, 18]        # the rise at 8 follows a single zero: hysteresis flicker
+    F = torch.zeros(41, 19, dtype=torch.bool)
+    F[feature_number("footRHighVel") - 1] = row
+    assert two_step_units(F) == {"R": [(5, 12), (12, 18)], "L": []}
+
+
+def test_mt_cost_counts_mismatches_outside_stars():
+    T = torch.tensor([[1.0, STAR], [0.0, STAR], [1.0, 1.0]], dtype=torch.float64)     # f = 3, n = 2
+    w = torch.tensor([1.0, 3.0], dtype=torch.float64)
+    Y = torch.tensor([[1, 0], [1, 0], [0, 1]], dtype=torch.bool)                      # L = 2
+    c = compute_mt_cost(T, w, Y)
+    # column 0: 3 cared-for rows; Y col 0 = (1, 1, 0) mismatches rows 1, 2; Y col 1 = (0, 0, 1): row 0
+    # column 1: 1 cared-for row (row 2); Y col 0 mismatches, Y col 1 matches; weight factor (3 + 1)/2
+    assert c.flatten().tolist() == pytest.approx([2 / 3 / 2, 1 / 3 / 2, 1 * 2 / 2, 0.0])
+
+
+def test_shipped_database(db):
+    assert db.class_names == list(CLASS_NAMES)
+    for t in db.templates:
+        assert 25 <= t.n_columns <= 45 and t.info["n_training"] >= 30
+        kinds = {(p.kind, p.side) for p in t.priors}
+        assert ("foot_on_ground", "right") in kinds or ("foot_on_ground", "left") in kinds
+    # L and R classes are (nearly) mirror images of each other: learned separately, from mirrored material
+    for a, b in (("walk2StepsL", "walk2StepsR"), ("jog2StepsL", "jog2StepsR")):
+        m, o = db[a].mirrored().quantized, db[b].quantized
+        n = min(m.shape[1], o.shape[1])
+        assert (m[:, :n] == o[:, :n]).float().mean() > 0.6
+
+
+def test_walk_and_jog_are_classified(rig, db, clips):
+    for kind, ok in (("walk", {0, 1}), ("jog", {2, 3})):
+        res = classify_features(db.templates, features(rig, clips[kind]), 60.0, 0.07)
+        assert res.hits and all(h.class_index in ok for h in res.hits), [h.class_name for h in res.hits]
+        assert np.isin(res.labels, list(ok)).mean() > 0.8
+        # consistent bookkeeping: hit frames are labelled, Δ^min at a hit's end is its cost
+        h = res.hits[0]
+        assert res.labels[h.start] == h.class_index and res.delta_min[h.end30].item() == pytest.approx(h.cost)
+
+
+def test_standing_still_gives_no_hit(rig, db, clips):
+    from torchtrack.motion.motion import Motion
+    pose = clips["walk"].pose[:1].repeat(240, 1)
+    res = classify_features(db.templates, features(rig, Motion(pose, 60.0)), 60.0, 0.07)
+    assert res.hits == [] and (res.labels < 0).all()
+
+
+def test_priors_transfer_to_the_frames_where_they_hold(rig, db, clips):
+    F = features(rig, clips["walk"])
+    res = classify_features(db.templates, F, 60.0, 0.07)
+    checked = 0
+    for h in res.hits:
+        mt = db.templates[h.class_index]
+        for kind, side, s, e in transfer_priors(h, mt):
+            assert h.start <= s <= e <= h.end
+            if kind == "foot_on_ground":
+                row = feature_number("footRHighVel" if side == "right" else "footLHighVel") - 1
+                assert (~F[row, s: e + 1]).float().mean() > 0.8    # the foot really rests there
+                checked += 1
+    assert checked >= 4
+    with pytest.raises(ValueError):
+        transfer_priors(res.hits[0], db.templates[(res.hits[0].class_index + 2) % 6])
+
+
+def test_clip_generation_is_deterministic_and_units_are_found(rig):
+    from torchtrack.motion.motion import load_deepmimic
+    cfg = load_config(None, "retrieval.toml")
+    cfg = {**cfg["database"], **cfg["templates"]}
+    base = {"walk": load_deepmimic(cfg["walk_clip"], fps=60.0), "jog": load_deepmimic(cfg["run_clip"], fps=60.0)}
+    F1, info1 = generate_clip("walk2jog", rig, base, np.random.default_rng([0, 2, 5]), cfg)
+    F2, info2 = generate_clip("walk2jog", rig, base, np.random.default_rng([0, 2, 5]), cfg)
+    assert torch.equal(F1, F2) and info1 == info2
+    F3, _ = generate_clip("walk2jog", rig, base, np.random.default_rng([0, 2, 6]), cfg)
+    assert not torch.equal(F1[:, : F3.shape[1]], F3[:, : F1.shape[1]])
+    units = select_units("walk2jog", F1, info1, cfg)
+    s0, s1 = info1["blend30"]
+    for us in units.values():
+        for a, b in us:
+            assert a <= s0 and b >= s1
+    Fw, infow = generate_clip("walk", rig, base, np.random.default_rng([0, 0, 1]), cfg)
+    uw = select_units("walk", Fw, infow, cfg)
+    assert len(uw["L"]) == len(uw["R"]) == cfg["units_per_clip"]
+
+
+def _write_npz(path, **arrays):
+    np.savez(path, **arrays)
+    return str(path)
+
+
+def test_classify_command_outputs(tmp_path, rig, clips):
+    m = clips["jog"]
+    src = _write_npz(tmp_path / "poses.npz", pose=m.pose.numpy(), param_names=np.array(rig.param_names),
+                     fps=np.array(60.0))
+    assert main(["classify", src, "--out", str(tmp_path / "out" / "cls.json"), "--tau", "0.07"]) == 0
+    doc = json.loads((tmp_path / "out" / "cls.json").read_text())
+    assert doc["tau"] == 0.07 and len(doc["labels"]) == m.n_frames and doc["hits"]
+    assert {"class", "start", "end", "cost"} <= set(doc["hits"][0]) and doc["priors"]
+    assert all(h["class"].startswith("jog") for h in doc["hits"])
+    z = np.load(tmp_path / "out" / "cls.npz")
+    assert z["deltas"].shape[0] == 6 and z["delta_min"].shape == z["delta_arg"].shape == z["frames30"].shape
+    for fig in ("cls_fig9.png", "cls_fig4.png"):
+        assert (tmp_path / "out" / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bad_inputs_are_input_errors(tmp_path, rig, capsys):
+    names = np.array(rig.param_names)
+    pose = np.zeros((10, len(names)))
+    cases = {
+        "nofps.npz": dict(pose=pose, param_names=names),
+        "nan.npz": dict(pose=np.where(np.arange(10)[:, None] == 3, np.nan, pose), param_names=names, fps=60.0),
+        "names.npz": dict(pose=pose, param_names=names[::-1], fps=60.0),
+        "shape.npz": dict(pose=pose[:, :5], param_names=names, fps=60.0),
+    }
+    fields = {"nofps.npz": "fps", "nan.npz": "pose", "names.npz": "param_names", "shape.npz": "pose"}
+    for fname, arrays in cases.items():
+        src = _write_npz(tmp_path / fname, **arrays)
+        with pytest.raises(InputError) as e:
+            read_pose_file(src, tuple(rig.param_names))
+        assert e.value.field == fields[fname] and e.value.source == src
+        assert main(["classify", src, "--out", str(tmp_path / "x")]) == 2
+    assert "nan.npz: pose: contains NaN" in capsys.readouterr().err
+    assert main(["classify", str(tmp_path / "missing.npz"), "--out", str(tmp_path / "x")]) == 2
+    src = _write_npz(tmp_path / "ok.npz", pose=pose, param_names=names, fps=60.0)
+    assert main(["classify", src, "--out", str(tmp_path / "x"), "--templates", str(tmp_path / "none.json")]) == 2
+
+
+def test_templates_show(capsys):
+    assert main(["templates", "show"]) == 0
+    out = capsys.readouterr().out
+    assert all(c in out for c in CLASS_NAMES)
