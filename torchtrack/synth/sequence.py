@@ -103,15 +103,27 @@ def standing_pose(rig: Rig, like: torch.Tensor) -> torch.Tensor:
     return _on_ground(rig, p[None])[0]
 
 
-def _on_ground(rig: Rig, pose: torch.Tensor, side: str | None = None) -> torch.Tensor:
-    """Shift root z so the lowest sole point (of ``side``, or of both feet) is at z = 0, per frame (T, P)."""
-    pose = pose.clone()
-    sides = [side] if side else ["left", "right"]
+def _lowest_sole(rig: Rig, pose: torch.Tensor, sides=("left", "right")) -> torch.Tensor:
+    """Lowest sole-point height per frame (T,) of the given feet."""
     z = []
     for s in sides:
         li, loc = rig.sole_points(s)
         z.append(rig.bound_points(pose.float(), li, loc)[..., 2].min(-1).values.double())
-    pose[:, TZ] -= torch.stack(z).min(0).values
+    return torch.stack(z).min(0).values
+
+
+def _above_floor(rig: Rig, pose: torch.Tensor) -> torch.Tensor:
+    """Lift the root wherever a sole point would be below z = 0 (blends of two gaits can dip a foot into the
+    floor); frames already clear of it (flight phases) are left alone."""
+    pose = pose.clone()
+    pose[:, TZ] -= _lowest_sole(rig, pose).clamp(max=0.0)
+    return pose
+
+
+def _on_ground(rig: Rig, pose: torch.Tensor, side: str | None = None) -> torch.Tensor:
+    """Shift root z so the lowest sole point (of ``side``, or of both feet) is at z = 0, per frame (T, P)."""
+    pose = pose.clone()
+    pose[:, TZ] -= _lowest_sole(rig, pose, [side] if side else ["left", "right"])
     return pose
 
 
@@ -129,7 +141,7 @@ def balance_motion(rig: Rig, start: torch.Tensor, n_frames: int, fps: float, cfg
     if first not in ("left", "right"):
         raise InputError("config", "balance.first_side", "must be 'left' or 'right'")
     second = "right" if first == "left" else "left"
-    tr = max(1, int(round(b["transition_s"] * fps)))
+    tr = max(1, min(int(round(b["transition_s"] * fps)), n_frames // 7))  # short segments: faster lifts
     t = torch.arange(n_frames, dtype=torch.float64) / fps
     # Schedule: [stand 0.3 s] lift(second) hold lower [shift] lift(first) hold lower [stand]; `first` is the
     # foot that stays on the ground first, so the *other* leg lifts first.
@@ -229,7 +241,7 @@ def build_s4_motion(cfg: dict, rig: Rig, rng: np.random.Generator) -> tuple[Moti
         labels += ["balance"] * stop
     if not pieces:
         raise InputError("--segments", cfg["segments"], "no walking or jogging segment to build on")
-    loco = Motion(pose=torch.cat(pieces), fps=fps, param_names=names)
+    loco = Motion(pose=_above_floor(rig, torch.cat(pieces)), fps=fps, param_names=names)
     loco = bend_onto_ellipse(loco, float(path["semi_major"]), float(path["semi_minor"]))
     pose = loco.pose
     if n_bal - stop > 0:
