@@ -91,8 +91,19 @@ def bench_librosa(db, F30, repeats):
         with intra_op_threads(1):
             return [subsequence_dtw(torch.from_numpy(c)) for c in costs]
 
+    n_max = max(c.shape[0] for c in costs)
+    padded = torch.zeros(len(costs), n_max, costs[0].shape[1], dtype=torch.float64)
+    for p, c in enumerate(costs):
+        padded[p, : c.shape[0]] = torch.from_numpy(c)
+
+    def run_torch_batched():
+        with intra_op_threads(1):
+            return subsequence_dtw(padded)
+
     t_l, D_l = timed(run_librosa, repeats)
     t_t, D_t = timed(run_torch, repeats)
+    t_b, D_b = timed(run_torch_batched, repeats)
+    batched_equal = all(np.array_equal(D_b[p, : c.shape[0]].numpy(), d) for p, (c, d) in enumerate(zip(costs, D_l)))
     err, same_inf = 0.0, True
     for a, b in zip(D_t, D_l):
         a = a.numpy()
@@ -102,8 +113,11 @@ def bench_librosa(db, F30, repeats):
     return {"cost_shapes": [list(c.shape) for c in costs], "max_abs_diff": err, "inf_pattern_equal": same_inf,
             "bitwise_equal": all(np.array_equal(a.numpy(), b) for a, b in zip(D_t, D_l)),
             "torch_ms": 1000 * t_t, "librosa_ms": 1000 * t_l, "librosa_over_torch": t_l / t_t,
+            "torch_batched_ms": 1000 * t_b, "librosa_over_torch_batched": t_l / t_b,
+            "torch_batched_bitwise_equal": batched_equal,
             "note": "librosa (numba, compiled once before timing) one matrix at a time; torch loops over the "
-                    "template rows, vectorised over the sequence; same 6 cost matrices"}
+                    "template rows, vectorised over the sequence, one matrix at a time (torch_ms) or the 6 "
+                    "padded into one batch as the classifier runs it (torch_batched_ms); same 6 cost matrices"}
 
 
 def hit_feet_ok(hits, F30, tol=3):
@@ -203,7 +217,8 @@ def main():
     s = report["speed"]
     print(f"features + Δ (6 classes, {s['n_frames']} frames): {s['features_plus_delta_ms']:.1f} ms "
           f"(features {s['features_ms']:.1f}, Δ {s['delta_6_classes_ms']:.1f}); "
-          f"librosa/torch DTW time ratio {report['dtw_vs_librosa']['librosa_over_torch']:.2f}, "
+          f"librosa/torch DTW time ratio {report['dtw_vs_librosa']['librosa_over_torch']:.2f} (batched "
+          f"{report['dtw_vs_librosa']['librosa_over_torch_batched']:.2f}), "
           f"max |ΔD| {report['dtw_vs_librosa']['max_abs_diff']:.1e}")
     for k, v in report["s4_synth"].items():
         print(f"S4 {k}: walk {v['walk_covered_right_kind_and_foot']:.3f} jog {v['jog_covered_right_kind_and_foot']:.3f}"

@@ -137,12 +137,19 @@ def _write_npz(path, **arrays):
 def test_classify_command_outputs(tmp_path, rig, clips):
     m = clips["jog"]
     src = _write_npz(tmp_path / "poses.npz", pose=m.pose.numpy(), param_names=np.array(rig.param_names),
-                     fps=np.array(60.0))
+                     fps=np.array(60.0), frames=np.arange(m.n_frames))
     assert main(["classify", src, "--out", str(tmp_path / "out" / "cls.json"), "--tau", "0.07"]) == 0
     doc = json.loads((tmp_path / "out" / "cls.json").read_text())
     assert doc["tau"] == 0.07 and len(doc["labels"]) == m.n_frames and doc["hits"]
     assert {"class", "start", "end", "cost"} <= set(doc["hits"][0]) and doc["priors"]
     assert all(h["class"].startswith("jog") for h in doc["hits"])
+    # a run that starts at data-set frame 100: same hits, numbered from 100
+    src = _write_npz(tmp_path / "late.npz", pose=m.pose.numpy(), param_names=np.array(rig.param_names),
+                     fps=np.array(60.0), frames=100 + np.arange(m.n_frames))
+    assert main(["classify", src, "--out", str(tmp_path / "late"), "--tau", "0.07", "--no-figures"]) == 0
+    late = json.loads((tmp_path / "late.json").read_text())
+    assert late["first_frame"] == 100
+    assert [h["start"] - 100 for h in late["hits"]] == [h["start"] for h in doc["hits"]]
     z = np.load(tmp_path / "out" / "cls.npz")
     assert z["deltas"].shape[0] == 6 and z["delta_min"].shape == z["delta_arg"].shape == z["frames30"].shape
     for fig in ("cls_fig9.png", "cls_fig4.png"):
@@ -157,8 +164,9 @@ def test_bad_inputs_are_input_errors(tmp_path, rig, capsys):
         "nan.npz": dict(pose=np.where(np.arange(10)[:, None] == 3, np.nan, pose), param_names=names, fps=60.0),
         "names.npz": dict(pose=pose, param_names=names[::-1], fps=60.0),
         "shape.npz": dict(pose=pose[:, :5], param_names=names, fps=60.0),
+        "frames.npz": dict(pose=pose, param_names=names, fps=60.0, frames=np.arange(10) * 2),
     }
-    fields = {"nofps.npz": "fps", "nan.npz": "pose", "names.npz": "param_names", "shape.npz": "pose"}
+    fields = {"nofps.npz": "fps", "nan.npz": "pose", "names.npz": "param_names", "shape.npz": "pose", "frames.npz": "frames"}
     for fname, arrays in cases.items():
         src = _write_npz(tmp_path / fname, **arrays)
         with pytest.raises(InputError) as e:

@@ -126,3 +126,23 @@ def test_serialisation_round_trip():
     assert torch.allclose(back.values, mt.values, atol=1e-6) and torch.equal(back.quantized, mt.quantized)
     with pytest.raises(ValueError):
         MotionTemplate.from_dict({"name": "x", "values": [[0.0]], "weights": [1.0]})
+
+
+def test_small_database_build_is_deterministic_and_complete(tmp_path):
+    from torchtrack.core import load_config
+    from torchtrack.retrieval.database import CLASS_NAMES, TemplateDatabase, build_database
+
+    cfg = load_config(None, "retrieval.toml")
+    cfg = {**cfg["database"], **cfg["templates"], "units_per_class": 2, "cycles": 3, "seed": 7}
+    db = build_database(cfg)
+    assert db.class_names == list(CLASS_NAMES)
+    assert all(t.info["n_training"] == 2 for t in db.templates)
+    units = db.info["units"]
+    assert len(units) == 12 and all(u["seed"][0] == 7 for u in units)
+    assert {u["kind"] for u in units if u["class"].startswith("walk2jog")} == {"walk2jog"}
+    # deterministic for a config; the database round-trips through its JSON file
+    assert build_database(cfg).to_dict() == db.to_dict()
+    back = TemplateDatabase.load(db.save(tmp_path / "db.json"))
+    assert back.class_names == db.class_names and back.info["units"] == units
+    assert all(torch.equal(a.quantized, b.quantized) and a.priors == b.priors
+               for a, b in zip(back.templates, db.templates))

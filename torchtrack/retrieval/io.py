@@ -17,7 +17,8 @@ from torchtrack.retrieval.templates import STAR, MotionTemplate
 
 def read_pose_file(path: str | Path, param_names: tuple[str, ...]) -> dict:
     """Read a ``groundtruth.npz`` or a run's ``poses.npz``: ``pose (T, P)``, ``param_names (P,)``, ``fps``; an
-    optional ``labels (T,)`` (ground truth) is passed through. Every problem is an InputError naming the field."""
+    optional ``labels (T,)`` (ground truth) is passed through, an optional ``frames (T,)`` (a run's data-set
+    frame numbers, consecutive) gives ``first_frame``. Every problem is an InputError naming the field."""
     path = Path(path)
     src = str(path)
     if path.is_dir():
@@ -53,7 +54,13 @@ def read_pose_file(path: str | Path, param_names: tuple[str, ...]) -> dict:
         raise InputError(src, "fps", "not a number") from None
     if not (np.isfinite(fps) and fps > 0):
         raise InputError(src, "fps", f"must be positive, got {fps}")
-    out = {"source": src, "pose": torch.from_numpy(pose.astype(np.float64)), "fps": fps}
+    first = 0
+    if "frames" in data:      # a run's poses.npz: the data-set frame number of every row
+        frames = np.asarray(data["frames"]).reshape(-1)
+        if len(frames) != pose.shape[0] or not np.array_equal(frames, frames[0] + np.arange(len(frames))):
+            raise InputError(src, "frames", "expected consecutive frame numbers, one per pose row")
+        first = int(frames[0])
+    out = {"source": src, "pose": torch.from_numpy(pose.astype(np.float64)), "fps": fps, "first_frame": first}
     if "labels" in data and len(data["labels"]) == pose.shape[0]:
         out["labels"] = np.asarray([str(s) for s in data["labels"]])
     return out
@@ -70,13 +77,21 @@ def label_runs(labels: list[str]) -> list[dict]:
     return runs
 
 
-def write_classification(stem: Path, result: Classification, extra: dict, priors: list[dict]) -> list[Path]:
-    """{stem}.json (hits, tau, per-frame labels, transferred priors) and {stem}.npz (Δ_p, Δ^min, Δ^arg)."""
+def write_classification(stem: Path, result: Classification, extra: dict, priors: list[dict],
+                         first_frame: int = 0) -> list[Path]:
+    """{stem}.json (hits, tau, per-frame labels, transferred priors) and {stem}.npz (Δ_p, Δ^min, Δ^arg).
+
+    Hit and prior frames are capture frames numbered from ``first_frame`` (a run's first data-set frame; 0 for
+    a ground truth); ``labels`` has one entry per input row."""
     names = result.class_names
     labels = ["" if k < 0 else names[k] for k in result.labels]
-    doc = {**extra, "tau": result.tau, "fps": result.fps, "n_frames": len(labels), "classes": names,
-           "hits": [h.to_dict() for h in result.hits], "labels": labels, "label_runs": label_runs(labels),
-           "priors": priors}
+    hits = [h.to_dict() for h in result.hits]
+    for h in hits:
+        h["start"] += first_frame
+        h["end"] += first_frame
+    priors = [{**p, "start": p["start"] + first_frame, "end": p["end"] + first_frame} for p in priors]
+    doc = {**extra, "tau": result.tau, "fps": result.fps, "n_frames": len(labels), "first_frame": first_frame,
+           "classes": names, "hits": hits, "labels": labels, "label_runs": label_runs(labels), "priors": priors}
     p_json = atomic_write_json(stem.with_suffix(".json"), doc)
     p_npz = atomic_save_npz(stem.with_suffix(".npz"), deltas=result.deltas.numpy(),
                             delta_min=result.delta_min.numpy(), delta_arg=result.delta_arg.numpy(),
@@ -98,7 +113,7 @@ def plot_fig9(path: Path, result: Classification, truth: np.ndarray | None = Non
     x = result.frames30
     d = result.delta_min.numpy()
     arg = result.delta_arg.numpy()
-    fig, ax = plt.subplots(figsize=(12, 3.6), dpi=110)
+    fig, ax = plt.subplots(figsize=(12, 4.0), dpi=110)
     for p, name in enumerate(result.class_names):
         y = np.where((arg == p) & (d <= result.tau), d, np.nan)
         ax.plot(x, y, ".", ms=3, color=CLASS_COLOURS[p % len(CLASS_COLOURS)], label=name)
@@ -106,7 +121,8 @@ def plot_fig9(path: Path, result: Classification, truth: np.ndarray | None = Non
     ax.axhline(result.tau, color="k", lw=0.6, ls="--")
     for h in result.hits:
         c = CLASS_COLOURS[h.class_index % len(CLASS_COLOURS)]
-        ax.axvspan(h.start, h.end, ymin=0.0, ymax=0.06, color=c, alpha=0.9, lw=0)
+        lane = h.class_index % 2                      # L and R classes on two lanes: overlapping hits stay visible
+        ax.axvspan(h.start, h.end + 1, ymin=0.005 + 0.045 * lane, ymax=0.045 + 0.045 * lane, color=c, lw=0)
         ax.plot([h.end], [h.cost], "v", color=c, ms=5, mec="k", mew=0.4)
     if truth is not None:
         kinds = list(dict.fromkeys(truth.tolist()))
@@ -120,7 +136,8 @@ def plot_fig9(path: Path, result: Classification, truth: np.ndarray | None = Non
     ax.set_xlabel("capture frame")
     ax.set_ylabel("Δ^min")
     ax.set_title(title or f"Δ^min (colour = Δ^arg class; blank above τ = {result.tau}); bars: hits")
-    ax.legend(loc="upper left", fontsize=7, ncol=len(result.class_names), markerscale=3, framealpha=0.8)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), fontsize=7, ncol=len(result.class_names),
+              markerscale=3, frameon=False)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
@@ -148,9 +165,8 @@ def plot_fig4(path: Path, template: MotionTemplate) -> Path:
     ax.set_yticklabels([f"{i + 1} {n}" for i, n in enumerate(FEATURE_NAMES)], fontsize=6)
     ax.set_xlabel("template column (30 Hz)")
     handles = [Rectangle((0, 0), 1, 1, fill=False, ec=c, lw=2) for c in colours.values()]
-    ax.legend(handles, list(colours), loc="upper right", fontsize=7, bbox_to_anchor=(1.0, 1.07), ncol=4)
-    ax.set_title(f"{template.name}: quantized MT (white 0, black 1, grey *), MT priors outlined", fontsize=9,
-                 pad=22)
+    ax.legend(handles, list(colours), loc="upper center", fontsize=7, bbox_to_anchor=(0.5, -0.05), ncol=4)
+    ax.set_title(f"{template.name}: quantized MT (white 0, black 1, grey *), MT priors outlined", fontsize=9)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
