@@ -99,7 +99,7 @@ def test_rigid_body_recovers_a_6dof_offset(scene):
 
 def test_articulated_rig_recovers_10_degree_joint_perturbations(scene):
     rig, cams, renderer, bg, pose, img = scene
-    tc, rc, cc = small_configs(10)
+    tc, rc, cc = small_configs(12)
     tracker = Tracker(rig, cams, tc, rc, cc, renderer=renderer)
     tracker.start(pose[None], img[None])
     names = list(rig.param_names)

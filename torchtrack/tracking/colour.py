@@ -120,10 +120,17 @@ def split_pixels(labels: torch.Tensor, n_groups: int, bg_band_px: int) -> torch.
     same = ((p[:, :-2, 1:-1] == labels) & (p[:, 2:, 1:-1] == labels) & (p[:, 1:-1, :-2] == labels)
             & (p[:, 1:-1, 2:] == labels))
     out = torch.where(fg & same, labels, torch.full_like(labels, -1))
-    # background band: within bg_band_px of the silhouette but outside it (and one pixel off it)
-    k = 2 * bg_band_px + 1
+    # background band: within bg_band_px of the silhouette but outside it (and one pixel off it). The dilation
+    # runs on 8×8 blocks (a 2·band+1 max filter at full resolution cost ~170 ms per frame here), so the band
+    # is exact to within one block.
+    N, H, W = labels.shape
+    blk = 8
     m = fg[:, None].float()
-    near = F.max_pool2d(F.max_pool2d(m, (1, k), 1, (0, bg_band_px)), (k, 1), 1, (bg_band_px, 0))[:, 0] > 0
+    hb, wb = -(-H // blk), -(-W // blk)
+    coarse = F.max_pool2d(F.pad(m, (0, wb * blk - W, 0, hb * blk - H)), blk)       # (N, 1, hb, wb)
+    r = -(-bg_band_px // blk)
+    coarse = F.max_pool2d(coarse, 2 * r + 1, 1, r)
+    near = coarse.repeat_interleave(blk, 2).repeat_interleave(blk, 3)[:, 0, :H, :W] > 0
     off = F.max_pool2d(m, 3, 1, 1)[:, 0] == 0
     return torch.where(near & off, torch.full_like(labels, n_groups), out)
 
@@ -151,7 +158,7 @@ class ColourModel:
         """Normalised, smoothed histograms of the current split, and the pixel count behind each.
 
         Args:
-            cells: (B, C, H, W) long colour cell of every pixel (``quantise_images``).
+            cells: (B, C, H, W) long colour cell of every pixel (``quantise_images``; −1 = unknown, skipped).
             labels: (B, C, H, W) long appearance group of the rendered mesh, −1 on background.
         Returns:
             hist (B, C, G + 1, bins³) float32 (rows summing to 1), count (B, C, G + 1) float32.
@@ -160,7 +167,7 @@ class ColourModel:
         G1, K = self.n_groups + 1, self.n_cells
         model = split_pixels(labels.reshape(B * C, H, W), self.n_groups, self.cfg.bg_band_px).reshape(B, C, H * W)
         slot = (torch.arange(B * C).reshape(B, C, 1) * G1 + model)                    # (B, C, HW)
-        use = model >= 0
+        use = (model >= 0) & (cells.reshape(B, C, H * W) >= 0)                      # cells < 0: not quantised
         idx = slot[use] * K + cells.reshape(B, C, H * W)[use]
         counts = torch.bincount(idx, minlength=B * C * G1 * K).reshape(B * C * G1, K).float()
         n = counts.sum(-1)

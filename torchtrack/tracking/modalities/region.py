@@ -78,6 +78,9 @@ class RegionConfig:
         inner_contours: "none" (silhouette only), "other_group" (also against farther links of another
             appearance group) or "all".
         posterior_clip: pixel posteriors are clipped to [ε, 1 − ε] before combining.
+        roi_margin: pixels around the silhouette at the frame's first render in which the image is quantised
+            (must exceed the line reach, segments · max scale, plus the motion within a frame, and the
+            background band of the colour model).
         residual: "normal" or "full" (module docstring).
         loss, loss_scale: robust loss on the whitened residual r/σ (``robust.LOSSES``).
     """
@@ -94,6 +97,7 @@ class RegionConfig:
     depth_margin: float = 0.03
     inner_contours: str = "other_group"
     posterior_clip: float = 0.02
+    roi_margin: int = 120
     residual: str = "normal"
     loss: str = "huber"
     loss_scale: float = 2.0
@@ -257,6 +261,7 @@ class RegionModality(Modality):
         self._Rt = R64.transpose(1, 2).float()                                      # (C, 3, 3) camera -> world
         self._centers = self.cams.centers.float()                                   # (C, 3)
         self._focal = ((K64[:, 0, 0] + K64[:, 1, 1]) / 2).float()                   # (C,)
+        self.images: Optional[torch.Tensor] = None
         self.cells: Optional[torch.Tensor] = None
         self.corr: Optional[Correspondences] = None
         self.iteration = 0
@@ -269,7 +274,25 @@ class RegionModality(Modality):
                 or images.dtype != torch.uint8:
             raise ValueError(f"{self.name}: images must be uint8 (B, C={len(self.cams)}, H={self.H}, W={self.W}, 3),"
                              f" got {images.dtype} {tuple(images.shape)}")
-        self.cells = quantise_images(images, self.colour.cfg)                       # (B, C, H, W)
+        self.images = images
+        self.cells = None                     # quantised lazily around the silhouettes (``_ensure_cells``)
+
+    def _ensure_cells(self, tri: torch.Tensor) -> None:
+        """Colour cells (B, C, H, W) of the current images, −1 outside a window of ``roi_margin`` pixels around
+        the silhouettes in ``tri`` (B, C, H, W): blurring and quantising only there is several times cheaper
+        than the whole image, and no line or histogram reaches farther within one frame."""
+        if self.cells is not None:
+            return
+        B, C, H, W = tri.shape
+        margin = int(self.cfg.roi_margin)
+        _, _, y0, x0, (h, w) = self._crops(tri.reshape(B * C, H, W), None, margin)
+        r = (y0[:, None] + torch.arange(h))[:, :, None]
+        c = (x0[:, None] + torch.arange(w))[:, None, :]
+        n = torch.arange(B * C)[:, None, None]
+        crop = self.images.reshape(B * C, H, W, 3)[n, r, c]                        # (BC, h, w, 3)
+        cells = torch.full((B * C, H, W), -1, dtype=torch.long)
+        cells[n, r, c] = quantise_images(crop, self.colour.cfg)
+        self.cells = cells.reshape(B, C, H, W)
 
     def render(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Render every problem: tri_id (B, C, H, W) int64 (−1 background), depth (B, C, H, W), world vertices
@@ -285,9 +308,10 @@ class RegionModality(Modality):
     def update_colours(self, pose: torch.Tensor, reset: bool = False) -> None:
         """Re-estimate the colour models from the split at ``pose`` (B, P) in the current images (α = 1 with
         ``reset``, i.e. the initialisation at frame 0 from the given initial pose)."""
-        if self.cells is None:
+        if self.images is None:
             raise RuntimeError(f"{self.name}: set_images before update_colours")
         tri, _, _ = self.render(pose)
+        self._ensure_cells(tri)
         groups = torch.where(tri >= 0, self.face_group[tri.clamp_min(0)], torch.full_like(tri, -1))
         self.colour.update(self.cells, groups, reset=reset)
 
@@ -304,7 +328,8 @@ class RegionModality(Modality):
     def _crops(self, tri: torch.Tensor, depth: torch.Tensor, margin: int):
         """Cut every view to one window size that holds its silhouette plus ``margin`` pixels.
 
-        Args: tri, depth: (N, H, W). Returns tri, depth crops (N, h, w), and the window origins y0, x0 (N,)."""
+        Args: tri, depth (or None): (N, H, W). Returns tri, depth crops (N, h, w) (None without depth), the window
+        origins y0, x0 (N,) and the window size (h, w)."""
         N, H, W = tri.shape
         fg = tri >= 0
         rows, cols = fg.any(2), fg.any(1)                                           # (N, H), (N, W)
@@ -324,21 +349,22 @@ class RegionModality(Modality):
         r = (y0[:, None] + torch.arange(h))[:, :, None]
         c = (x0[:, None] + torch.arange(w))[:, None, :]
         n = torch.arange(N)[:, None, None]
-        return tri[n, r, c], depth[n, r, c], y0, x0
+        return tri[n, r, c], None if depth is None else depth[n, r, c], y0, x0, (h, w)
 
     def update_correspondences(self, pose: torch.Tensor) -> None:
         """Render at ``pose`` (B, P), pick contour lines, estimate the contour displacements (module docstring,
         steps 1–6) and store them as ``self.corr``."""
-        if self.cells is None or self.colour.hist is None:
+        if self.images is None or self.colour.hist is None:
             raise RuntimeError(f"{self.name}: set_images and update_colours before update_correspondences")
         cfg = self.cfg
         B = pose.shape[0]
         C = len(self.cams)
         L, K, N = len(self.body_links), cfg.lines_per_link, self.n_slots
         tri_full, depth_full, verts = self.render(pose)
+        self._ensure_cells(tri_full)
         # 1. everything below runs on per-view windows around the silhouettes
-        tri, depth, y0, x0 = self._crops(tri_full.reshape(B * C, self.H, self.W),
-                                         depth_full.reshape(B * C, self.H, self.W), cfg.normal_radius + 1)
+        tri, depth, y0, x0, _ = self._crops(tri_full.reshape(B * C, self.H, self.W),
+                                            depth_full.reshape(B * C, self.H, self.W), cfg.normal_radius + 1)
         h, w = tri.shape[1:]
         bgd = torch.full_like(tri, -1)
         label = torch.where(tri >= 0, self.face_link[tri.clamp_min(0)], bgd)        # (BC, h, w)
@@ -460,7 +486,9 @@ class RegionModality(Modality):
         ui, vi = pos[..., 0].round().long(), pos[..., 1].round().long()
         in_img = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
         lin = ((b_idx[:, None] * C + c_idx[:, None]) * H + vi.clamp(0, H - 1)) * W + ui.clamp(0, W - 1)
-        cells = self.cells.reshape(-1)[lin]                                         # (M, S)
+        cells = self.cells.reshape(-1)[lin]                                         # (M, S), −1 outside the ROI
+        in_img &= cells >= 0
+        cells = cells.clamp_min(0)
         # rendered link / group at the samples (outside the crop: background)
         uc, vc = ui - x0[bc][:, None], vi - y0[bc][:, None]
         in_crop = (uc >= 0) & (uc < w) & (vc >= 0) & (vc < h)
