@@ -16,7 +16,8 @@ import torch
 from torchtrack.retrieval.dtw import (
     backtrack_subsequence_path, compute_accumulated_cost_subsequence_dtw, compute_delta_min, select_hits,
 )
-from torchtrack.retrieval.features import compute_relational_features, subsample_indices
+from torchtrack.core import check_shape
+from torchtrack.retrieval.features import N_FEATURES, compute_relational_features, subsample_indices
 from torchtrack.retrieval.templates import STAR, MotionTemplate
 from torchtrack.retrieval.threads import single_threaded
 
@@ -124,6 +125,9 @@ def classify_features(templates: list[MotionTemplate], features: torch.Tensor, f
                       tau: float) -> Classification:
     """Classify a capture-rate feature sequence (41, T) bool: sub-sample to 30 Hz, Δ_p, Δ^min/Δ^arg, hits (§5),
     per-frame labels (a frame belongs to the lowest-cost hit covering it)."""
+    check_shape(features, (N_FEATURES, None), "features")
+    if not tau > 0:
+        raise ValueError(f"tau must be positive, got {tau}")
     T = features.shape[-1]
     kept, ranges = frame_ranges_for(T, fps)
     f30 = features[..., torch.from_numpy(kept)]
@@ -135,7 +139,8 @@ def classify_features(templates: list[MotionTemplate], features: torch.Tensor, f
     hits, labels = [], np.full(T, -1, dtype=np.int64)
     for h in raw:
         path = backtrack_subsequence_path(out["steps"][h.class_index], h.end).numpy()
-        assert path[0, 1] == h.start
+        if path[0, 1] != h.start:   # the propagated start and the backtracked path must agree
+            raise RuntimeError(f"classify: path of the hit ending at {h.end} starts at {path[0, 1]}, not {h.start}")
         s, e = int(ranges[h.start, 0]), int(ranges[h.end, 1])
         hits.append(Hit(templates[h.class_index].name, h.class_index, s, e, h.cost, h.start, h.end, path,
                         out["origins"][h.class_index].numpy(), ranges))
