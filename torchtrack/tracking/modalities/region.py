@@ -312,8 +312,14 @@ class RegionModality(Modality):
             raise RuntimeError(f"{self.name}: set_images before update_colours")
         tri, _, _ = self.render(pose)
         self._ensure_cells(tri)
-        groups = torch.where(tri >= 0, self.face_group[tri.clamp_min(0)], torch.full_like(tri, -1))
-        self.colour.update(self.cells, groups, reset=reset)
+        B, C, H, W = tri.shape
+        # the split only needs the silhouettes and their background band: work on windows around them
+        tri_c, _, y0, x0, (h, w) = self._crops(tri.reshape(B * C, H, W), None, self.colour.cfg.bg_band_px + 2)
+        r = (y0[:, None] + torch.arange(h))[:, :, None]
+        c = (x0[:, None] + torch.arange(w))[:, None, :]
+        cells = self.cells.reshape(B * C, H, W)[torch.arange(B * C)[:, None, None], r, c]
+        groups = torch.where(tri_c >= 0, self.face_group[tri_c.clamp_min(0)], torch.full_like(tri_c, -1))
+        self.colour.update(cells.reshape(B, C, h, w), groups.reshape(B, C, h, w), reset=reset)
 
     def set_iteration(self, k: int) -> None:
         """Select the line scale and uncertainty of correspondence iteration ``k`` (0-based) of a frame."""
