@@ -152,6 +152,8 @@ def coverage_report(res, truth, F30):
         out[f"{kind}_covered_right_kind_and_foot"] = float((strict[m] == kind).mean())
         out[f"{kind}_covered_right_kind"] = float((anyk[m] == kind).mean())
         out[f"{kind}_covered_right_kind_or_walk2jog"] = float(np.isin(anyk[m], [kind, "walk2jog"]).mean())
+    m = truth == "walk2jog"
+    out["walk2jog_segment_labelled_walk2jog"] = float((anyk[m] == "walk2jog").mean()) if m.any() else None
     bal = truth == "balance"
     out["hits_overlapping_balance"] = int(sum(bal[h.start: h.end + 1].any() for h in res.hits))
     out["hits"] = len(res.hits)
