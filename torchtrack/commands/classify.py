@@ -1,7 +1,7 @@
 """Classify a motion with the motion templates (retrieval.md §5; Baak et al. 2009, Sect. 3.2).
 
 INPUT is a ``groundtruth.npz`` (or its data-set folder) or a tracking run's ``poses.npz``: ``pose (T, P)``,
-``param_names``, ``fps``. Features are computed from the poses through the nominal rig. Writes, for
+``param_names``, ``fps`` (and a run's ``frames``: hit frames are then data-set frame numbers). Features are computed from the poses through the nominal rig. Writes, for
 ``--out STEM`` (a trailing .json is dropped): STEM.json (hits with class/start/end/cost in capture frames, tau,
 per-frame labels, the MT priors transferred along each hit), STEM.npz (Δ_p, Δ^min, Δ^arg), STEM_fig9.png
 (Δ^min with the hits, like the paper's Fig. 9) and STEM_fig4.png (a quantized MT with its priors, Fig. 4)."""
@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     if stem.suffix == ".json":
         stem = stem.with_suffix("")
     written = write_classification(stem, result, {"input": data["source"], "templates": str(tpath or "default")},
-                                   priors)
+                                   priors, data["first_frame"])
     if not args.no_figures:
         written.append(plot_fig9(stem.with_name(stem.name + "_fig9.png"), result, data.get("labels"),
                                  title=f"{Path(data['source']).name}: Δ^min, τ = {tau}"))
