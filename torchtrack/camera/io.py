@@ -5,14 +5,13 @@ Every problem raises one ``InputError(path, "cameras[i].<field>", ...)`` naming 
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from pathlib import Path
 from typing import Sequence
 
 from torchtrack.camera.camera import Camera, check_calibration
-from torchtrack.core import InputError, atomic_write_json
+from torchtrack.core import InputError, atomic_write_json, read_json_object
 
 CAMERA_FIELDS = ("name", "K", "R", "t", "width", "height")
 
@@ -21,14 +20,7 @@ def load_cameras(path: str | os.PathLike) -> tuple[list[Camera], float]:
     """Read and validate a ``cameras.json``. Returns ``(cameras, fps)``."""
     path = Path(path)
     src = str(path)
-    if not path.is_file():
-        raise InputError(src, None, "file not found")
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(src, None, f"not readable JSON: {e}") from None
-    if not isinstance(doc, dict):
-        raise InputError(src, None, "expected a JSON object with 'fps' and 'cameras'")
+    doc = read_json_object(path, "'fps' and 'cameras'")
     fps = doc.get("fps")
     if fps is None:
         raise InputError(src, "fps", "missing field")

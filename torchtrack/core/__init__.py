@@ -1,11 +1,11 @@
 """Small shared pieces: input validation, atomic file output, configuration, rotations."""
 
 from torchtrack.core.checks import InputError, check_shape, check_finite
-from torchtrack.core.io import atomic_dir, atomic_write_bytes, atomic_write_json, atomic_save_npz
+from torchtrack.core.io import read_json_object, atomic_dir, atomic_write_bytes, atomic_write_json, atomic_save_npz
 from torchtrack.core.config import load_config, apply_overrides
 
 __all__ = [
     "InputError", "check_shape", "check_finite",
-    "atomic_dir", "atomic_write_bytes", "atomic_write_json", "atomic_save_npz",
+    "read_json_object", "atomic_dir", "atomic_write_bytes", "atomic_write_json", "atomic_save_npz",
     "load_config", "apply_overrides",
 ]

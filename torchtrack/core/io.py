@@ -14,6 +14,24 @@ from pathlib import Path
 import numpy as np
 
 
+def read_json_object(path: str | os.PathLike, expected: str) -> dict:
+    """Read a JSON file that must hold an object; every failure is one ``InputError`` naming the file.
+    ``expected`` says what the object should contain (for the message)."""
+    from torchtrack.core.checks import InputError
+
+    path = Path(path)
+    src = str(path)
+    if not path.is_file():
+        raise InputError(src, None, "file not found")
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InputError(src, None, f"not readable JSON: {e}") from None
+    if not isinstance(doc, dict):
+        raise InputError(src, None, f"expected a JSON object with {expected}")
+    return doc
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -13,7 +13,6 @@ is one ``InputError`` naming the file and the field. Ground truth is never read 
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import re
@@ -29,7 +28,7 @@ import torch
 from PIL import Image
 
 from torchtrack.camera import CameraSet, load_cameras
-from torchtrack.core import InputError
+from torchtrack.core import InputError, read_json_object
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _FRAME_FILE = re.compile(r"^(\d{6})\.png$")
@@ -240,14 +239,7 @@ def load_init_pose(path: str | os.PathLike, param_names: Sequence[str] | None = 
     to ``param_names`` when given) and the values (P finite numbers)."""
     path = Path(path)
     src = str(path)
-    if not path.is_file():
-        raise InputError(src, None, "file not found")
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(src, None, f"not readable JSON: {e}") from None
-    if not isinstance(doc, dict):
-        raise InputError(src, None, "expected a JSON object with 'param_names' and 'pose'")
+    doc = read_json_object(path, "'param_names' and 'pose'")
     for key in ("param_names", "pose"):
         if key not in doc:
             raise InputError(src, key, "missing field")
