@@ -159,7 +159,7 @@ def test_step_tracks_a_moving_subject_with_constant_velocity(scene):
         assert marker_error_mm(rig, est[0], truth[t]) < 15, t
         assert info.lines[0] > 500 and info.ms > 0
     pred = tracker.predict()[0]
-    assert abs(float(pred[0] - est[0, 0]) - 0.03) < 0.01, "prediction continues the velocity"
+    assert abs(float(pred[0] - est[0, 0]) - tc.velocity * 0.03) < 0.01, "prediction continues the velocity"
 
 
 # ---------------------------------------------------------------------------------------------- command

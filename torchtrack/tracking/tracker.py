@@ -44,7 +44,7 @@ class TrackerConfig:
 
     correspondence_iters: int = 4
     update_iters: int = 2
-    velocity: float = 1.0
+    velocity: float = 0.5
     damping_init: float = 1e-3
     tikhonov_rot: float = 100.0
     tikhonov_trans: float = 1000.0
