@@ -315,16 +315,18 @@ class ImageEvidence:
 
     def __init__(self, image: Modality):
         self.image = image
-        self._key = None
+        self._pose: Optional[torch.Tensor] = None
         self._model = None
 
     def model(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        key = (pose.data_ptr(), pose._version, tuple(pose.shape))
-        if self._key != key or self._model is None:
+        """(E_I, H_I, g_I) at ``pose`` (B, P); recomputed when the pose values differ from the cached ones. Call
+        after the image modality's ``update_correspondences`` at this pose."""
+        if self._model is None or self._pose is None or self._pose.shape != pose.shape \
+                or not torch.equal(self._pose, pose):
             blk = self.image.residuals(pose, with_jacobian=True)
             E, _ = robust_cost([blk], [self.image])
             H, g = normal_equations([blk], [self.image])
-            self._key, self._model = key, (E, H, g)
+            self._pose, self._model = pose.detach().clone(), (E, H, g)
         return self._model
 
 
@@ -353,7 +355,7 @@ class SafeguardedPrior(Modality):
         damping, tikhonov: the regularisation D of the two trial steps (float, (P,) or (B, P) for tikhonov).
     """
 
-    def __init__(self, prior: Modality, evidence: ImageEvidence, *, tolerance: float = 0.05,
+    def __init__(self, prior: Modality, evidence: ImageEvidence, *, tolerance: float = 0.1,
                  min_factor: float = 0.0, damping: float = 1e-3, tikhonov: float | torch.Tensor = 0.0):
         if not tolerance > 0 or not 0 <= min_factor <= 1:
             raise ValueError("SafeguardedPrior: need tolerance > 0 and 0 <= min_factor <= 1")
