@@ -199,7 +199,7 @@ def test_safeguard_keeps_unseen_priors_and_drops_contradicted_ones(rig):
                                sigma_deg=5.0, weight=10.0)
     agrees = ElbowBentModality(rig, "left", weight=10.0)          # left elbow: unobserved by the image
     guarded = safeguard_priors([fights, agrees], image, tolerance=0.05, tikhonov=1e-4)
-    assert guarded[0].evidence is guarded[1].evidence
+    assert guarded[0].evidence is guarded[1].evidence and [g.leader for g in guarded] == [True, False]
     for m in [image, *guarded]:
         m.update_correspondences(pose0)
     assert guarded[1].factor.item() > 0.99 and guarded[1].fight.item() < 1e-6
@@ -209,6 +209,11 @@ def test_safeguard_keeps_unseen_priors_and_drops_contradicted_ones(rig):
     assert abs(pose[0, idx(rig, "right_elbow")].item() - 0.2) < 0.05      # the image wins where it sees
     assert pose[0, idx(rig, "left_elbow")].item() > 1.0                   # the unseen prior still acts
     assert len(joints) == 28
+    # a new correspondence round with other image evidence (same pose) is seen: the leader refreshes the model
+    image.b = torch.tensor([[1.2]], dtype=DT)            # the image now sees the elbow at 1.2 rad, as the prior
+    for m in [image, *guarded]:
+        m.update_correspondences(pose0)
+    assert guarded[0].factor.item() > 0.9
 
 
 def test_safeguard_without_image_cost(rig):

@@ -310,23 +310,27 @@ class PosePriorModality(Modality):
 # Safeguard (beyond the paper): down-weight a prior where it fights the image evidence
 
 class ImageEvidence:
-    """The image modality's local quadratic model at a pose, computed once per pose and shared by all
-    safeguarded priors of a frame: E_I (B,), H_I (B, P, P), g_I (B, P) (robust IRLS form, float64)."""
+    """The image modality's local quadratic model at a pose, shared by the safeguarded priors of a frame:
+    E_I (B,), H_I (B, P, P), g_I (B, P) (robust IRLS form, float64).
+
+    ``model(pose)`` computes it once and then returns the cached model until ``invalidate()`` (called by the
+    group's leading ``SafeguardedPrior`` at each correspondence update: the image's correspondences change
+    there even when the pose does not)."""
 
     def __init__(self, image: Modality):
         self.image = image
-        self._pose: Optional[torch.Tensor] = None
+        self._model = None
+
+    def invalidate(self) -> None:
         self._model = None
 
     def model(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(E_I, H_I, g_I) at ``pose`` (B, P); recomputed when the pose values differ from the cached ones. Call
-        after the image modality's ``update_correspondences`` at this pose."""
-        if self._model is None or self._pose is None or self._pose.shape != pose.shape \
-                or not torch.equal(self._pose, pose):
+        """(E_I, H_I, g_I) at ``pose`` (B, P); call after the image modality's ``update_correspondences``."""
+        if self._model is None:
             blk = self.image.residuals(pose, with_jacobian=True)
             E, _ = robust_cost([blk], [self.image])
             H, g = normal_equations([blk], [self.image])
-            self._pose, self._model = pose.detach().clone(), (E, H, g)
+            self._model = (E, H, g)
         return self._model
 
 
@@ -353,22 +357,27 @@ class SafeguardedPrior(Modality):
         tolerance: relative image-cost increase at which the weight is halved.
         min_factor: lower bound of s.
         damping, tikhonov: the regularisation D of the two trial steps (float, (P,) or (B, P) for tikhonov).
+        leader: refresh the shared ``evidence`` at each update (True for a lone prior; ``safeguard_priors``
+            makes only the first of a group the leader, so the image model is computed once per update).
     """
 
     def __init__(self, prior: Modality, evidence: ImageEvidence, *, tolerance: float = 0.1,
-                 min_factor: float = 0.0, damping: float = 1e-3, tikhonov: float | torch.Tensor = 0.0):
+                 min_factor: float = 0.0, damping: float = 1e-3, tikhonov: float | torch.Tensor = 0.0,
+                 leader: bool = True):
         if not tolerance > 0 or not 0 <= min_factor <= 1:
             raise ValueError("SafeguardedPrior: need tolerance > 0 and 0 <= min_factor <= 1")
         super().__init__(prior.name, prior.weight, prior.loss, prior.loss_scale)
         self.prior, self.evidence = prior, evidence
         self.base_weight = prior.weight
         self.tolerance, self.min_factor, self.damping = float(tolerance), float(min_factor), float(damping)
-        self.tikhonov = tikhonov
+        self.tikhonov, self.leader = tikhonov, leader
         self.factor: Optional[torch.Tensor] = None     # s (B,) of the last update
         self.fight: Optional[torch.Tensor] = None      # f (B,)
 
     def update_correspondences(self, pose: torch.Tensor) -> None:
         self.prior.update_correspondences(pose)
+        if self.leader:
+            self.evidence.invalidate()
         B, P = pose.shape
         E, H_I, g_I = self.evidence.model(pose)
         blk = self.prior.residuals(pose, with_jacobian=True)
@@ -395,9 +404,10 @@ class SafeguardedPrior(Modality):
 
 
 def safeguard_priors(priors: Sequence[Modality], image: Modality, **options) -> list[SafeguardedPrior]:
-    """Wrap each prior in a ``SafeguardedPrior`` sharing one ``ImageEvidence`` of ``image`` (options: see there)."""
+    """Wrap each prior in a ``SafeguardedPrior`` sharing one ``ImageEvidence`` of ``image`` (options: see there).
+    Keep the returned order in the modality list (the first refreshes the shared image model)."""
     evidence = ImageEvidence(image)
-    return [SafeguardedPrior(p, evidence, **options) for p in priors]
+    return [SafeguardedPrior(p, evidence, leader=(k == 0), **options) for k, p in enumerate(priors)]
 
 
 # ----------------------------------------------------------------------------------------------------------
