@@ -9,7 +9,7 @@ import torch
 from torchtrack.camera import look_at
 from torchtrack.render import Renderer
 from torchtrack.rig import Rig
-from torchtrack.tracking.colour import ColourConfig, ColourModel, quantise_images
+from torchtrack.tracking.colour import ColourConfig, ColourModel, nearest_link, quantise_images
 from torchtrack.tracking.modalities.region import RegionConfig, RegionModality, contour_pixels
 
 COLOURS = {"skin": [0.80, 0.62, 0.50], "shirt": [0.55, 0.25, 0.20], "trousers": [0.22, 0.26, 0.38],
@@ -118,6 +118,45 @@ def test_colour_model_posterior_and_learning_rate():
     model.update(quantise_images(img2, cfg), labels)
     torch.testing.assert_close(model.hist[0, 0, 0], 0.75 * h0[0, 0, 0] + 0.25 * h_new[0, 0, 0])
     torch.testing.assert_close(model.hist[0, 0, 1], 0.5 * h0[0, 0, 1] + 0.5 * h_new[0, 0, 1])
+
+
+def test_nearest_link_at_block_resolution():
+    links = torch.full((1, 32, 64), -1)
+    links[0, 8:16, 0:8] = 0
+    links[0, 8:16, 56:64] = 1
+    near = nearest_link(links, 2, radius_px=16)
+    assert near[0, 12, 10] == 0 and near[0, 12, 53] == 1        # next to each link
+    assert near[0, 12, 32] == -1                                  # farther than 16 px (2 blocks) from both
+    assert (near[links >= 0] == links[links >= 0]).all()
+
+
+def test_local_background_separates_what_a_band_wide_model_mixes():
+    """Two links of one group over two backgrounds: left link over red, right link over blue. The band-wide
+    background holds both colours; each local row holds (mostly) its own, so the colour of the *other*
+    background is far less likely near a link than under the band-wide model."""
+    cfg = ColourConfig(bins=8, blur_sigma=0.0, smooth_sigma=0.0, bg_band_px=8, local_prior_px=10.0)
+    img = torch.zeros(1, 1, 40, 80, 3, dtype=torch.uint8)
+    img[0, 0, :, :40] = torch.tensor([200, 20, 20], dtype=torch.uint8)
+    img[0, 0, :, 40:] = torch.tensor([20, 20, 200], dtype=torch.uint8)
+    groups = torch.full((1, 1, 40, 80), -1)
+    links = torch.full((1, 1, 40, 80), -1)
+    for l, (a, b) in enumerate(((8, 16), (64, 72))):
+        groups[0, 0, 16:24, a:b] = 0
+        links[0, 0, 16:24, a:b] = l
+    img[groups >= 0] = torch.tensor([20, 200, 20], dtype=torch.uint8)
+    cells = quantise_images(img, cfg)
+    model = ColourModel(1, cfg, n_links=2)
+    model.update(cells, groups, reset=True, links=links)
+    assert model.hist.shape == (1, 1, 1 + 1 + 2, 8 ** 3)
+    red, blue = int(cells[0, 0, 0, 0]), int(cells[0, 0, 0, 79])
+    band, left, right = model.hist[0, 0, 1], model.hist[0, 0, 2], model.hist[0, 0, 3]
+    assert band[red] > 0.2 and band[blue] > 0.2
+    assert left[red] > 0.8 and left[blue] < 0.05 and right[blue] > 0.8 and right[red] < 0.05
+    torch.testing.assert_close(model.bg_row(torch.tensor([0, 1])), torch.tensor([2, 3]))
+    with pytest.raises(ValueError):
+        model.estimate(cells, groups)                             # the local rows need the link labels
+    off = ColourModel(1, ColourConfig(bins=8, local_bg=False), n_links=2)
+    assert off.n_links == 0 and int(off.bg_row(torch.tensor(1))) == 1
 
 
 # ---------------------------------------------------------------------------------------------- lines

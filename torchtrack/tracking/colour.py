@@ -12,11 +12,22 @@ the pixel posterior of a model k against the background
 
     p_f(y) = h_k(y) / (h_k(y) + h_b(y)).
 
-The models of one problem are a table (C, G + 1, bins³): G foreground groups (the rig mesh's appearance
-groups: skin, shirt, trousers, shoes — links that look alike share one model, as in M3T) and the background
-in the last row. Foreground pixels are taken from the interior of each group's projection (its own
+The models of one problem are a table (C, G + 1 + L, bins³): G foreground groups (the rig mesh's appearance
+groups: skin, shirt, trousers, shoes — links that look alike share one model, as in M3T), the band-wide
+background in row G and, with ``n_links`` = L > 0, the local background of link l in row G + 1 + l. Foreground pixels are taken from the interior of each group's projection (its own
 one-pixel border dropped: it mixes colours); background pixels from a band of ``bg_band_px`` pixels around
 the silhouette (RBOT's observation that local statistics beat global ones), never from background images.
+
+Local background models (``local_bg``; RBOT's temporally consistent local histograms, tracking.md §2, in
+the per-part form M3T's multi-body setting suggests): besides the band-wide background row, every body link l
+gets a background row of its own, estimated from the band pixels whose nearest link (Chebyshev distance at
+8×8-block resolution) is l. The floor's blue/black checker then dominates the background next to the legs,
+the walls the background next to the arms, instead of both being diluted in one band-wide model. A link's
+local estimate is regularised towards the band-wide one with a pseudo-count n₀ (``local_prior_px``):
+
+    ĥ_l = (n_l ĥ_l^local + n₀ ĥ_band) / (n_l + n₀),
+
+and then updated over time with the background learning rate like every other row.
 
 Images are low-pass filtered before quantisation (``blur_sigma``, kornia); this matters for the noise variant
 (i.i.d. σ = 40 noise makes single-pixel colours nearly uninformative at 16 bins per channel).
@@ -47,6 +58,8 @@ class ColourConfig:
         bg_band_px: width of the background band around the silhouette, pixels.
         smooth_sigma: Gaussian smoothing of the 3-D histograms, in cells (0 = none).
         prior: uniform mass mixed into each normalised histogram (keeps unseen colours from p = 0).
+        local_bg: per-link local background rows (module docstring; used when the model has links).
+        local_prior_px: pseudo-count n₀ of the band-wide background in each local estimate (pixels).
     """
 
     space: str = "rgb"
@@ -57,6 +70,8 @@ class ColourConfig:
     bg_band_px: int = 40
     smooth_sigma: float = 0.5
     prior: float = 1e-3
+    local_bg: bool = True
+    local_prior_px: float = 400.0
 
     def __post_init__(self):
         if self.space not in COLOUR_SPACES:
@@ -135,56 +150,107 @@ def split_pixels(labels: torch.Tensor, n_groups: int, bg_band_px: int) -> torch.
     return torch.where(near & off, torch.full_like(labels, n_groups), out)
 
 
+def nearest_link(links: torch.Tensor, n_links: int, radius_px: int, blk: int = 8) -> torch.Tensor:
+    """Nearest body link of every pixel, at block resolution (Chebyshev distance between ``blk``×``blk``
+    blocks, ties to the lower link index), −1 farther than ``radius_px`` from every link.
+
+    Args:
+        links: (N, H, W) long link id in [0, n_links) of the visible surface, −1 on background.
+    Returns:
+        (N, H, W) long nearest link (a pixel on a link is its own nearest).
+    """
+    N, H, W = links.shape
+    hb, wb = -(-H // blk), -(-W // blk)
+    fgp = (links >= 0).nonzero()                                                   # (M, 3): n, v, u
+    occ = torch.zeros(N, n_links, hb * wb)
+    occ[fgp[:, 0], links[fgp[:, 0], fgp[:, 1], fgp[:, 2]], (fgp[:, 1] // blk) * wb + fgp[:, 2] // blk] = 1.0
+    occ = occ.reshape(N * n_links, 1, hb, wb)
+    big = 1 << 20
+    dist = torch.where(occ > 0, 0, big)
+    for r in range(1, -(-radius_px // blk) + 1):
+        occ = F.max_pool2d(occ, 3, 1, 1)
+        dist = torch.where((occ > 0) & (dist == big), r, dist)
+    dist = dist.reshape(N, n_links, hb, wb)
+    dmin, near = dist.min(1)                                                       # (N, hb, wb)
+    near = torch.where(dmin < big, near, torch.full_like(near, -1))
+    return near.repeat_interleave(blk, 1).repeat_interleave(blk, 2)[:, :H, :W]
+
+
 class ColourModel:
     """Temporally updated colour histograms of B problems × C cameras × (G foreground groups + background).
 
     Args:
         n_groups: G, appearance groups of the mesh.
         cfg: ``ColourConfig``.
+        n_links: L body links for the local background rows (0, or ``cfg.local_bg`` false: none).
     Attributes:
-        hist: (B, C, G + 1, bins³) float32 normalised densities (row G = background), None before ``update``.
+        hist: (B, C, G + 1 + L, bins³) float32 normalised densities (row G = band-wide background, G + 1 + l =
+            background near link l), None before ``update``.
     """
 
-    def __init__(self, n_groups: int, cfg: ColourConfig | None = None):
+    def __init__(self, n_groups: int, cfg: ColourConfig | None = None, n_links: int = 0):
         self.cfg = cfg or ColourConfig()
         self.n_groups = int(n_groups)
+        self.n_links = int(n_links) if self.cfg.local_bg else 0
         self.hist: torch.Tensor | None = None
+
+    def bg_row(self, link: torch.Tensor) -> torch.Tensor:
+        """Background row for lines of compact link ``link`` (any shape, long): local if the model has them."""
+        if self.n_links:
+            return self.n_groups + 1 + link
+        return torch.full_like(link, self.n_groups)
 
     @property
     def n_cells(self) -> int:
         return self.cfg.bins ** 3
 
-    def estimate(self, cells: torch.Tensor, labels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def estimate(self, cells: torch.Tensor, labels: torch.Tensor, links: torch.Tensor | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
         """Normalised, smoothed histograms of the current split, and the pixel count behind each.
 
         Args:
             cells: (B, C, H, W) long colour cell of every pixel (``quantise_images``; −1 = unknown, skipped).
             labels: (B, C, H, W) long appearance group of the rendered mesh, −1 on background.
+            links: (B, C, H, W) long body link of the rendered mesh, −1 on background (needed with local rows).
         Returns:
-            hist (B, C, G + 1, bins³) float32 (rows summing to 1), count (B, C, G + 1) float32.
+            hist (B, C, R, bins³) float32 (rows summing to 1), count (B, C, R) float32, R = G + 1 + L.
         """
         B, C, H, W = cells.shape
-        G1, K = self.n_groups + 1, self.n_cells
-        model = split_pixels(labels.reshape(B * C, H, W), self.n_groups, self.cfg.bg_band_px).reshape(B, C, H * W)
-        slot = (torch.arange(B * C).reshape(B, C, 1) * G1 + model)                    # (B, C, HW)
-        use = (model >= 0) & (cells.reshape(B, C, H * W) >= 0)                      # cells < 0: not quantised
-        idx = slot[use] * K + cells.reshape(B, C, H * W)[use]
-        counts = torch.bincount(idx, minlength=B * C * G1 * K).reshape(B * C * G1, K).float()
+        G, L, K = self.n_groups, self.n_links, self.n_cells
+        R = G + 1 + L
+        model = split_pixels(labels.reshape(B * C, H, W), G, self.cfg.bg_band_px).reshape(B, C, H * W)
+        base = torch.arange(B * C).reshape(B, C, 1) * R
+        cl = cells.reshape(B, C, H * W)
+        use = (model >= 0) & (cl >= 0)                                              # cells < 0: not quantised
+        idx = [((base + model) * K + cl)[use]]
+        if L:
+            if links is None:
+                raise ValueError("ColourModel.estimate: links are needed for the local background rows")
+            near = nearest_link(links.reshape(B * C, H, W), L, self.cfg.bg_band_px).reshape(B, C, H * W)
+            band = use & (model == G) & (near >= 0)
+            idx.append(((base + G + 1 + near) * K + cl)[band])
+        counts = torch.bincount(torch.cat(idx), minlength=B * C * R * K).reshape(B * C, R, K).float()
         n = counts.sum(-1)
-        h = _smooth3d(counts, self.cfg.bins, self.cfg.smooth_sigma)
+        h = _smooth3d(counts.reshape(-1, K), self.cfg.bins, self.cfg.smooth_sigma).reshape(B * C, R, K)
         h = h / h.sum(-1, keepdim=True).clamp_min(1e-12)
+        if L:                                                                       # shrink towards the band
+            n0 = float(self.cfg.local_prior_px)
+            nl = n[:, G + 1:, None]
+            h[:, G + 1:] = (nl * h[:, G + 1:] + n0 * h[:, G:G + 1]) / (nl + n0)
+            n[:, G + 1:] = torch.where(n[:, G:G + 1] > 0, nl[..., 0] + n0, nl[..., 0])
         h = (1 - self.cfg.prior) * h + self.cfg.prior / K
-        return h.reshape(B, C, G1, K), n.reshape(B, C, G1)
+        return h.reshape(B, C, R, K), n.reshape(B, C, R)
 
-    def update(self, cells: torch.Tensor, labels: torch.Tensor, reset: bool = False) -> None:
+    def update(self, cells: torch.Tensor, labels: torch.Tensor, reset: bool = False,
+               links: torch.Tensor | None = None) -> None:
         """h ← (1 − α) h + α ĥ per model (α = 1 where ``reset`` or no model yet; models with no pixels in this
-        split keep their previous histogram)."""
-        h_new, n = self.estimate(cells, labels)
+        split keep their previous histogram). ``links`` as in ``estimate``."""
+        h_new, n = self.estimate(cells, labels, links)
         if self.hist is None or reset:
             self.hist = h_new
             return
         alpha = torch.full(n.shape, self.cfg.learn_fg)
-        alpha[..., -1] = self.cfg.learn_bg
+        alpha[..., self.n_groups:] = self.cfg.learn_bg
         alpha = torch.where(n > 0, alpha, torch.zeros_like(alpha))[..., None]
         self.hist = (1 - alpha) * self.hist + alpha * h_new
 
@@ -194,15 +260,15 @@ class ColourModel:
 
         Args:
             cells: (B, N, S) long colour cells of S samples along each of N lines.
-            cam: (N,) long camera of each line.  fg_model, bg_model: (B, N) long model rows (0..G).
+            cam: (N,) long camera of each line.  fg_model, bg_model: (B, N) long model rows (0..G + L).
         Returns:
-            (B, N, S) float32 posterior of the foreground model.
+            (B, N, S) float32 posterior of the foreground model (rows 0..G + L; see ``bg_row``).
         """
         if self.hist is None:
             raise RuntimeError("ColourModel.posterior before the first update")
         B, N, S = cells.shape
         K = self.n_cells
-        G1 = self.n_groups + 1
+        G1 = self.hist.shape[2]
         flat = self.hist.reshape(-1)
         base = (torch.arange(B)[:, None] * cells.new_tensor(self.hist.shape[1]) + cam[None]) * G1   # (B, N)
         hf = flat[((base + fg_model) * K)[..., None] + cells]

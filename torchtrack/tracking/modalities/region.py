@@ -14,7 +14,8 @@ One correspondence update (``update_correspondences``) at the current pose χ, f
 4. X = the front surface point behind the pixel centre (``render.surface_points``), in its link's frame
    (barycentric combination of the hit triangle's link-local vertices).
 5. Along the line c + t n, pixel posteriors p_f = h_k / (h_k + h_out) (``colour.ColourModel``; h_out is the
-   background, or the farther link's appearance for an inner contour) are combined per segment of s pixels
+   background next to the line's link (``colour.local_bg``), or the farther link's appearance for an inner
+   contour) are combined per segment of s pixels
    (product of pixel likelihoods, i.e. summed log-odds), and the contour's displacement d along the line gets
    the discrete distribution (SRT3D)
 
@@ -249,7 +250,7 @@ class RegionModality(Modality):
                 raise ValueError(f"region.link_scale: unknown body link {nm!r}; expected one of {self.link_names}")
             mult[self.link_names.index(nm)] = float(f)
         self.link_mult = mult
-        self.colour = ColourModel(self.n_groups, colour)
+        self.colour = ColourModel(self.n_groups, colour, n_links=L)
         # slot layout: (C, L, K) -> slot index; the rig link of every slot
         C, K = len(self.cams), cfg.lines_per_link
         self.n_slots = C * L * K
@@ -319,7 +320,9 @@ class RegionModality(Modality):
         c = (x0[:, None] + torch.arange(w))[:, None, :]
         cells = self.cells.reshape(B * C, H, W)[torch.arange(B * C)[:, None, None], r, c]
         groups = torch.where(tri_c >= 0, self.face_group[tri_c.clamp_min(0)], torch.full_like(tri_c, -1))
-        self.colour.update(cells.reshape(B, C, h, w), groups.reshape(B, C, h, w), reset=reset)
+        links = torch.where(tri_c >= 0, self.face_link[tri_c.clamp_min(0)], torch.full_like(tri_c, -1))
+        self.colour.update(cells.reshape(B, C, h, w), groups.reshape(B, C, h, w), reset=reset,
+                           links=links.reshape(B, C, h, w))
 
     def set_iteration(self, k: int) -> None:
         """Select the line scale and uncertainty of correspondence iteration ``k`` (0-based) of a frame."""
@@ -511,7 +514,8 @@ class RegionModality(Modality):
         base = (b_idx * C + c_idx) * G1
         flat_h = hist.reshape(-1)
         hf = flat_h[((base + in_model) * Kc)[:, None] + cells]
-        hb = flat_h[((base + out_model) * Kc)[:, None] + cells]
+        out_row = torch.where(out_model == self.n_groups, self.colour.bg_row(lab), out_model)
+        hb = flat_h[((base + out_row) * Kc)[:, None] + cells]
         eps = cfg.posterior_clip
         pf = (hf / (hf + hb)).clamp(eps, 1 - eps)
         logit = torch.where(usable, torch.log(pf) - torch.log1p(-pf), torch.zeros_like(pf))
