@@ -1,8 +1,10 @@
 """`make demo`: the main job on built-in data.
 
-Synthesizes a shortened S4-synth (walk, walk-to-jog, jog and balance from real motion capture, 4 cameras at
-656×490) and writes a contact sheet with the ground-truth markers drawn. Later stages (tracking, retrieval,
-the prior-stabilised iterations) extend this script as they land.
+1. Synthesize a shortened S4-synth (walk, walk-to-jog, jog and balance from real motion capture; 4 cameras at
+   656×490) and write a contact sheet with the ground-truth markers drawn.
+2. Track it: the initial step and three prior-stabilised iterations (classify -> allocate -> re-track).
+3. Print the paper's Table 1 for the run and write its figures (per-frame error, Δ^min with hits, priors,
+   pose overlays) under OUT/run/report/.
 """
 
 from __future__ import annotations
@@ -18,20 +20,27 @@ from torchtrack.cli import main as cli
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="demo_out", help="output folder")
-    ap.add_argument("--segments", default="walk:90,walk2jog:30,jog:90,balance:150",
+    ap.add_argument("--segments", default="walk:100,walk2jog:30,jog:100,balance:70",
                     help="segment lengths of the short S4-synth")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--iterations", type=int, default=3)
     args = ap.parse_args()
     out = Path(args.out)
-    data = out / "s4_short"
+    data, run = out / "s4_short", out / "run"
     t0 = time.perf_counter()
-    rc = cli(["synth", "--out", str(data), "--segments", args.segments, "--seed", str(args.seed), "--overwrite"])
-    if rc:
-        return rc
-    rc = cli(["sheet", str(data), "--out", str(out / "contact_sheet.png")])
-    if rc:
-        return rc
-    print(f"demo done in {time.perf_counter() - t0:.0f} s: look at {out / 'contact_sheet.png'}")
+    steps = [
+        ["synth", "--out", str(data), "--segments", args.segments, "--seed", str(args.seed), "--overwrite"],
+        ["sheet", str(data), "--out", str(out / "contact_sheet.png")],
+        ["track", str(data), "--out", str(run), "--iterations", str(args.iterations)],
+        ["report", str(run)],
+    ]
+    for step in steps:
+        print(f"\n$ torchtrack {' '.join(step)}", flush=True)
+        rc = cli(step)
+        if rc:
+            return rc
+    print(f"\ndemo done in {time.perf_counter() - t0:.0f} s: look at {out / 'contact_sheet.png'} and "
+          f"{run / 'report'}/; TensorBoard: tensorboard --logdir {run / 'tb'}")
     return 0
 
 

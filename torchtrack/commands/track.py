@@ -21,7 +21,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dataset", metavar="DIR", help="data-set folder (cameras.json, images/, init_pose.json)")
     p.add_argument("--out", required=True, metavar="RUN", help="run folder (created; outputs are replaced)")
     p.add_argument("--iterations", type=int, default=0,
-                   help="prior-stabilised iterations after the initial step (issue 5; only 0 for now)")
+                   help="prior-stabilised iterations after the initial step: classify -> allocate priors -> "
+                        "re-track (Baak et al. 2009, Sects. 3-4); writes RUN/iter<k>/ for each")
+    p.add_argument("--retrieval-config", default=None, help="TOML (default: configs/retrieval.toml)")
+    p.add_argument("--priors-config", default=None, help="TOML (default: configs/priors.toml)")
+    p.add_argument("--templates", default=None, help="template database (default: assets/templates.json)")
     p.add_argument("--config", default=None, help="TOML config (default: configs/track.toml)")
     p.add_argument("--frames", default=None, metavar="A:B",
                    help="write frames A..B-1 (tracking always starts at frame 0, whose pose is the given one)")
@@ -63,10 +67,10 @@ def run(args: argparse.Namespace) -> int:
     from torchtrack.rig import Rig
     from torchtrack.tracking.tracker import Tracker, config_from_dict
 
-    if args.iterations != 0:
-        raise InputError("--iterations", str(args.iterations),
-                         "only the initial step (--iterations 0) exists so far; the prior-stabilised "
-                         "iterations are issue 5")
+    if args.iterations > 0:
+        return _run_iterations(args)
+    if args.iterations < 0:
+        raise InputError("--iterations", str(args.iterations), "must be 0 or more")
     if args.threads < 1:
         raise InputError("--threads", str(args.threads), "must be at least 1")
     torch.set_num_threads(args.threads)
@@ -158,4 +162,31 @@ def run(args: argparse.Namespace) -> int:
                                  "timing": timing, "config": cfg})
         print(f"HumanEva error: mean {score['mean_mm']:.1f} mm, std {score['std_mm']:.1f} mm, "
               f"max {score['max_mm']:.1f} mm over {len(errors)} frames; wrote {path}")
+    return 0
+
+
+def _run_iterations(args: argparse.Namespace) -> int:
+    """``--iterations N``: the whole loop of ``torchtrack.pipeline.run_pipeline``; ``--set`` keys are routed by
+    their first part: ``track.``/``retrieval.``/``priors.`` prefixes pick the config (default: track)."""
+    from torchtrack.core import InputError, apply_overrides, load_config
+    from torchtrack.data import load_dataset
+    from torchtrack.pipeline import run_pipeline
+
+    if args.threads < 1:
+        raise InputError("--threads", str(args.threads), "must be at least 1")
+    sets = {"track": [], "retrieval": [], "priors": []}
+    for item in args.set:
+        head, _, rest = item.partition(".")
+        if head in sets and rest:
+            sets[head].append(rest)
+        else:
+            sets["track"].append(item)
+    track_cfg = apply_overrides(load_config(args.config, "track.toml"), sets["track"])
+    retrieval_cfg = apply_overrides(load_config(args.retrieval_config, "retrieval.toml"), sets["retrieval"])
+    prior_cfg = apply_overrides(load_config(args.priors_config, "priors.toml"), sets["priors"])
+    n = load_dataset(args.dataset).n_frames
+    frames = parse_frames(args.frames, n)
+    run_pipeline(args.dataset, args.out, iterations=args.iterations, track_cfg=track_cfg,
+                 retrieval_cfg=retrieval_cfg, prior_cfg=prior_cfg, frames=frames, progress=not args.no_progress,
+                 tensorboard=not args.no_tb, threads=args.threads, templates=args.templates)
     return 0

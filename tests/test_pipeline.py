@@ -1,0 +1,77 @@
+"""The iterative loop (track -> classify -> allocate -> re-track) on a tiny S4-synth: the files of every
+iteration, and priors/poses that do not depend on the ground truth being present."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from torchtrack.core import apply_overrides, load_config
+from torchtrack.pipeline import run_pipeline
+from torchtrack.synth.generate import synthesize
+
+W, H = 200, 150
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipe")
+    cfg = apply_overrides(load_config(None, "s4_synth.toml"), [
+        "segments='walk:140,balance:10'", f"cameras.width={W}", f"cameras.height={H}",
+        f"cameras.focal_px={1050.0 * W / 656}", "checks.measure_every=10", "checks.height_span=[0.0, 1.0]",
+        "checks.bhattacharyya=[0.0, 1.0]"])
+    synthesize(root / "data", cfg, progress=False)
+    s = W / 656
+    track = apply_overrides(load_config(None, "track.toml"), [
+        "tracker.correspondence_iters=2", "region.scales=[4, 2]", f"region.sigmas=[{15 * s}, {5 * s}]",
+        "region.roi_margin=40", "colour.bg_band_px=12"])
+    return root, track
+
+
+def _run(data, out, track, iterations=1):
+    return run_pipeline(data, out, iterations=iterations, track_cfg=track,
+                        retrieval_cfg=load_config(None, "retrieval.toml"), prior_cfg=load_config(None, "priors.toml"),
+                        progress=False, tensorboard=False)
+
+
+@pytest.fixture(scope="module")
+def runs(tiny, tmp_path_factory):
+    """One iteration on the data set, and on a copy of it without groundtruth.npz."""
+    root, track = tiny
+    out = tmp_path_factory.mktemp("runs")
+    blind = out / "blind_data"
+    shutil.copytree(root / "data", blind)
+    (blind / "groundtruth.npz").unlink()
+    return (_run(root / "data", out / "a", track), out / "a"), (_run(blind, out / "b", track), out / "b")
+
+
+def test_iteration_outputs(runs):
+    (doc, run), _ = runs
+    for k in (0, 1):
+        pz = np.load(run / f"iter{k}" / "poses.npz")
+        assert pz["pose"].shape == (150, 34) and np.isfinite(pz["pose"]).all()
+        assert np.load(run / f"iter{k}" / "markers.npz")["markers"].shape == (150, 15, 3)
+    assert not (run / "iter0" / "priors.json").exists()
+    cls = json.loads((run / "iter1" / "classification.json").read_text())
+    priors = json.loads((run / "iter1" / "priors.json").read_text())
+    assert cls["n_frames"] == 150 and "hits" in cls
+    assert priors["n_priors"] == len(priors["priors"])
+    if cls["hits"]:  # every tracking prior lies inside the frames of the hit it came from
+        for p in priors["priors"]:
+            assert p["source"]["start"] <= p["start"] <= p["end"] <= p["source"]["end"] or p["kind"] == "pose"
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert [r["iteration"] for r in metrics["iterations"]] == [0, 1] == [r["iteration"] for r in doc["iterations"]]
+    for r in metrics["iterations"]:
+        assert len(r["per_frame_mm"]) == 150 and r["max_mm"] >= r["mean_mm"] > 0
+    t = metrics["timing"]["iterations"][1]
+    assert {"classify_ms", "allocate_ms", "track_s", "hits", "priors"} <= set(t)
+
+
+def test_priors_do_not_depend_on_ground_truth(runs):
+    """The same data set without groundtruth.npz gives the same poses, classification and priors."""
+    (_, a), (doc, b) = runs
+    assert doc["iterations"] == []  # nothing scored without ground truth
+    for name, key in (("iter1/priors.json", "priors"), ("iter1/classification.json", "hits")):
+        assert json.loads((a / name).read_text())[key] == json.loads((b / name).read_text())[key]
+    np.testing.assert_array_equal(np.load(a / "iter1/poses.npz")["pose"], np.load(b / "iter1/poses.npz")["pose"])

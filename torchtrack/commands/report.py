@@ -1,0 +1,91 @@
+"""Print the paper's Table 1 for one run (or two: without and with noise, side by side) and write the figures:
+the per-frame error of each iteration (Fig. 11), Δ^min with the hits for the first and the last iteration's
+poses (Fig. 9) with the priors allocated from them, and pose overlays on the images (Figs. 10, 12)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("runs", nargs="+", metavar="RUN", help="one or two run folders (e.g. RUN RUN_NOISE)")
+    p.add_argument("--names", default=None, help="comma-separated column names (default: the folder names)")
+    p.add_argument("--out", default=None, help="figure folder (default: RUN/report for each run)")
+    p.add_argument("--frames", default=None, help="comma-separated frames for the overlays (default: the worst "
+                                                  "initial-step frame of each segment)")
+    p.add_argument("--templates", default=None, help="template database (default: assets/templates.json)")
+    p.add_argument("--tau", type=float, default=None, help="τ for the Fig. 9 plots (default: the run's)")
+    p.add_argument("--no-figures", action="store_true", help="only print the table")
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+
+    from torchtrack.core import InputError
+    from torchtrack.report.table import load_metrics, plot_errors, plot_priors, table1
+
+    if len(args.runs) > 2:
+        raise InputError("RUN", " ".join(args.runs), "give one or two runs")
+    docs = [load_metrics(r) for r in args.runs]
+    names = args.names.split(",") if args.names else [Path(r).name for r in args.runs]
+    if len(names) != len(docs):
+        raise InputError("--names", args.names, f"expected {len(docs)} names")
+    print(table1(list(zip(names, docs))))
+    if args.no_figures:
+        return 0
+    from torchtrack.data import load_dataset, load_groundtruth
+    from torchtrack.pipeline import classify_poses
+    from torchtrack.report.sheet import contact_sheet
+    from torchtrack.retrieval.database import load_database
+    from torchtrack.retrieval.io import plot_fig9
+    from torchtrack.rig import Rig
+
+    rig = Rig.load()
+    db = load_database(args.templates)
+    for run_dir, doc, name in zip(args.runs, docs, names):
+        run_dir = Path(run_dir)
+        out = Path(args.out) / name if args.out else run_dir / "report"
+        data_dir = doc.get("dataset")
+        labels = None
+        if data_dir and Path(data_dir).is_dir():
+            gt = load_groundtruth(data_dir)
+            labels = list(gt.labels)
+        written = [plot_errors(doc, out / "fig11_error_per_frame.png", labels, title=f"{name}: error per frame")]
+        its = sorted(r["iteration"] for r in doc["iterations"])
+        tau = args.tau or doc.get("config", {}).get("retrieval", {}).get("classify", {}).get("tau", 0.07)
+        poses = {}
+        for k in dict.fromkeys([its[0], its[-1]]):
+            pz = np.load(run_dir / f"iter{k}" / "poses.npz")
+            poses[k] = torch.as_tensor(pz["pose"])
+            cls = classify_poses(rig, poses[k], float(pz["fps"]), db, float(tau))
+            written.append(plot_fig9(out / f"fig9_iter{k}.png", cls, np.asarray(labels) if labels else None,
+                                     title=f"{name}: Δ^min of iteration {k}'s poses ({len(cls.hits)} hits, τ={tau})"))
+            nxt = run_dir / f"iter{k + 1}" / "priors.json"
+            if nxt.is_file():
+                written.append(plot_priors(nxt, out / f"priors_from_iter{k}.png", poses[k].shape[0], labels,
+                                           title=f"{name}: priors allocated from iteration {k} (used by {k + 1})"))
+        if data_dir and Path(data_dir).is_dir():
+            ds = load_dataset(data_dir)
+            first = doc["iterations"][0]
+            frames = ([int(f) for f in args.frames.split(",")] if args.frames
+                      else _worst_frames(first["per_frame_mm"], labels, first.get("frames", [0])[0]))
+            overlay = {f"iteration {k}": rig.markers(poses[k].float()).double().numpy() for k in poses}
+            written.append(contact_sheet(ds, gt.markers.numpy(), list(gt.marker_names), np.asarray(labels), frames,
+                                         out / "fig10_overlays.png", scale=0.4, overlay=overlay))
+            ds.close()
+        for p in written:
+            print(f"  wrote {p}")
+    return 0
+
+
+def _worst_frames(per_frame, labels, first: int) -> list[int]:
+    """The frame of largest initial-step error in each labelled segment (data-set frame numbers)."""
+    import numpy as np
+
+    e = np.asarray(per_frame)
+    if labels is None:
+        return [first + int(e.argmax())]
+    lab = np.asarray(labels[first:first + e.size])
+    return [first + int(np.flatnonzero(lab == k)[e[lab == k].argmax()]) for k in dict.fromkeys(lab.tolist())]

@@ -1,0 +1,254 @@
+"""The iterative loop of Baak et al. 2009 (Sects. 3 and 4): track → classify → allocate priors → re-track.
+
+Iteration 0 is the initial step (region-based tracking without priors). Each later iteration k classifies
+the poses of iteration k−1 with the motion templates (subsequence DTW, retrieval.md §5), allocates the MT priors
+of the hits as constraint specs (tracking priors along the DTW paths, MT-mediated pose priors; §6) and tracks
+the whole sequence again from the given first-frame pose with the specs active at each frame added to the
+solver as soft-constraint modalities (Sect. 4). Nothing here reads ground truth except to *score* a pass
+(``gt_markers``), which never reaches the tracker, the classification or the priors.
+
+Outputs per iteration in ``RUN/iter<k>/``: poses.npz, markers.npz and, for k ≥ 1, classification.json (+ .npz)
+of the poses the priors were allocated from, and priors.json.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from torchtrack.core import atomic_save_npz
+from torchtrack.priors import active_specs, allocate_priors, save_priors
+from torchtrack.retrieval.classify import Classification, classify_features
+from torchtrack.retrieval.features import compute_features_from_poses
+from torchtrack.retrieval.io import write_classification
+from torchtrack.retrieval.priors import transfer_all_priors
+from torchtrack.retrieval.threads import intra_op_threads
+from torchtrack.tracking.modalities.priors import build_prior_modality, safeguard_priors
+from torchtrack.tracking.tracker import Tracker
+
+
+@dataclass
+class PassResult:
+    """One tracking pass over frames 0..T−1.
+
+    Attributes: pose (T, P) float64, markers (T, 15, 3) float64, per-frame error in mm (T,) or None,
+    ms / lm_iterations per tracked frame (frame 0 is given), prior_count (T,) active priors per frame.
+    """
+
+    pose: torch.Tensor
+    markers: torch.Tensor
+    error_mm: Optional[np.ndarray]
+    ms: list[float] = field(default_factory=list)
+    lm_iterations: list[int] = field(default_factory=list)
+    prior_count: Optional[np.ndarray] = None
+
+
+def prior_modalities(specs, frame: int, rig, tracker: Tracker, prior_cfg: dict, fps: float) -> list:
+    """The soft-constraint modalities of the priors active at ``frame`` (paper Sect. 4), safeguarded when the
+    config says so. The "moves to front" priors take the previous frame's tracked pose as their reference."""
+    mods = []
+    for spec in active_specs(specs, frame):
+        kind = spec.kind
+        mods.append(build_prior_modality(rig, **spec.modality_args(frame), previous_pose=tracker.history[-1],
+                                         dt=1.0 / fps, options=prior_cfg["modalities"][kind]))
+    guard = dict(prior_cfg.get("safeguard", {}))
+    if mods and guard.pop("enabled", False):
+        mods = safeguard_priors(mods, tracker.region, tikhonov=tracker.tikhonov, **guard)
+    return mods
+
+
+def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[dict] = None,
+               gt_markers: Optional[torch.Tensor] = None, board=None, progress: bool = True,
+               desc: str = "track") -> PassResult:
+    """Track every frame of ``dataset`` from its given first-frame pose, with the priors in ``specs`` (a list of
+    ``PriorSpec``; none for the initial step) added per frame as modalities.
+
+    Args:
+        dataset: ``torchtrack.data.Dataset``.  rig: the nominal ``Rig``.
+        configs: (TrackerConfig, RegionConfig, ColourConfig).
+        gt_markers: (T, 15, 3) in the rig's marker order, only to score and show progress.
+        board: optional ``report.tb.TrackingBoard``-like object with ``frame(t, info, err)``.
+    """
+    tcfg, rcfg, ccfg = configs
+    tracker = Tracker(rig, dataset.cameras, tcfg, rcfg, ccfg)
+    T = dataset.n_frames
+    poses, errors, counts = [], [], np.zeros(T, dtype=np.int64)
+    result = PassResult(pose=torch.empty(0), markers=torch.empty(0), error_mm=None)
+    bar = tqdm(total=T, desc=desc, unit="frame", disable=not progress)
+    try:
+        for t in range(T):
+            images = dataset.frames(t)[None]                          # (1, C, H, W, 3)
+            if t == 0:
+                pose = tracker.start(dataset.init_pose[None], images)
+                info = None
+            else:
+                mods = prior_modalities(specs, t, rig, tracker, prior_cfg, dataset.fps) if specs else []
+                counts[t] = len(mods)
+                tracker.modalities = [tracker.region, *mods]
+                pose, info = tracker.step(images)
+                result.ms.append(info.ms)
+                result.lm_iterations.append(int(info.lm_iterations[0]))
+            poses.append(pose[0].double())
+            post = {}
+            if gt_markers is not None:
+                err = float((rig.markers(pose[0]).double() - gt_markers[t].double()).norm(dim=-1).mean() * 1000)
+                errors.append(err)
+                post = {"err_mm": f"{err:.0f}", "mean_mm": f"{np.mean(errors):.1f}"}
+            if board is not None and info is not None:
+                board.frame(t, info, errors[-1] if errors else None)
+            bar.set_postfix(post, refresh=False)
+            bar.update(1)
+    finally:
+        bar.close()
+    result.pose = torch.stack(poses)
+    result.markers = rig.markers(result.pose.float()).double()
+    result.error_mm = np.asarray(errors) if errors else None
+    result.prior_count = counts
+    return result
+
+
+def classify_poses(rig, pose: torch.Tensor, fps: float, database, tau: float) -> Classification:
+    """MT classification (retrieval.md §5) of tracked poses (T, P) through the nominal rig's points."""
+    with intra_op_threads(1):
+        features = compute_features_from_poses(rig, pose.double()[None], fps)[0]
+    return classify_features(database.templates, features, fps, tau)
+
+
+def save_pass(it_dir: Path, rig, res: PassResult, fps: float) -> None:
+    """poses.npz (pose (T, P), param_names, fps, frames) and markers.npz of one pass, written atomically."""
+    frames = np.arange(res.pose.shape[0])
+    atomic_save_npz(it_dir / "poses.npz", pose=res.pose.numpy(), param_names=np.array(rig.param_names),
+                    fps=np.float64(fps), frames=frames)
+    atomic_save_npz(it_dir / "markers.npz", markers=res.markers.numpy(), marker_names=np.array(rig.marker_names),
+                    frames=frames)
+
+
+def allocate_for_iteration(it_dir: Path, rig, previous: torch.Tensor, fps: float, database, tau: float,
+                           prior_cfg: dict, iteration: int) -> tuple[list, Classification, dict]:
+    """Classify the previous pass and allocate its priors; writes classification.json/.npz and priors.json.
+    Returns (specs, classification, timing in ms)."""
+    t0 = time.perf_counter()
+    cls = classify_poses(rig, previous, fps, database, tau)
+    t1 = time.perf_counter()
+    specs = allocate_priors(cls, database, fps, previous, prior_cfg, param_names=rig.param_names)
+    t2 = time.perf_counter()
+    write_classification(it_dir / "classification", cls, {"iteration": iteration, "source": "previous pass"},
+                         transfer_all_priors(cls.hits, database.templates))
+    save_priors(it_dir / "priors.json", specs, {"fps": fps, "tau": tau, "iteration": iteration})
+    return specs, cls, {"classify_ms": 1000 * (t1 - t0), "allocate_ms": 1000 * (t2 - t1)}
+
+
+def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, track_cfg: dict,
+                 retrieval_cfg: dict, prior_cfg: dict, frames: Optional[tuple[int, int]] = None,
+                 progress: bool = True, tensorboard: bool = True, threads: int = 1, templates=None) -> dict:
+    """Iteration 0 (the initial step) and ``iterations`` prior-stabilised iterations on a data set.
+
+    Writes ``RUN/iter<k>/`` for every pass and rewrites ``RUN/metrics.json`` after each pass (atomically), so a
+    crash or Ctrl-C keeps the finished iterations. Tracking always runs from frame 0 (the given pose) to
+    ``frames[1]``; ``frames[0]`` only limits what is scored. Returns the metrics document.
+    """
+    from torchtrack.core import InputError, atomic_write_json
+    from torchtrack.data import GROUNDTRUTH_FILE, load_dataset, load_groundtruth
+    from torchtrack.report.metrics import error_by_segment, summarize
+    from torchtrack.report.tb import TrackingBoard
+    from torchtrack.retrieval.database import load_database
+    from torchtrack.rig import Rig
+    from torchtrack.tracking.tracker import config_from_dict
+
+    if iterations < 0:
+        raise InputError("--iterations", str(iterations), "must be 0 or more")
+    try:
+        configs = config_from_dict(track_cfg)
+    except (ValueError, TypeError) as e:
+        raise InputError("configs/track.toml", None, str(e)) from None
+    torch.set_num_threads(threads)
+    out = Path(out)
+    rig = Rig.load()
+    ds = load_dataset(dataset_dir, param_names=rig.param_names)
+    first, stop = frames if frames is not None else (0, ds.n_frames)
+    gt_markers, labels = None, None
+    if (Path(dataset_dir) / GROUNDTRUTH_FILE).is_file():  # for scoring only: never reaches the tracker
+        gt = load_groundtruth(dataset_dir)
+        names = list(gt.marker_names)
+        gt_markers = gt.markers[:stop, [names.index(n) for n in rig.marker_names]]
+        labels = list(gt.labels)[:stop]
+    view = _FirstFrames(ds, stop)
+    database = load_database(templates) if iterations else None
+    tau = float(retrieval_cfg["classify"]["tau"])
+    doc = {"dataset": str(Path(dataset_dir).resolve()), "iterations": [],
+           "timing": {"threads": threads, "iterations": []},
+           "config": {"track": track_cfg, "retrieval": retrieval_cfg, "priors": prior_cfg}}
+    previous = None
+    t_all = time.perf_counter()
+    try:
+        for k in range(iterations + 1):
+            it_dir = out / f"iter{k}"
+            it_dir.mkdir(parents=True, exist_ok=True)
+            timing = {"iteration": k}
+            specs = None
+            if k > 0:
+                specs, cls, tm = allocate_for_iteration(it_dir, rig, previous.pose, ds.fps, database, tau,
+                                                        prior_cfg, k)
+                timing.update(tm, hits=len(cls.hits), priors=len(specs))
+            board = TrackingBoard(out / "tb" / f"iter{k}", enabled=tensorboard)
+            t0 = time.perf_counter()
+            try:
+                res = track_pass(view, rig, configs, specs=specs, prior_cfg=prior_cfg, gt_markers=gt_markers,
+                                 board=board, progress=progress, desc=f"iter {k}")
+            finally:
+                board.close()
+            timing["track_s"] = time.perf_counter() - t0
+            timing["track_ms_per_frame"] = float(np.mean(res.ms)) if res.ms else None
+            timing["lm_iterations_per_frame"] = float(np.mean(res.lm_iterations)) if res.lm_iterations else None
+            save_pass(it_dir, rig, res, ds.fps)
+            if res.error_mm is not None:
+                row = {"iteration": k, **summarize(res.error_mm[first:stop]), "frames": [first, stop],
+                       "by_segment": error_by_segment(res.error_mm[first:stop], labels[first:stop])}
+                doc["iterations"].append(row)
+                print(f"iteration {k}: mean {row['mean_mm']:.1f} mm, std {row['std_mm']:.1f} mm, "
+                      f"max {row['max_mm']:.1f} mm over frames {first}..{stop - 1}")
+            doc["timing"]["iterations"].append(timing)
+            doc["timing"]["track_ms_per_frame"] = doc["timing"]["iterations"][0]["track_ms_per_frame"]
+            doc["timing"]["total_s"] = time.perf_counter() - t_all
+            atomic_write_json(out / "metrics.json", doc)
+            if tensorboard:
+                _log_iteration(out / "tb", k, doc["iterations"][-1] if res.error_mm is not None else None,
+                               cls if k > 0 else None)
+            previous = res
+    finally:
+        ds.close()
+    return doc
+
+
+class _FirstFrames:
+    """The first ``n`` frames of a data set (tracking always starts at the given frame 0)."""
+
+    def __init__(self, ds, n: int):
+        self.ds, self.n_frames = ds, n
+        self.cameras, self.fps, self.init_pose = ds.cameras, ds.fps, ds.init_pose
+
+    def frames(self, t: int):
+        return self.ds.frames(t)
+
+
+def _log_iteration(tb_dir: Path, k: int, row: Optional[dict], cls: Optional[Classification]) -> None:
+    """Per-iteration TensorBoard scalars (mean/σ/max error) and the hits of the classification as text."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    w = SummaryWriter(log_dir=str(tb_dir / "summary"))
+    try:
+        if row is not None:
+            for key in ("mean_mm", "std_mm", "max_mm"):
+                w.add_scalar(f"iteration/{key}", row[key], k)
+        if cls is not None:
+            lines = [f"| {h.class_name} | {h.start} | {h.end} | {h.cost:.3f} |" for h in cls.hits]
+            w.add_text("classification/hits", "| class | start | end | cost |\n|---|---|---|---|\n" + "\n".join(lines), k)
+            w.add_scalar("iteration/hits", len(cls.hits), k)
+    finally:
+        w.close()

@@ -1,0 +1,131 @@
+"""Table 1 of Baak et al. 2009 and the figures of a run (Figs. 9-12): per-frame error of each iteration,
+Δ^min with the hits and the allocated priors, and pose overlays on the images."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+from torchtrack.core import InputError, atomic_write_bytes
+
+PAPER = {  # Table 1 of the paper (HumanEva-II S4), mean / σ / max mm
+    "no noise": {0: (79.1, 26.2, 165.9), 1: (51.8, 18.5, 134.1), 3: (47.9, 12.8, 105.8)},
+    "noise 40": {0: (75.2, 28.2, 184.0), 1: (65.0, 24.2, 144.4), 3: (51.0, 15.5, 139.0)},
+}
+
+
+def load_metrics(run: str | Path) -> dict:
+    path = Path(run) / "metrics.json"
+    if not path.is_file():
+        raise InputError(str(path), None, "not found: is this a tracking run folder?")
+    try:
+        doc = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise InputError(str(path), None, f"not valid JSON: {e}") from None
+    if not doc.get("iterations"):
+        raise InputError(str(path), "iterations", "no scored iteration (was the data set without ground truth?)")
+    return doc
+
+
+def table1(runs: Sequence[tuple[str, dict]]) -> str:
+    """The paper's Table 1 layout: rows initial step / iteration 1 / last iteration, mean / σ / max mm, one
+    column block per run (e.g. without and with noise)."""
+    rows = sorted({r["iteration"] for _, doc in runs for r in doc["iterations"]})
+    pick = [k for k in (0, 1) if k in rows] + ([rows[-1]] if rows and rows[-1] > 1 else [])
+    head = f"{'':<16}" + "".join(f"| {name:^26} " for name, _ in runs)
+    sub = f"{'':<16}" + "".join(f"| {'mean':>8}{'σ':>8}{'max':>9} " for _ in runs)
+    lines = [head, sub, "-" * len(sub)]
+    for k in pick:
+        label = "initial step" if k == 0 else f"iteration {k}"
+        cells = []
+        for _, doc in runs:
+            r = next((r for r in doc["iterations"] if r["iteration"] == k), None)
+            cells.append(f"| {r['mean_mm']:8.1f}{r['std_mm']:8.1f}{r['max_mm']:9.1f} " if r else f"| {'–':>25} ")
+        lines.append(f"{label:<16}" + "".join(cells))
+    base = [next(r for r in doc["iterations"] if r["iteration"] == 0)["mean_mm"] for _, doc in runs]
+    last = [next(r for r in doc["iterations"] if r["iteration"] == pick[-1])["mean_mm"] for _, doc in runs]
+    lines.append(f"{'last / initial':<16}" + "".join(f"| {b and l / b:25.2f} " for b, l in zip(base, last)))
+    return "\n".join(lines)
+
+
+def _fig_bytes(fig) -> bytes:
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def plot_errors(doc: dict, path: str | Path, labels: Optional[Sequence[str]] = None, title: str = "") -> Path:
+    """Paper Fig. 11: the per-frame error (mm) of every iteration, segments shaded."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(12, 3.8), dpi=110)
+    first = doc["iterations"][0].get("frames", [0])[0]
+    if labels is not None:
+        _shade_segments(ax, labels, first)
+    for r in doc["iterations"]:
+        e = np.asarray(r["per_frame_mm"])
+        ax.plot(first + np.arange(e.size), e, lw=0.9,
+                label=f"{'initial' if r['iteration'] == 0 else 'iteration %d' % r['iteration']}: "
+                      f"{r['mean_mm']:.1f} mm")
+    ax.set_xlabel("frame")
+    ax.set_ylabel("error (mm)")
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=8, loc="upper left")
+    ax.set_title(title or "HumanEva error per frame (mean over 15 markers)")
+    fig.tight_layout()
+    return atomic_write_bytes(path, _fig_bytes(fig))
+
+
+def _shade_segments(ax, labels: Sequence[str], first: int = 0) -> None:
+    lab = list(labels)
+    start = 0
+    for t in range(1, len(lab) + 1):
+        if t == len(lab) or lab[t] != lab[start]:
+            if start >= first:
+                ax.axvspan(start, t, color={"walk": "#f0f0ff", "walk2jog": "#fff0e0", "jog": "#ffe8e8"}
+                           .get(lab[start], "#f0fff0"), lw=0, zorder=0)
+                ax.text((start + t) / 2, 0.98, lab[start], transform=ax.get_xaxis_transform(), ha="center",
+                        va="top", fontsize=7, color="0.4")
+            start = t
+
+
+KIND_ROWS = ["foot_on_ground", "foot_to_front", "hand_to_front", "elbow_bent", "pose"]
+
+
+def plot_priors(priors_json: str | Path, path: str | Path, n_frames: int, labels: Optional[Sequence[str]] = None,
+                title: str = "") -> Path:
+    """The allocated priors of one iteration as bars over the frames (one lane per kind and side),
+    opacity = confidence."""
+    doc = json.loads(Path(priors_json).read_text())
+    specs = doc["priors"] if isinstance(doc, dict) else doc
+    plt = _plt()
+    lanes = [(k, s) for k in KIND_ROWS for s in (("left", "right") if k != "pose" else ("both",))]
+    fig, ax = plt.subplots(figsize=(12, 3.4), dpi=110)
+    if labels is not None:
+        _shade_segments(ax, labels)
+    for p in specs:
+        if (p["kind"], p["side"]) not in lanes:
+            continue
+        y = lanes.index((p["kind"], p["side"]))
+        ax.barh(y, p["end"] - p["start"] + 1, left=p["start"], height=0.7,
+                color="#1f77b4" if p["side"] != "left" else "#d62728", alpha=0.25 + 0.75 * p["confidence"], lw=0)
+    ax.set_yticks(range(len(lanes)), [f"{k} {s}" for k, s in lanes], fontsize=7)
+    ax.set_xlim(0, n_frames)
+    ax.invert_yaxis()
+    ax.set_xlabel("frame")
+    ax.set_title(title or "allocated priors")
+    fig.tight_layout()
+    return atomic_write_bytes(path, _fig_bytes(fig))
