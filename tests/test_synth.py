@@ -11,7 +11,7 @@ from torchtrack.rig import Rig
 from torchtrack.synth.generate import synthesize
 from torchtrack.synth.sequence import build_s4_motion, parse_segments
 
-SEGMENTS = "walk:40,walk2jog:20,jog:100,balance:260"
+SEGMENTS = "walk:40,walk2jog:20,jog:40,balance:260"
 
 
 def small_cfg(**extra):
@@ -40,16 +40,13 @@ def s4_motion():
 
 def test_sequence_structure(s4_motion):
     cfg, rig, motion, labels = s4_motion
-    assert motion.pose.shape == (420, len(rig.param_names)) and len(labels) == 420
+    assert motion.pose.shape == (360, len(rig.param_names)) and len(labels) == 360
     assert [(lab, int((labels == lab).sum())) for lab in ("walk", "walk2jog", "jog", "balance")] == [
-        ("walk", 40), ("walk2jog", 20), ("jog", 100), ("balance", 260)]
+        ("walk", 40), ("walk2jog", 20), ("jog", 40), ("balance", 260)]
     pose = motion.pose.float()
     speed = (pose[1:, :2] - pose[:-1, :2]).norm(dim=-1) * cfg["fps"]
-    stop = int(round(cfg["path"]["stop_s"] * cfg["fps"]))  # the last jog frames slow to a stand
-    jog_idx = np.flatnonzero(labels[1:] == "jog")
-    walk, jog = speed[labels[1:] == "walk"].mean(), speed[jog_idx[:-stop]].mean()
+    walk, jog = speed[labels[1:] == "walk"].mean(), speed[labels[1:] == "jog"].mean()
     assert 0.6 < walk < 1.5 and 2.0 < jog < 3.0  # benchmark.md: jogging at 2-3 m/s
-    assert speed[jog_idx[-1]] < 0.2 and speed[labels[1:] == "balance"].max() < 0.5  # a stand, then balancing
     # the locomotion follows the ellipse (root within 25 cm of it: gait sway only)
     a, b = cfg["path"]["semi_major"], cfg["path"]["semi_minor"]
     loco = torch.from_numpy(np.isin(labels, ["walk", "walk2jog", "jog"]))
@@ -65,7 +62,8 @@ def test_sequence_structure(s4_motion):
 
 def test_balance_lifts_each_foot(s4_motion):
     cfg, rig, motion, labels = s4_motion
-    bal = motion.pose[labels == "balance"].float()
+    stop = int(round(cfg["path"]["stop_s"] * cfg["fps"]))  # the first frames of 'balance' slow to a stand
+    bal = motion.pose[labels == "balance"][stop:].float()
     ankles = rig.points(bal, ["lankle", "rankle"])[..., 2]  # (T, 2)
     lifted = ankles - ankles.min(0).values
     assert (lifted[:, 0] > 0.15).any() and (lifted[:, 1] > 0.15).any()

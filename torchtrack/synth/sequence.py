@@ -198,8 +198,11 @@ def build_s4_motion(cfg: dict, rig: Rig, rng: np.random.Generator) -> tuple[Moti
     path = cfg["path"]
     names = rig.param_names
     n_walk, n_w2j, n_jog, n_bal = (segs.get(k, 0) for k in LABELS)
+    stop = int(round(path["stop_s"] * fps)) if n_bal else 0
+    stop = min(stop, n_bal)
     pieces: list[torch.Tensor] = []
     labels: list[str] = []
+    last = None
 
     if n_walk:
         clip = path["walk_clips"][int(rng.integers(len(path["walk_clips"])))]
@@ -208,8 +211,9 @@ def build_s4_motion(cfg: dict, rig: Rig, rng: np.random.Generator) -> tuple[Moti
         walk = tile_cycles(walk_cycle, n_cycles).resample(fps).pose
         pieces.append(walk[:n_walk])
         labels += ["walk"] * n_walk
+        last = walk[n_walk - 1]
     if n_jog:
-        jog = _scaled_jog(names, fps, float(path["jog_speed"]), n_jog + n_w2j + 80).pose
+        jog = _scaled_jog(names, fps, float(path["jog_speed"]), n_jog + n_w2j + stop + 80).pose
         offset = 0
         if n_walk:
             period = int(round(load_deepmimic("humanoid3d_run").duration / 0.85 * fps))
@@ -217,27 +221,31 @@ def build_s4_motion(cfg: dict, rig: Rig, rng: np.random.Generator) -> tuple[Moti
         jog = jog[offset:]
         if n_w2j:
             a = walk[n_walk:n_walk + n_w2j]
-            pieces.append(_crossfade(a, _attach(a[0], jog[:n_w2j])))
+            bpart = _attach(a[0], jog[:n_w2j])
+            pieces.append(_crossfade(a, bpart))
             labels += ["walk2jog"] * n_w2j
             jog = jog[n_w2j:]
-        jog = _attach(pieces[-1][-1], jog) if pieces else jog
+        start = pieces[-1][-1] if pieces else jog[0]
+        jog = _attach(start, jog) if pieces else jog
         pieces.append(jog[:n_jog])
         labels += ["jog"] * n_jog
+        last = jog[n_jog - 1]
+        tail = jog[n_jog:n_jog + stop]
+    elif n_walk:
+        tail = walk[n_walk:n_walk + stop]
+    else:
+        tail = None
+    if stop and tail is not None and len(tail) == stop:
+        still = _attach(last, standing_pose(rig, tail[0]).expand(stop, -1).clone())
+        pieces.append(_crossfade(_attach(last, tail), still))
+        labels += ["balance"] * stop
     if not pieces:
         raise InputError("--segments", cfg["segments"], "no walking or jogging segment to build on")
-    # Before balancing, the last gait slows to a stand over its final `stop` frames (still labelled as that
-    # gait: they are its decelerating steps), so the balance segment holds only standing and balancing.
-    stop = min(int(round(path["stop_s"] * fps)), len(pieces[-1]) - 1) if n_bal else 0
-    if stop > 0:
-        gait = pieces[-1]
-        tail = gait[-stop:]
-        still = _attach(gait[-stop - 1], standing_pose(rig, tail[0]).expand(stop, -1).clone())
-        pieces[-1] = torch.cat([gait[:-stop], _crossfade(tail, still)])
     loco = Motion(pose=_above_floor(rig, torch.cat(pieces)), fps=fps, param_names=names)
     loco = bend_onto_ellipse(loco, float(path["semi_major"]), float(path["semi_minor"]))
     pose = loco.pose
-    if n_bal:
-        bal = balance_motion(rig, pose[-1], n_bal, fps, cfg, rng)
+    if n_bal - stop > 0:
+        bal = balance_motion(rig, pose[-1], n_bal - stop, fps, cfg, rng)
         pose = torch.cat([pose, bal])
-        labels += ["balance"] * n_bal
+        labels += ["balance"] * (n_bal - stop)
     return Motion(pose=pose, fps=fps, param_names=names), labels
