@@ -40,7 +40,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from torchtrack.core import InputError, atomic_write_bytes
+from torchtrack.core import InputError, atomic_write_bytes, read_json_object
 from torchtrack.retrieval.classify import Classification, Hit
 from torchtrack.retrieval.priors import transfer_priors
 
@@ -375,13 +375,8 @@ def save_priors(path: str | Path, specs: Sequence[PriorSpec], meta: Optional[dic
 def load_priors(path: str | Path) -> tuple[list[PriorSpec], dict]:
     """Read priors.json -> (specs, meta); InputError naming the file and field on a bad file."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(str(path), None, "priors file not found")
-    try:
-        d = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(str(path), None, f"not valid JSON: {e}") from None
-    if not isinstance(d, dict) or d.get("format") != FORMAT:
+    d = read_json_object(path, "'format' and 'priors'")
+    if d.get("format") != FORMAT:
         raise InputError(str(path), "format", f"expected {FORMAT!r}")
     specs = []
     for i, p in enumerate(d.get("priors", [])):

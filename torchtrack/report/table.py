@@ -10,7 +10,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from torchtrack.core import InputError, atomic_write_bytes
+from torchtrack.core import InputError, atomic_write_bytes, read_json_object
 
 PAPER = {  # Table 1 of the paper (HumanEva-II S4), mean / σ / max mm
     "no noise": {0: (79.1, 26.2, 165.9), 1: (51.8, 18.5, 134.1), 3: (47.9, 12.8, 105.8)},
@@ -20,12 +20,7 @@ PAPER = {  # Table 1 of the paper (HumanEva-II S4), mean / σ / max mm
 
 def load_metrics(run: str | Path) -> dict:
     path = Path(run) / "metrics.json"
-    if not path.is_file():
-        raise InputError(str(path), None, "not found: is this a tracking run folder?")
-    try:
-        doc = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(str(path), None, f"not valid JSON: {e}") from None
+    doc = read_json_object(path, "'iterations' (is this a tracking run folder?)")
     if not doc.get("iterations"):
         raise InputError(str(path), "iterations", "no scored iteration (was the data set without ground truth?)")
     return doc

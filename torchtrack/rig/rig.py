@@ -11,7 +11,6 @@ A point is bound to one link by a local offset: X = R_world_link · local + t_wo
 
 from __future__ import annotations
 
-import json
 import math
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -19,7 +18,7 @@ from pathlib import Path
 import torch
 import pytorch_kinematics as pk
 
-from torchtrack.core import InputError, check_shape
+from torchtrack.core import InputError, check_shape, read_json_object
 from torchtrack.rig.mesh import RigMesh, build_mesh
 
 ASSETS = Path(__file__).resolve().parents[2] / "assets"
@@ -150,12 +149,7 @@ class Rig:
         if not urdf_path.is_file():
             raise InputError(str(urdf_path), None, "URDF file not found")
         text = urdf_path.read_bytes().rstrip(b"\0").decode("utf-8", errors="replace")
-        if not table_path.is_file():
-            raise InputError(str(table_path), None, "rig point/shape table not found")
-        try:
-            tab = json.loads(table_path.read_text())
-        except json.JSONDecodeError as e:
-            raise InputError(str(table_path), None, f"not valid JSON: {e}") from None
+        tab = read_json_object(table_path, "the rig's points, markers and shapes")
         return cls(text, tab, urdf_path=urdf_path, table_path=table_path, dtype=dtype)
 
     def _read_table(self, tab: dict) -> None:
