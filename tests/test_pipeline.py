@@ -75,3 +75,15 @@ def test_priors_do_not_depend_on_ground_truth(runs):
     for name, key in (("iter1/priors.json", "priors"), ("iter1/classification.json", "hits")):
         assert json.loads((a / name).read_text())[key] == json.loads((b / name).read_text())[key]
     np.testing.assert_array_equal(np.load(a / "iter1/poses.npz")["pose"], np.load(b / "iter1/poses.npz")["pose"])
+
+
+def test_reused_initial_step_gives_the_same_iteration(tiny, runs, tmp_path):
+    """An ablation run reusing another run's initial step reproduces that run's iteration 1 exactly."""
+    root, track = tiny
+    (doc_a, a), _ = runs
+    doc = run_pipeline(root / "data", tmp_path / "c", iterations=1, track_cfg=track,
+                       retrieval_cfg=load_config(None, "retrieval.toml"), prior_cfg=load_config(None, "priors.toml"),
+                       progress=False, tensorboard=False, initial=a)
+    assert doc["timing"]["iterations"][0]["reused_from"] == str(a.resolve())
+    assert [r["mean_mm"] for r in doc["iterations"]] == [r["mean_mm"] for r in doc_a["iterations"]]
+    np.testing.assert_array_equal(np.load(tmp_path / "c/iter1/poses.npz")["pose"], np.load(a / "iter1/poses.npz")["pose"])

@@ -129,6 +129,24 @@ def save_pass(it_dir: Path, rig, res: PassResult, fps: float) -> None:
                     frames=frames)
 
 
+def load_pass(it_dir: Path, rig, gt_markers: Optional[torch.Tensor] = None) -> PassResult:
+    """A finished pass from its poses.npz (e.g. a shared initial step), scored like a fresh one."""
+    from torchtrack.core import InputError
+
+    path = Path(it_dir) / "poses.npz"
+    if not path.is_file():
+        raise InputError(str(path), None, "not found (the initial step to reuse)")
+    with np.load(path) as z:
+        if list(z["param_names"]) != list(rig.param_names):
+            raise InputError(str(path), "param_names", "do not match the rig's")
+        pose = torch.as_tensor(z["pose"], dtype=torch.float64)
+    markers = rig.markers(pose.float()).double()
+    err = None
+    if gt_markers is not None:
+        err = ((markers - gt_markers.double()).norm(dim=-1).mean(-1) * 1000).numpy()
+    return PassResult(pose=pose, markers=markers, error_mm=err, prior_count=np.zeros(len(pose), dtype=np.int64))
+
+
 def allocate_for_iteration(it_dir: Path, rig, previous: torch.Tensor, fps: float, database, tau: float,
                            prior_cfg: dict, iteration: int) -> tuple[list, Classification, dict]:
     """Classify the previous pass and allocate its priors; writes classification.json/.npz and priors.json.
@@ -146,12 +164,15 @@ def allocate_for_iteration(it_dir: Path, rig, previous: torch.Tensor, fps: float
 
 def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, track_cfg: dict,
                  retrieval_cfg: dict, prior_cfg: dict, frames: Optional[tuple[int, int]] = None,
-                 progress: bool = True, tensorboard: bool = True, threads: int = 1, templates=None) -> dict:
+                 progress: bool = True, tensorboard: bool = True, threads: int = 1, templates=None,
+                 initial: Optional[str | Path] = None) -> dict:
     """Iteration 0 (the initial step) and ``iterations`` prior-stabilised iterations on a data set.
 
     Writes ``RUN/iter<k>/`` for every pass and rewrites ``RUN/metrics.json`` after each pass (atomically), so a
     crash or Ctrl-C keeps the finished iterations. Tracking always runs from frame 0 (the given pose) to
-    ``frames[1]``; ``frames[0]`` only limits what is scored. Returns the metrics document.
+    ``frames[1]``; ``frames[0]`` only limits what is scored. ``initial``: a run folder whose iteration 0 is
+    reused instead of tracking it again (ablations of the priors share one initial step). Returns the metrics
+    document.
     """
     from torchtrack.core import InputError, atomic_write_json
     from torchtrack.data import GROUNDTRUTH_FILE, load_dataset, load_groundtruth
@@ -196,13 +217,19 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                 specs, cls, tm = allocate_for_iteration(it_dir, rig, previous.pose, ds.fps, database, tau,
                                                         prior_cfg, k)
                 timing.update(tm, hits=len(cls.hits), priors=len(specs))
-            board = TrackingBoard(out / "tb" / f"iter{k}", enabled=tensorboard)
             t0 = time.perf_counter()
-            try:
-                res = track_pass(view, rig, configs, specs=specs, prior_cfg=prior_cfg, gt_markers=gt_markers,
-                                 board=board, progress=progress, desc=f"iter {k}")
-            finally:
-                board.close()
+            if k == 0 and initial is not None:
+                res = load_pass(Path(initial) / "iter0", rig, gt_markers)
+                if res.pose.shape[0] != stop:
+                    raise InputError(str(initial), "iter0", f"has {res.pose.shape[0]} frames, need {stop}")
+                timing["reused_from"] = str(Path(initial).resolve())
+            else:
+                board = TrackingBoard(out / "tb" / f"iter{k}", enabled=tensorboard)
+                try:
+                    res = track_pass(view, rig, configs, specs=specs, prior_cfg=prior_cfg, gt_markers=gt_markers,
+                                     board=board, progress=progress, desc=f"iter {k}")
+                finally:
+                    board.close()
             timing["track_s"] = time.perf_counter() - t0
             timing["track_ms_per_frame"] = float(np.mean(res.ms)) if res.ms else None
             timing["lm_iterations_per_frame"] = float(np.mean(res.lm_iterations)) if res.lm_iterations else None

@@ -26,6 +26,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--retrieval-config", default=None, help="TOML (default: configs/retrieval.toml)")
     p.add_argument("--priors-config", default=None, help="TOML (default: configs/priors.toml)")
     p.add_argument("--templates", default=None, help="template database (default: assets/templates.json)")
+    p.add_argument("--initial", default=None, metavar="RUN0",
+                   help="with --iterations: reuse RUN0/iter0 as the initial step instead of tracking it again "
+                        "(ablations of the priors sharing one initial step)")
     p.add_argument("--config", default=None, help="TOML config (default: configs/track.toml)")
     p.add_argument("--frames", default=None, metavar="A:B",
                    help="write frames A..B-1 (tracking always starts at frame 0, whose pose is the given one)")
@@ -188,5 +191,5 @@ def _run_iterations(args: argparse.Namespace) -> int:
     frames = parse_frames(args.frames, n)
     run_pipeline(args.dataset, args.out, iterations=args.iterations, track_cfg=track_cfg,
                  retrieval_cfg=retrieval_cfg, prior_cfg=prior_cfg, frames=frames, progress=not args.no_progress,
-                 tensorboard=not args.no_tb, threads=args.threads, templates=args.templates)
+                 tensorboard=not args.no_tb, threads=args.threads, templates=args.templates, initial=args.initial)
     return 0
