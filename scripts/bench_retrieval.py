@@ -8,7 +8,10 @@ Writes one JSON (default bench_retrieval.json) with
   max |ΔD| over finite cells, whether the +inf patterns agree, times and the ratio;
 - s4_synth: on the ground-truth motion of the default S4-synth (rebuilt with ``build_s4_motion``, no rendering):
   per τ, the fraction of walking / jogging frames covered by hits of the right kind (walk vs jog) and of the
-  right starting foot, hits inside balancing, walk2jog hits;
+  right starting foot (the ground-truth lift nearest to the hit's start, within 0.1 s, is of the class's foot;
+  lifts from the feet's heights and speeds, ``classify.contact_lifts``), hits overlapping / starting inside
+  balancing and the balancing frames they cover, walk2jog hits, every hit; plus the ground-truth lifts and the
+  bound on coverage by whole two-step units that stay out of balancing (``unit_bound``);
 - negatives: hits on the other DeepMimic clips (dance, kick, punch, spin, ...) and on the held-out walker/
   walking clips, per τ.
 
@@ -25,10 +28,14 @@ import time
 import numpy as np
 import torch
 
-from torchtrack.retrieval.classify import classify_features, compute_delta_functions
+from torchtrack.retrieval.classify import (
+    classify_features, compute_delta_functions, contact_lifts, starting_foot_ok,
+)
 from torchtrack.retrieval.database import find_lifts, load_database
 from torchtrack.retrieval.dtw import subsequence_dtw
-from torchtrack.retrieval.features import compute_relational_features, feature_number, subsample_to_30hz
+from torchtrack.retrieval.features import (
+    POINT_NAMES, compute_relational_features, feature_number, subsample_to_30hz,
+)
 from torchtrack.retrieval.threads import intra_op_threads
 from torchtrack.rig import Rig
 
@@ -120,9 +127,10 @@ def bench_librosa(db, F30, repeats):
                     "padded into one batch as the classifier runs it (torch_batched_ms); same 6 cost matrices"}
 
 
-def hit_feet_ok(hits, F30, tol=3):
-    """A hit's starting foot is right if the class's foot has a lift within ±tol columns (30 Hz) of the hit's
-    start and no lift of the other foot is closer."""
+def hit_feet_ok_by_features(hits, F30, tol=3):
+    """The old heuristic, reported for comparison only: a lift (footHighVel rising edge after 3 zero columns) of
+    the class's foot within ±tol 30 Hz columns of the hit's start and no lift of the other foot closer. It misses
+    the brief contacts of the walk-to-jog change, where the foot never slows for 3 columns."""
     lifts = {s: np.asarray(find_lifts(F30[feature_number(f) - 1]))
              for s, f in (("R", "footRHighVel"), ("L", "footLHighVel"))}
     ok = []
@@ -134,9 +142,49 @@ def hit_feet_ok(hits, F30, tol=3):
     return ok
 
 
-def coverage_report(res, truth, F30):
+FOOT_TOLERANCE_S = 0.1   # a hit's start may lie this far from the lift that opens its unit (3 columns at 30 Hz)
+
+
+def ground_truth_lifts(points, fps):
+    """Lift-off capture frames of each foot from the ground-truth points (T, 24, 3) (``classify.contact_lifts``):
+    the foot's height is the lower of its ankle and toes points, its speed the lower of their speeds."""
+    P = points.detach().cpu().numpy()
+    idx = {n: i for i, n in enumerate(POINT_NAMES)}
+    out = {}
+    for S, s in (("L", "l"), ("R", "r")):
+        a, t = P[:, idx[s + "ankle"]], P[:, idx[s + "toes"]]
+        speed = np.minimum(*(np.linalg.norm(np.gradient(x, axis=0), axis=1) * fps for x in (a, t)))
+        out[S] = contact_lifts(np.minimum(a[:, 2], t[:, 2]), speed, fps)
+    return out
+
+
+def unit_bound(lifts, truth):
+    """Upper bound on coverage by complete two-step units that stay out of balancing: the frames of each kind
+    inside some ground-truth unit (a lift of one foot to the next lift of the same foot, [a, b)) that overlaps no
+    'balance' frame. Frames after the last such unit (e.g. the first half of a step that the slow-down into
+    balancing completes) cannot be covered by a whole-unit hit without the hit running into balancing."""
+    bal = truth == "balance"
+    inside = np.zeros(len(truth), dtype=bool)
+    for ls in lifts.values():
+        for a, b in zip(ls[:-1], ls[1:]):
+            if not bal[a:b].any():
+                inside[a:b] = True
+    out = {}
+    for kind in ("walk", "jog"):
+        m = np.nonzero(truth == kind)[0]
+        out[f"{kind}_frames"] = int(len(m))
+        out[f"{kind}_max_coverage_by_units_outside_balance"] = float(inside[m].mean())
+        left = m[~inside[m]]
+        out[f"{kind}_frames_outside_such_units"] = [[int(r[0]), int(r[-1])] for r in
+                                                    np.split(left, np.nonzero(np.diff(left) > 1)[0] + 1) if len(r)]
+    return out
+
+
+def coverage_report(res, truth, F30, lifts):
+    """Coverage of the walking / jogging frames by hits of the right kind and of the right starting foot: the
+    ground-truth lift nearest to a hit's start (within FOOT_TOLERANCE_S) is of the class's foot."""
     T = len(truth)
-    right = hit_feet_ok(res.hits, F30)
+    right = starting_foot_ok(res.hits, lifts, int(round(FOOT_TOLERANCE_S * res.fps)))
     strict = np.full(T, "", dtype=object)      # kind of the right-footed hit covering a frame
     anyk = np.full(T, "", dtype=object)
     for h, ok in zip(res.hits, right):         # hits are in increasing cost: the first claim wins
@@ -156,8 +204,13 @@ def coverage_report(res, truth, F30):
     out["walk2jog_segment_labelled_walk2jog"] = float((anyk[m] == "walk2jog").mean()) if m.any() else None
     bal = truth == "balance"
     out["hits_overlapping_balance"] = int(sum(bal[h.start: h.end + 1].any() for h in res.hits))
+    out["hits_starting_in_balance"] = int(sum(bool(bal[h.start]) for h in res.hits))
+    out["balance_frames_covered"] = int((anyk[bal] != "").sum())
     out["hits"] = len(res.hits)
     out["hits_wrong_foot"] = int(sum(not ok for ok in right))
+    out["hits_wrong_foot_by_feature_lifts (old heuristic)"] = int(sum(not ok for ok in hit_feet_ok_by_features(
+        res.hits, F30)))
+    out["hits_list"] = [{**h.to_dict(), "foot_ok": ok} for h, ok in zip(res.hits, right)]
     out["walk2jog_hits"] = [h.to_dict() for h in res.hits if KIND_OF[h.class_name] == "walk2jog"]
     w2j = np.nonzero(truth == "walk2jog")[0]
     out["walk2jog_segment_frames"] = [int(w2j[0]), int(w2j[-1])] if len(w2j) else None
@@ -204,15 +257,19 @@ def main():
     fps = float(motion.fps)
     speed, _ = bench_speed(rig, db, motion.pose, fps, args.repeats)
     with intra_op_threads(1):
-        F = compute_relational_features(rig.points(motion.pose)[None], fps)[0]
+        pts = rig.points(motion.pose)
+    F = compute_relational_features(pts[None], fps)[0]
     F30 = subsample_to_30hz(F, fps)
+    lifts = ground_truth_lifts(pts, fps)
     report = {"machine": {"cpu_threads": torch.get_num_threads(), "python": platform.python_version(),
                           "torch": torch.__version__},
-              "speed": speed, "dtw_vs_librosa": bench_librosa(db, F30, args.repeats), "s4_synth": {}}
+              "speed": speed, "dtw_vs_librosa": bench_librosa(db, F30, args.repeats),
+              "s4_synth_ground_truth_lifts": {k: [int(t) for t in v] for k, v in lifts.items()},
+              "s4_synth_unit_bound": unit_bound(lifts, truth), "s4_synth": {}}
     taus = [0.05, 0.07, 0.10, 0.15] if args.quick else TAUS
     for tau in taus:
         res = classify_features(db.templates, F, fps, tau)
-        report["s4_synth"][f"tau={tau}"] = coverage_report(res, truth, F30)
+        report["s4_synth"][f"tau={tau}"] = coverage_report(res, truth, F30, lifts)
     report["negatives"] = negatives(rig, db, fps, taus, args.quick)
     with open(args.out, "w") as f:
         json.dump(report, f, indent=1)
@@ -226,7 +283,12 @@ def main():
         print(f"S4 {k}: walk {v['walk_covered_right_kind_and_foot']:.3f} jog {v['jog_covered_right_kind_and_foot']:.3f}"
               f" (kind only: {v['walk_covered_right_kind']:.3f} / {v['jog_covered_right_kind']:.3f}; with walk2jog "
               f"{v['walk_covered_right_kind_or_walk2jog']:.3f} / {v['jog_covered_right_kind_or_walk2jog']:.3f}), "
-              f"balance hits {v['hits_overlapping_balance']}, hits {v['hits']}, wrong foot {v['hits_wrong_foot']}")
+              f"balance hits {v['hits_overlapping_balance']} (starting there {v['hits_starting_in_balance']}, "
+              f"{v['balance_frames_covered']} frames), hits {v['hits']}, wrong foot {v['hits_wrong_foot']}")
+    ub = report["s4_synth_unit_bound"]
+    print(f"S4 bound by whole units outside balancing: walk {ub['walk_max_coverage_by_units_outside_balance']:.3f}"
+          f" jog {ub['jog_max_coverage_by_units_outside_balance']:.3f} (jog frames outside such units: "
+          f"{ub['jog_frames_outside_such_units']})")
     for name, row in report["negatives"].items():
         print(f"{name:28s} " + "  ".join(f"{k}: {v['hits']}" for k, v in row.items() if k.startswith("tau")))
     print(f"wrote {args.out}")

@@ -9,7 +9,9 @@ import torch
 
 from torchtrack.cli import main
 from torchtrack.core import InputError, load_config
-from torchtrack.retrieval.classify import classify_features, compute_mt_cost
+from torchtrack.retrieval.classify import (
+    Hit, classify_features, compute_mt_cost, contact_lifts, starting_foot_ok,
+)
 from torchtrack.retrieval.database import (
     CLASS_NAMES, find_lifts, generate_clip, load_database, select_units, two_step_units,
 )
@@ -50,6 +52,37 @@ def test_lifts_and_units():
     F = torch.zeros(41, 19, dtype=torch.bool)
     F[feature_number("footRHighVel") - 1] = row
     assert two_step_units(F) == {"R": [(5, 12), (12, 18)], "L": []}
+
+
+def test_contact_lifts_find_brief_and_rolling_contacts():
+    fps = 60.0
+    t = np.arange(240)
+    h = np.full(240, 0.30)                          # swing height
+    v = np.full(240, 3.0)                           # swing speed
+    h[20:60] = 0.02; v[20:60] = 0.1                 # a long walking stance: lift at 60
+    h[60:70] = 0.02; v[60:70] = 1.5                 # ... the foot slides along the ground: still on it -> 70
+    h[100:104] = 0.03                               # a 4-frame toe-clearance dip in mid-swing: no contact phase
+    h[140:148] = 0.01                               # a brief (8-frame) touch-down while moving fast: lift at 148
+    h[180:190] = 0.04; v[180:190] = 0.2             # a stance rolling onto the toes: slow and a little raised,
+    h[190:196] = 0.09; v[190:196] = 0.3             # ... still on the ground until 196
+    assert contact_lifts(h, v, fps) == [70, 148, 196]
+    # a raised local ground level (e.g. a stance height offset) is followed by the moving-window floor
+    assert contact_lifts(h + 0.2 * (t >= 120), v, fps) == [70, 148, 196]
+    with pytest.raises(ValueError):
+        contact_lifts(h, v[:-1], fps)
+
+
+def test_starting_foot_is_the_nearest_lift():
+    def hit(name, start):
+        return Hit(name, 0, start, start + 50, 0.0, start // 2, start // 2 + 25, np.zeros((0, 2)), np.zeros(0),
+                   np.zeros((0, 2)))
+    lifts = {"L": [100, 160], "R": [131, 190]}
+    hits = [hit("jog2StepsL", 102), hit("jog2StepsR", 102), hit("jog2StepsR", 130), hit("jog2StepsL", 116),
+            hit("walk2StepsR", 195), hit("walk2StepsR", 175)]
+    # 102: L 2 frames away (ok), R 29; 130: R 1 away; 116: nearest is L at 16 > tolerance; 195: R at 5;
+    # 175: L at 15, R at 15 -> no lift within tolerance
+    assert starting_foot_ok(hits, lifts, tolerance=6) == [True, False, True, False, True, False]
+    assert starting_foot_ok([hit("jog2StepsL", 145)], {"L": [139], "R": [151]}, 6) == [False]   # a tie is wrong
 
 
 def test_mt_cost_counts_mismatches_outside_stars():

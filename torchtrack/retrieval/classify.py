@@ -167,3 +167,53 @@ def coverage(labels: np.ndarray, truth: np.ndarray, want: dict[str, set[int]]) -
         m = truth == kind
         out[kind] = float(np.isin(labels[m], list(ok)).mean()) if m.any() else math.nan
     return out
+
+
+def contact_lifts(heights: np.ndarray, speeds: np.ndarray, fps: float, window_s: float = 0.6,
+                  margin: float = 0.03, slow: float = 0.6, slow_margin: float = 0.1,
+                  min_contact_s: float = 0.1) -> list[int]:
+    """Lift-off frames of one foot from ground-truth motion (for scoring, not for classification).
+
+    Args:
+        heights: (T,) height of the foot's lowest point (e.g. min of ankle and toes) in metres.
+        speeds: (T,) speed of the foot (e.g. min of the ankle and toes speeds, as footHighVel uses) in m/s.
+    The foot is on the ground where it is within ``margin`` of its lowest height over ±``window_s`` (every walking
+    or jogging cycle has a stance inside such a window, so this follows the local ground level without a global
+    threshold), or where it is slower than ``slow`` and within ``slow_margin`` of that level (a stance rolling
+    onto the toes, with the heel already raised). A lift is the first frame after a contact phase of at least
+    ``min_contact_s`` (shorter ones are toe-clearance dips in mid-swing). Unlike the footHighVel rising edges
+    used for step segmentation (they need 3 slow 30 Hz columns, ``database.find_lifts``), this also finds the
+    brief, sliding contacts of a change of gait.
+    """
+    h = np.asarray(heights, dtype=np.float64)
+    v = np.asarray(speeds, dtype=np.float64)
+    if h.shape != v.shape or h.ndim != 1:
+        raise ValueError(f"contact_lifts: heights {h.shape} and speeds {v.shape} must be equal 1-D shapes")
+    T = len(h)
+    w = max(1, int(round(window_s * fps)))
+    floor = np.lib.stride_tricks.sliding_window_view(np.pad(h, w, mode="edge"), 2 * w + 1).min(-1)
+    contact = (h <= floor + margin) | ((v < slow) & (h <= floor + slow_margin))
+    min_len = max(1, int(round(min_contact_s * fps)))
+    lifts, run = [], 0
+    for t in range(T):
+        if contact[t]:
+            run += 1
+        else:
+            if run >= min_len:
+                lifts.append(t)
+            run = 0
+    return lifts
+
+
+def starting_foot_ok(hits: list[Hit], lifts: dict[str, list[int]], tolerance: int) -> list[bool]:
+    """Whether each hit's class foot (the name's last letter, L/R) is the foot that lifts at the start of the
+    covered unit: the ground-truth lift nearest to the hit's first capture frame, within ``tolerance`` frames, must
+    be of the class's foot (a tie with the other foot counts as wrong). ``lifts``: {"L": frames, "R": frames}."""
+    out = []
+    for h in hits:
+        side = h.class_name[-1]
+        other = "L" if side == "R" else "R"
+        d = min((abs(t - h.start) for t in lifts.get(side, [])), default=math.inf)
+        d_o = min((abs(t - h.start) for t in lifts.get(other, [])), default=math.inf)
+        out.append(bool(d <= tolerance and d < d_o))
+    return out
