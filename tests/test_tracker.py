@@ -210,3 +210,49 @@ def test_track_command_writes_outputs_and_keeps_them_on_error(scene, tmp_path, c
     assert after == before, "earlier outputs intact"
     assert not [f for f in os.listdir(run / "iter0") if f.endswith(".tmp")]
     assert main(["track", str(ds), "--out", str(run), "--iterations", "1"]) == 2
+
+
+# ---------------------------------------------------------------------------------------------- temporal
+def test_temporal_term_pulls_only_toward_the_prediction_and_in_its_units():
+    from torchtrack.tracking.modalities.temporal import neutral_modality, temporal_modality
+    from torchtrack.tracking.solver import levenberg_marquardt
+
+    rig = Rig.load()
+    names = list(rig.param_names)
+    target = torch.randn(2, rig.n_params, generator=torch.Generator().manual_seed(0)).double() * 0.2
+    mod = temporal_modality(names, sigma_deg=4.0)           # root translation free
+    mod.set_target(target)
+    pose = target.clone()
+    pose[0, names.index("left_knee")] += math.radians(8.0)
+    pose[1, names.index("root_tx")] += 0.3
+    res = mod.residuals(pose)
+    assert res.r.shape == (2, rig.n_params - 3) and res.J.shape == (2, rig.n_params - 3, rig.n_params)
+    assert res.r[0].abs().max() == pytest.approx(2.0)           # 8° at σ = 4°
+    assert res.r[1].abs().max() < 1e-12, "translation is not constrained with sigma_m = 0"
+    # a linear problem: one Gauss-Newton step lands on the prediction (translation untouched)
+    est, _ = levenberg_marquardt(pose, [mod], 1, mode="gn")
+    torch.testing.assert_close(est[:, 3:], target[:, 3:])
+    torch.testing.assert_close(est[:, :3], pose[:, :3])
+    with_t = temporal_modality(names, sigma_deg=4.0, sigma_m=0.05)
+    with_t.set_target(target)
+    assert with_t.residuals(pose).r[1].abs().max() == pytest.approx(6.0)   # 0.3 m at σ = 5 cm
+    neutral = neutral_modality(names, {"left_hip_y": 10.0, "neck_y": 20.0})
+    r = neutral.residuals(pose).r
+    assert r.shape == (2, 2)
+    torch.testing.assert_close(r[:, 0], pose[:, names.index("neck_y")] / math.radians(20.0))   # parameter order
+    torch.testing.assert_close(r[:, 1], pose[:, names.index("left_hip_y")] / math.radians(10.0))
+    with pytest.raises(ValueError):
+        neutral_modality(names, {"root_rz": 10.0})
+
+
+def test_tracker_sets_the_temporal_target_to_its_prediction(scene):
+    rig, cams, renderer, bg, pose, img = scene
+    tc, rc, cc = small_configs(2)
+    tc.temporal_sigma_deg = 5.0
+    tracker = Tracker(rig, cams, tc, rc, cc, renderer=renderer)
+    assert tracker.temporal is not None and tracker.temporal in tracker.modalities
+    tracker.start(pose[None], img[None])
+    tracker.step(img[None])
+    pred = tracker.predict()
+    tracker.step(img[None])
+    torch.testing.assert_close(tracker.temporal.target, pred)

@@ -8,7 +8,11 @@ Per frame t, for B independent problems at once:
    scale), each: every modality re-establishes its correspondences at the current pose (the region modality
    re-renders), then ``update_iters`` Levenberg–Marquardt steps of the shared solver over *all* modalities
    (Eq. 4 summed over views, plus whatever priors were added as further modalities), with the rig's joint
-   limits and a Tikhonov term on the update (M3T regularises its Newton step the same way).
+   limits and a Tikhonov term on the update (M3T regularises its Newton step the same way). With
+   ``temporal_sigma_deg`` > 0 a temporal modality (``modalities/temporal.py``) pulls the pose toward the
+   prediction of step 1 with σ degrees per joint angle: the dynamic model of a Kalman-style tracker, which
+   holds a limb whose contours carry no information instead of letting it slide onto background edges.
+   ``neutral_joints`` get a weak term toward 0 (twists, hip adduction: silhouettes hardly observe them).
 3. The colour models are updated from the tracked pose (temporal learning rate; ``colour.py``).
 
 The tracker never sees ground truth; the first frame's pose is given (HumanEva's protocol allows it).
@@ -24,6 +28,7 @@ import torch
 
 from torchtrack.tracking.colour import ColourConfig
 from torchtrack.tracking.modalities.region import RegionConfig, RegionModality
+from torchtrack.tracking.modalities.temporal import neutral_modality, temporal_modality
 from torchtrack.tracking.modality import Modality
 from torchtrack.tracking.solver import levenberg_marquardt
 
@@ -40,6 +45,10 @@ class TrackerConfig:
         tikhonov_rot, tikhonov_trans: diagonal on the update per radian² (angles) / per metre² (root
             translation), in cost units.
         step_tol, cost_tol: LM tolerances.
+        temporal_sigma_deg: σ of the temporal term toward the prediction, degrees (0 = no such term).
+        temporal_sigma_m: its σ on the root translation, metres (0 = translation free).
+        neutral_joints, neutral_sigma_deg: joint angles pulled toward 0 with σ degrees (weak anatomical term on
+            what silhouettes hardly observe; ``modalities/temporal.py``); 0 or empty = none.
     """
 
     correspondence_iters: int = 4
@@ -50,6 +59,10 @@ class TrackerConfig:
     tikhonov_trans: float = 1000.0
     step_tol: float = 1e-5
     cost_tol: float = 1e-6
+    temporal_sigma_deg: float = 0.0
+    temporal_sigma_m: float = 0.0
+    neutral_joints: Sequence[str] = ()
+    neutral_sigma_deg: float = 0.0
 
 
 @dataclass
@@ -106,7 +119,15 @@ class Tracker:
         self.rig = rig
         self.cfg = cfg or TrackerConfig()
         self.region = RegionModality(rig, cameras, region, colour, renderer=renderer)
-        self.modalities: list[Modality] = [self.region, *modalities]
+        self.temporal = None
+        if self.cfg.temporal_sigma_deg > 0:
+            self.temporal = temporal_modality(rig.param_names, self.cfg.temporal_sigma_deg, self.cfg.temporal_sigma_m)
+        self.neutral = None
+        if self.cfg.neutral_sigma_deg > 0 and self.cfg.neutral_joints:
+            self.neutral = neutral_modality(rig.param_names, {n: self.cfg.neutral_sigma_deg
+                                                              for n in self.cfg.neutral_joints})
+        own = [m for m in (self.temporal, self.neutral) if m is not None]
+        self.modalities: list[Modality] = [self.region, *own, *modalities]
         self.callback = callback
         self.free_mask = free_mask
         P = rig.n_params
@@ -142,6 +163,8 @@ class Tracker:
         t0 = time.perf_counter()
         self.region.set_images(images)
         pose = self.predict()
+        if self.temporal is not None:
+            self.temporal.set_target(pose)
         pose, info = self.solve(pose)
         t1 = time.perf_counter()
         self.region.update_colours(pose)
