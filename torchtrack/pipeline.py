@@ -219,9 +219,13 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                 timing.update(tm, hits=len(cls.hits), priors=len(specs))
             t0 = time.perf_counter()
             if k == 0 and initial is not None:
-                res = load_pass(Path(initial) / "iter0", rig, gt_markers)
-                if res.pose.shape[0] != stop:
+                res = load_pass(Path(initial) / "iter0", rig)
+                if res.pose.shape[0] < stop:
                     raise InputError(str(initial), "iter0", f"has {res.pose.shape[0]} frames, need {stop}")
+                res = PassResult(pose=res.pose[:stop], markers=res.markers[:stop], error_mm=None,
+                                 prior_count=res.prior_count[:stop])  # causal: frames < stop saw frames < stop
+                if gt_markers is not None:
+                    res.error_mm = ((res.markers - gt_markers.double()).norm(dim=-1).mean(-1) * 1000).numpy()
                 timing["reused_from"] = str(Path(initial).resolve())
             else:
                 board = TrackingBoard(out / "tb" / f"iter{k}", enabled=tensorboard)
