@@ -53,7 +53,7 @@ def plot_error(args) -> None:
     fig, ax = plt.subplots(figsize=(11, 3.6), dpi=100)
     for lab, a, b in segments(labels):
         ax.axvspan(a, b, color=SEGMENT_COLOURS.get(lab, "#eeeeee"), lw=0)
-        ax.text((a + b) / 2, 0.97, lab, transform=ax.get_xaxis_transform(), ha="center", va="top", fontsize=8)
+        ax.text((a + b) / 2, 0.02, lab, transform=ax.get_xaxis_transform(), ha="center", va="bottom", fontsize=8)
     runs = [(Path(args.run), args.label)] + ([(Path(args.run2), args.label2)] if args.run2 else [])
     for (run, label), col in zip(runs, ("C0", "C3")):
         f, e, it = per_frame(run)
@@ -65,6 +65,7 @@ def plot_error(args) -> None:
     ax.set_xlabel("frame")
     ax.set_ylabel("HumanEva error (mm)")
     ax.set_title(args.title)
+    ax.set_ylim(0, ax.get_ylim()[1] * 1.15)                # room for the legend above the curves
     ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
     fig.tight_layout()
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
