@@ -256,3 +256,23 @@ def test_tracker_sets_the_temporal_target_to_its_prediction(scene):
     pred = tracker.predict()
     tracker.step(img[None])
     torch.testing.assert_close(tracker.temporal.target, pred)
+
+
+# ---------------------------------------------------------------------------------------------- hypotheses
+def test_uncrossed_legs_swaps_knees_and_ankles_and_the_image_score_prefers_the_truth(scene):
+    from torchtrack.tracking.hypotheses import leg_mask, uncrossed_legs
+
+    rig, cams, renderer, bg, pose, img = scene
+    tc, rc, cc = small_configs(2)
+    tracker = Tracker(rig, cams, tc, rc, cc, renderer=renderer)
+    tracker.start(pose[None], img[None])
+    alt = uncrossed_legs(rig, pose[None], tracker.lower, tracker.upper)
+    names = list(rig.marker_names)
+    m0, m1 = rig.markers(pose[None])[0], rig.markers(alt)[0]
+    for a, b in (("lankle", "rankle"), ("rankle", "lankle"), ("lknee", "rknee")):
+        assert (m1[names.index(a)] - m0[names.index(b)]).norm() < 0.04, a
+    legs = leg_mask(rig.param_names)
+    assert legs.sum() == 14
+    torch.testing.assert_close(alt[0, ~legs], pose[~legs])
+    s_true, s_alt = tracker.region.image_score(pose[None]), tracker.region.image_score(alt)
+    assert s_true.shape == (1,) and s_true[0] > s_alt[0], "the true split explains the images better"

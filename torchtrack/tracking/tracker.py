@@ -27,6 +27,7 @@ from typing import Callable, Optional, Sequence
 import torch
 
 from torchtrack.tracking.colour import ColourConfig
+from torchtrack.tracking.hypotheses import uncrossed_legs
 from torchtrack.tracking.modalities.region import RegionConfig, RegionModality
 from torchtrack.tracking.modalities.temporal import neutral_modality, temporal_modality
 from torchtrack.tracking.modality import Modality
@@ -49,6 +50,8 @@ class TrackerConfig:
         temporal_sigma_m: its σ on the root translation, metres (0 = translation free).
         neutral_joints, neutral_sigma_deg: joint angles pulled toward 0 with σ degrees (weak anatomical term on
             what silhouettes hardly observe; ``modalities/temporal.py``); 0 or empty = none.
+        leg_hypothesis_every: every this many frames also track the uncrossed-legs hypothesis and keep the
+            one with the better region energy (``hypotheses.py``); 0 = never.
     """
 
     correspondence_iters: int = 4
@@ -63,6 +66,7 @@ class TrackerConfig:
     temporal_sigma_m: float = 0.0
     neutral_joints: Sequence[str] = ()
     neutral_sigma_deg: float = 0.0
+    leg_hypothesis_every: int = 0
 
 
 @dataclass
@@ -74,7 +78,7 @@ class FrameInfo:
         cost: (B,) final cost of the last LM run; initial_cost: (B,) cost of the first run at the prediction.
         lines: (B,) correspondence lines in the last update; abs_mu_px: (B,) their mean |μ| (pixels).
         ms: wall-clock milliseconds of the step (all problems together).
-        timing: dict stage → milliseconds (render+correspondences, solve, colour update).
+        timing: dict stage → milliseconds (render+correspondences, solve, leg hypothesis, colour update).
     """
 
     lm_iterations: torch.Tensor
@@ -136,6 +140,8 @@ class Tracker:
                                     torch.full((P,), self.cfg.tikhonov_trans)).double()
         self.lower, self.upper = rig.lower.float(), rig.upper.float()
         self.history: list[torch.Tensor] = []
+        self.frame = 0                      # frames tracked since ``start``
+        self.switches = 0.0                 # problems (summed over frames) that took the uncrossed-legs hypothesis
 
     def clamp(self, pose: torch.Tensor) -> torch.Tensor:
         return torch.minimum(torch.maximum(pose, self.lower), self.upper)
@@ -147,7 +153,17 @@ class Tracker:
         self.region.set_images(images)
         self.region.update_colours(pose0, reset=True)
         self.history = [pose0]
+        self.frame = 0
+        self.switches = 0.0
         return pose0
+
+    def try_uncrossed_legs(self, pose: torch.Tensor) -> tuple[torch.Tensor, float]:
+        """Track the uncrossed-legs hypothesis of ``pose`` (B, P) on the current images and keep, per problem,
+        the better of the two by ``RegionModality.image_score``. Returns the pose and the fraction of problems
+        that switched."""
+        alt, _ = self.solve(uncrossed_legs(self.rig, pose, self.lower, self.upper))
+        better = self.region.image_score(alt) > self.region.image_score(pose)
+        return torch.where(better[:, None], alt, pose), float(better.float().mean())
 
     def predict(self) -> torch.Tensor:
         """Constant-velocity prediction (B, P) from the last two poses."""
@@ -166,6 +182,13 @@ class Tracker:
         if self.temporal is not None:
             self.temporal.set_target(pose)
         pose, info = self.solve(pose)
+        self.frame += 1
+        every = self.cfg.leg_hypothesis_every
+        th = time.perf_counter()
+        if every > 0 and self.frame % every == 0:
+            pose, switched = self.try_uncrossed_legs(pose)
+            self.switches += switched
+        info.timing["hypothesis_ms"] = 1000 * (time.perf_counter() - th)
         t1 = time.perf_counter()
         self.region.update_colours(pose)
         info.timing["colour_ms"] = 1000 * (time.perf_counter() - t1)

@@ -306,6 +306,24 @@ class RegionModality(Modality):
             depths.append(out["depth"])
         return torch.stack(tris), torch.stack(depths), verts
 
+    def image_score(self, pose: torch.Tensor) -> torch.Tensor:
+        """Region energy of the split at ``pose`` (B, P), higher = better: Σ over the projected silhouettes of
+        log p_f / (1 − p_f) (the seed tracker's −E up to a pose-independent constant; tracking.md §1), p_f of
+        each pixel's group against the background next to its link, clipped like the line posteriors. Pixels
+        outside the quantised window count 0. Returns (B,) float64."""
+        tri, _, _ = self.render(pose)
+        self._ensure_cells(tri)
+        B, C = tri.shape[:2]
+        b, c, v, u = ((tri >= 0) & (self.cells >= 0)).nonzero(as_tuple=True)
+        t = tri[b, c, v, u]
+        cell = self.cells[b, c, v, u]
+        hist = self.colour.hist
+        hf = hist[b, c, self.face_group[t], cell]
+        hb = hist[b, c, self.colour.bg_row(self.face_link[t]), cell]
+        eps = self.cfg.posterior_clip
+        pf = (hf / (hf + hb)).clamp(eps, 1 - eps).double()
+        return torch.zeros(B, dtype=torch.float64).index_add_(0, b, torch.log(pf) - torch.log1p(-pf))
+
     def update_colours(self, pose: torch.Tensor, reset: bool = False) -> None:
         """Re-estimate the colour models from the split at ``pose`` (B, P) in the current images (α = 1 with
         ``reset``, i.e. the initialisation at frame 0 from the given initial pose)."""
