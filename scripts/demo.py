@@ -20,7 +20,7 @@ from torchtrack.cli import main as cli
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="demo_out", help="output folder")
-    ap.add_argument("--segments", default="walk:100,walk2jog:30,jog:100,balance:70",
+    ap.add_argument("--segments", default="walk:80,walk2jog:30,jog:80,balance:50",
                     help="segment lengths of the short S4-synth")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--iterations", type=int, default=3)
