@@ -49,3 +49,17 @@ def render_subject(rig, cams, pose, bg, renderer):
     m = rig.mesh
     cols = torch.tensor([COLOURS[g] for g in m.group_names])[m.vertex_group]
     return renderer.render(rig.mesh_vertices(pose), m.faces, cams, colors=cols, background=bg, outputs=("rgb",))["rgb"]
+
+
+def make_scene():
+    """(rig, cameras, renderer, backgrounds, pose, images) of the base pose rendered in every view."""
+    from torchtrack.render import Renderer
+    from torchtrack.rig import Rig
+
+    torch.set_num_threads(1)
+    rig = Rig.load()
+    cams = make_cameras()
+    renderer = Renderer(W, H)
+    bg = make_backgrounds(cams)
+    pose = base_pose(rig)
+    return rig, cams, renderer, bg, pose, render_subject(rig, cams, pose, bg, renderer)

@@ -6,12 +6,10 @@ import math
 import pytest
 import torch
 
-from torchtrack.render import Renderer
-from torchtrack.rig import Rig
 from torchtrack.tracking.colour import ColourConfig, ColourModel, nearest_link, quantise_images
 from torchtrack.tracking.modalities.region import RegionConfig, RegionModality, contour_pixels
 
-from scenes import H, W, base_pose, make_backgrounds, make_cameras, render_subject
+from scenes import H, W, make_scene
 
 def small_region_config(**kw):
     s = W / 656
@@ -22,14 +20,7 @@ def small_region_config(**kw):
 
 @pytest.fixture(scope="module")
 def scene():
-    torch.set_num_threads(1)
-    rig = Rig.load()
-    cams = make_cameras()
-    renderer = Renderer(W, H)
-    bg = make_backgrounds(cams)
-    pose = base_pose(rig)
-    img = render_subject(rig, cams, pose, bg, renderer)
-    return rig, cams, renderer, bg, pose, img
+    return make_scene()
 
 
 # ---------------------------------------------------------------------------------------------- contours

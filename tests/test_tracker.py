@@ -10,13 +10,12 @@ import pytest
 import torch
 
 from torchtrack.camera import save_cameras
-from torchtrack.render import Renderer
 from torchtrack.rig import Rig
 from torchtrack.tracking.colour import ColourConfig
 from torchtrack.tracking.modalities.region import RegionConfig
 from torchtrack.tracking.tracker import Tracker, TrackerConfig
 
-from scenes import H, W, base_pose, make_backgrounds, make_cameras, render_subject
+from scenes import H, W, make_scene, render_subject
 
 def small_configs(iters=8):
     s = W / 656
@@ -35,13 +34,7 @@ JOINT_PERTURBATION = {"right_hip_x": 0.17, "left_knee": -0.17, "right_shoulder_z
 
 @pytest.fixture(scope="module")
 def scene():
-    torch.set_num_threads(1)
-    rig = Rig.load()
-    cams = make_cameras()
-    renderer = Renderer(W, H)
-    bg = make_backgrounds(cams)
-    pose = base_pose(rig)
-    return rig, cams, renderer, bg, pose, render_subject(rig, cams, pose, bg, renderer)
+    return make_scene()
 
 
 def test_rigid_body_recovers_a_6dof_offset(scene):
