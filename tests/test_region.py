@@ -9,7 +9,7 @@ import torch
 from torchtrack.tracking.colour import ColourConfig, ColourModel, nearest_link, quantise_images
 from torchtrack.tracking.modalities.region import RegionConfig, RegionModality, contour_pixels
 
-from scenes import H, W, make_scene
+from scenes import W, make_scene
 
 def small_region_config(**kw):
     s = W / 656

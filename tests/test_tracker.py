@@ -15,7 +15,7 @@ from torchtrack.tracking.colour import ColourConfig
 from torchtrack.tracking.modalities.region import RegionConfig
 from torchtrack.tracking.tracker import Tracker, TrackerConfig
 
-from scenes import H, W, make_scene, render_subject
+from scenes import W, make_scene, render_subject
 
 def small_configs(iters=8):
     s = W / 656
