@@ -180,6 +180,32 @@ def test_rgb_background_and_output_subsets(renderer, figure):
     assert torch.allclose(single["depth"][m], full["depth"][m], atol=1e-5)
 
 
+def test_window_equals_crop_of_full_render(renderer, figure):
+    _, verts, faces = figure
+    cams = cameras()
+    full = renderer.render(verts, faces, cams, outputs=("depth", "tri_id", "rgb"))
+    x0, y0, w, h = torch.tensor([37, 0]), torch.tensor([11, 60]), 90, 60       # one window touches the border
+    part = renderer.render(verts, faces, cams, outputs=("depth", "tri_id", "rgb"), window=(x0, y0, w, h))
+    for k in ("depth", "tri_id", "rgb"):
+        assert part[k].shape[:3] == (2, h, w), k
+        for c in range(2):
+            crop = full[k][c, y0[c]:y0[c] + h, x0[c]:x0[c] + w]
+            if k == "depth":   # interpolated in another window position: equal to float rounding
+                assert torch.equal(crop.isinf(), part[k][c].isinf())
+                fin = ~crop.isinf()
+                assert torch.allclose(part[k][c][fin], crop[fin], atol=1e-5, rtol=0), (k, c)
+            else:
+                assert torch.equal(part[k][c], crop), (k, c)
+    assert (part["tri_id"] >= 0).any()
+    # and the render after a windowed one is whole again (the viewport and scissor are reset)
+    again = renderer.render(verts, faces, cams, outputs=("tri_id",))
+    assert torch.equal(again["tri_id"], full["tri_id"])
+    with pytest.raises(InputError, match="window"):
+        renderer.render(verts, faces, cams, window=(x0, y0, W, h))                # reaches past the border
+    with pytest.raises(InputError, match="window"):
+        renderer.render(verts, faces, cams, window=(x0[:1], y0, w, h))
+
+
 def test_render_validation(renderer, figure):
     _, verts, faces = figure
     cams = cameras()

@@ -152,8 +152,9 @@ class Renderer:
     # ------------------------------------------------------------------ public
     def render(self, vertices: torch.Tensor, faces: torch.Tensor, cameras: CameraSet | Sequence[Camera] | Camera,
                colors: torch.Tensor | None = None, background: torch.Tensor | None = None,
-               normals: torch.Tensor | None = None, outputs: Sequence[str] = OUTPUTS) -> dict[str, torch.Tensor]:
-        """Render the mesh into every camera.
+               normals: torch.Tensor | None = None, outputs: Sequence[str] = OUTPUTS,
+               window: tuple[torch.Tensor, torch.Tensor, int, int] | None = None) -> dict[str, torch.Tensor]:
+        """Render the mesh into every camera, or only into one window of each.
 
         Args:
             vertices: (V, 3) world coordinates.  faces: (F, 3) vertex indices (triangle id = row index).
@@ -162,9 +163,14 @@ class Renderer:
             background: (C, H, W, 3) uint8 images behind the mesh in "rgb" (default black).
             normals: (V, 3) vertex normals for shading (default: area-weighted from the mesh).
             outputs: any of "rgb", "mask", "depth", "tri_id"; only these are computed.
+            window: optional (x0 (C,), y0 (C,), w, h): render and read back only pixels u ∈ [x0, x0 + w),
+                v ∈ [y0, y0 + h) of view c (one window size for all views, inside the image). The outputs are
+                then (C, h, w) crops, pixel for pixel equal to the same crops of the full render, at a fraction
+                of the rasterisation and read-back cost (the tracker's windows around the silhouettes).
         Returns: dict with the requested of
             rgb (C, H, W, 3) uint8, mask (C, H, W) bool, depth (C, H, W) float32 z_cam in metres (+inf on
-            background), tri_id (C, H, W) int32 (−1 on background). Row = v, column = u.
+            background), tri_id (C, H, W) int32 (−1 on background). Row = v, column = u. With ``window``,
+            H, W are its h, w.
         """
         cams = CameraSet.of(cameras)
         C, H, W = len(cams), self.height, self.width
@@ -177,6 +183,9 @@ class Renderer:
                 raise InputError(None, f"cameras[{c}]", f"image size {cam.width}×{cam.height} differs from the "
                                                         f"renderer's {W}×{H}")
         vertices, faces = _check_mesh(vertices, faces)
+        x0s, y0s, w, h = self._check_window(window, C)
+        if background is not None and window is not None:
+            raise InputError(None, "background", "a background cannot be combined with a window")
         V = vertices.shape[0]
         want_rgb = "rgb" in outputs
         want_depth = "depth" in outputs
@@ -200,7 +209,7 @@ class Renderer:
 
         np_dtype = {"f1": np.uint8, "i4": np.int32, "f4": np.float32}
         spec = {name: (comps, dtype) for name, comps, dtype in _ATTACHMENTS}
-        raw = {k: np.empty((C, H, W, spec[k][0]), dtype=np_dtype[spec[k][1]]) for k in kinds}
+        raw = {k: np.empty((C, h, w, spec[k][0]), dtype=np_dtype[spec[k][1]]) for k in kinds}
         for start in range(0, C, self.max_views):
             n = min(self.max_views, C - start)
             fbo = self._framebuffer(kinds, min(C, self.max_views))
@@ -213,8 +222,9 @@ class Renderer:
                 self._attachments["rgb"].write(bg, viewport=(0, 0, W, n * H))
             for i in range(n):
                 c = start + i
-                fbo.viewport = (0, i * H, W, H)
-                fbo.scissor = (0, i * H, W, H)
+                # view c's pixel (x0 + j, y0 + i') lands at framebuffer pixel (j, i·h + i'): shift the viewport
+                fbo.viewport = (-x0s[c], i * h - y0s[c], W, H)
+                fbo.scissor = (0, i * h, w, h)
                 prog["mvp"].write(mvp[c].T.contiguous().numpy().tobytes())
                 if want_depth:
                     prog["z_row"].value = tuple(z_row[c].tolist())
@@ -224,7 +234,7 @@ class Renderer:
             fbo.scissor = None
             for a, k in enumerate(kinds):
                 comps, dtype = spec[k]
-                fbo.read_into(raw[k][start:start + n], viewport=(0, 0, W, n * H), components=comps, attachment=a,
+                fbo.read_into(raw[k][start:start + n], viewport=(0, 0, w, n * h), components=comps, attachment=a,
                               dtype=dtype, alignment=1)
         raw = {k: torch.from_numpy(v) for k, v in raw.items()}
 
@@ -261,6 +271,25 @@ class Renderer:
         self.release()
 
     # ------------------------------------------------------------------ internals
+    def _check_window(self, window, C: int) -> tuple[list[int], list[int], int, int]:
+        """(x0 list, y0 list, w, h) of a ``render`` window (the full image when None); InputError if malformed."""
+        if window is None:
+            return [0] * C, [0] * C, self.width, self.height
+        try:
+            x0, y0, w, h = window
+            x0 = [int(v) for v in torch.as_tensor(x0).reshape(-1).tolist()]
+            y0 = [int(v) for v in torch.as_tensor(y0).reshape(-1).tolist()]
+            w, h = int(w), int(h)
+        except (TypeError, ValueError):
+            raise InputError(None, "window", "expected (x0 (C,), y0 (C,), w, h)") from None
+        if len(x0) != C or len(y0) != C:
+            raise InputError(None, "window", f"expected {C} origins per axis, got {len(x0)} and {len(y0)}")
+        if not (0 < w <= self.width and 0 < h <= self.height) or min(x0) < 0 or min(y0) < 0 \
+                or max(x0) + w > self.width or max(y0) + h > self.height:
+            raise InputError(None, "window", f"windows of {w}×{h} at x0={x0}, y0={y0} must lie inside the "
+                                             f"{self.width}×{self.height} image")
+        return x0, y0, w, h
+
     def _view_matrices(self, cams: CameraSet) -> tuple[torch.Tensor, torch.Tensor]:
         """Per view: world → clip (C, 4, 4) float32 and the z_cam row (C, 4) float32."""
         C = len(cams)

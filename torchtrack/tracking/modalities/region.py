@@ -259,6 +259,7 @@ class RegionModality(Modality):
         self.slot_rig_link = self.body_links[self.slot_link]                        # (N,) rig link index
         K64, R64 = self.cams._K64, self.cams._R64
         self._Kinv = torch.linalg.inv(K64).float()                                  # (C, 3, 3)
+        self._K, self._R, self._t = K64.float(), R64.float(), self.cams._t64.float()  # world -> camera -> pixel
         self._Rt = R64.transpose(1, 2).float()                                      # (C, 3, 3) camera -> world
         self._centers = self.cams.centers.float()                                   # (C, 3)
         self._focal = ((K64[:, 0, 0] + K64[:, 1, 1]) / 2).float()                   # (C,)
@@ -278,15 +279,36 @@ class RegionModality(Modality):
         self.images = images
         self.cells = None                     # quantised lazily around the silhouettes (``_ensure_cells``)
 
-    def _ensure_cells(self, tri: torch.Tensor) -> None:
+    def _windows(self, verts: torch.Tensor, margin: int) -> tuple[torch.Tensor, torch.Tensor, int, int]:
+        """One window size (h, w) for all B·C views that holds each view's projected mesh plus ``margin`` pixels.
+
+        Args: verts (B, V, 3) world vertices. Returns x0, y0 (B·C,) long window origins (problem-major) and w, h.
+        The projected vertices bound the rendered silhouette, so nothing rendered falls outside its window."""
+        B = verts.shape[0]
+        H, W = self.H, self.W
+        Xc = torch.einsum("cij,bvj->bcvi", self._R, verts.float()) + self._t[None, :, None, :]   # (B, C, V, 3)
+        z = Xc[..., 2].clamp_min(1e-6)
+        u = (self._K[None, :, None, 0, 0] * Xc[..., 0] + self._K[None, :, None, 0, 1] * Xc[..., 1]) / z \
+            + self._K[None, :, None, 0, 2]
+        v = self._K[None, :, None, 1, 1] * Xc[..., 1] / z + self._K[None, :, None, 1, 2]
+        behind = (Xc[..., 2] <= 1e-3).any(-1)                                       # (B, C): whole image
+        x_lo = torch.where(behind, 0, u.amin(-1).floor().long() - margin).clamp(0, W - 1).reshape(-1)
+        x_hi = torch.where(behind, W - 1, u.amax(-1).ceil().long() + margin).clamp(0, W - 1).reshape(-1)
+        y_lo = torch.where(behind, 0, v.amin(-1).floor().long() - margin).clamp(0, H - 1).reshape(-1)
+        y_hi = torch.where(behind, H - 1, v.amax(-1).ceil().long() + margin).clamp(0, H - 1).reshape(-1)
+        w = int((x_hi - x_lo).clamp_min(0).max()) + 1
+        h = int((y_hi - y_lo).clamp_min(0).max()) + 1
+        return x_lo.clamp(max=W - w), y_lo.clamp(max=H - h), w, h
+
+    def _ensure_cells(self, verts: torch.Tensor) -> None:
         """Colour cells (B, C, H, W) of the current images, −1 outside a window of ``roi_margin`` pixels around
-        the silhouettes in ``tri`` (B, C, H, W): blurring and quantising only there is several times cheaper
-        than the whole image, and no line or histogram reaches farther within one frame."""
+        the projected mesh at ``verts`` (B, V, 3) (the frame's first render): blurring and quantising only there
+        is several times cheaper than the whole image, and no line or histogram reaches farther within one
+        frame."""
         if self.cells is not None:
             return
-        B, C, H, W = tri.shape
-        margin = int(self.cfg.roi_margin)
-        _, _, y0, x0, (h, w) = self._crops(tri.reshape(B * C, H, W), None, margin)
+        B, C, H, W = self.images.shape[:4]
+        x0, y0, w, h = self._windows(verts, int(self.cfg.roi_margin))
         r = (y0[:, None] + torch.arange(h))[:, :, None]
         c = (x0[:, None] + torch.arange(w))[:, None, :]
         n = torch.arange(B * C)[:, None, None]
@@ -295,28 +317,37 @@ class RegionModality(Modality):
         cells[n, r, c] = quantise_images(crop, self.colour.cfg)
         self.cells = cells.reshape(B, C, H, W)
 
-    def render(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Render every problem: tri_id (B, C, H, W) int64 (−1 background), depth (B, C, H, W), world vertices
-        (B, V, 3)."""
+    def render(self, pose: torch.Tensor, margin: int = 0):
+        """Render every problem into windows around its projected mesh (``_windows`` with ``margin`` pixels),
+        and quantise the frame's images on the first call.
+
+        Returns tri_id (B·C, h, w) int64 (−1 background), depth (B·C, h, w), the window origins y0, x0 (B·C,),
+        and the world vertices (B, V, 3)."""
         verts = self.rig.mesh_vertices(pose.detach().float())                      # (B, V, 3)
+        self._ensure_cells(verts)
+        C = len(self.cams)
+        x0, y0, w, h = self._windows(verts, margin)
         tris, depths = [], []
         for b in range(pose.shape[0]):
-            out = self.renderer.render(verts[b], self.faces, self.cams, outputs=("depth", "tri_id"))
+            win = (x0[b * C:(b + 1) * C], y0[b * C:(b + 1) * C], w, h)
+            out = self.renderer.render(verts[b], self.faces, self.cams, outputs=("depth", "tri_id"), window=win)
             tris.append(out["tri_id"].long())
             depths.append(out["depth"])
-        return torch.stack(tris), torch.stack(depths), verts
+        return torch.cat(tris), torch.cat(depths), y0, x0, verts
 
     def image_score(self, pose: torch.Tensor) -> torch.Tensor:
         """Region energy of the split at ``pose`` (B, P), higher = better: Σ over the projected silhouettes of
         log p_f / (1 − p_f) (the seed tracker's −E up to a pose-independent constant; tracking.md §1), p_f of
         each pixel's group against the background next to its link, clipped like the line posteriors. Pixels
         outside the quantised window count 0. Returns (B,) float64."""
-        tri, _, _ = self.render(pose)
-        self._ensure_cells(tri)
-        B, C = tri.shape[:2]
-        b, c, v, u = ((tri >= 0) & (self.cells >= 0)).nonzero(as_tuple=True)
-        t = tri[b, c, v, u]
-        cell = self.cells[b, c, v, u]
+        tri, _, y0, x0, _ = self.render(pose)
+        B, C = pose.shape[0], len(self.cams)
+        bc, v, u = (tri >= 0).nonzero(as_tuple=True)
+        t = tri[bc, v, u]
+        b, c = bc // C, bc % C
+        cell = self.cells[b, c, v + y0[bc], u + x0[bc]]
+        inside = cell >= 0
+        b, c, t, cell = b[inside], c[inside], t[inside], cell[inside]
         hist = self.colour.hist
         hf = hist[b, c, self.face_group[t], cell]
         hb = hist[b, c, self.colour.bg_row(self.face_link[t]), cell]
@@ -329,11 +360,10 @@ class RegionModality(Modality):
         ``reset``, i.e. the initialisation at frame 0 from the given initial pose)."""
         if self.images is None:
             raise RuntimeError(f"{self.name}: set_images before update_colours")
-        tri, _, _ = self.render(pose)
-        self._ensure_cells(tri)
-        B, C, H, W = tri.shape
-        # the split only needs the silhouettes and their background band: work on windows around them
-        tri_c, _, y0, x0, (h, w) = self._crops(tri.reshape(B * C, H, W), None, self.colour.cfg.bg_band_px + 2)
+        # the split only needs the silhouettes and their background band: render windows around them
+        tri_c, _, y0, x0, _ = self.render(pose, self.colour.cfg.bg_band_px + 2)
+        B, C, H, W = self.cells.shape
+        h, w = tri_c.shape[1:]
         r = (y0[:, None] + torch.arange(h))[:, :, None]
         c = (x0[:, None] + torch.arange(w))[:, None, :]
         cells = self.cells.reshape(B * C, H, W)[torch.arange(B * C)[:, None, None], r, c]
@@ -352,32 +382,6 @@ class RegionModality(Modality):
         return float(s), float(sig)
 
     # ------------------------------------------------------------------ correspondences
-    def _crops(self, tri: torch.Tensor, depth: torch.Tensor, margin: int):
-        """Cut every view to one window size that holds its silhouette plus ``margin`` pixels.
-
-        Args: tri, depth (or None): (N, H, W). Returns tri, depth crops (N, h, w) (None without depth), the window
-        origins y0, x0 (N,) and the window size (h, w)."""
-        N, H, W = tri.shape
-        fg = tri >= 0
-        rows, cols = fg.any(2), fg.any(1)                                           # (N, H), (N, W)
-        ar_h, ar_w = torch.arange(H), torch.arange(W)
-        big = max(H, W)
-        y_lo = torch.where(rows, ar_h, big).amin(1)
-        y_hi = torch.where(rows, ar_h, -1).amax(1)
-        x_lo = torch.where(cols, ar_w, big).amin(1)
-        x_hi = torch.where(cols, ar_w, -1).amax(1)
-        empty = y_hi < 0
-        y_lo, y_hi = torch.where(empty, 0, y_lo), torch.where(empty, 0, y_hi)
-        x_lo, x_hi = torch.where(empty, 0, x_lo), torch.where(empty, 0, x_hi)
-        h = int(min(H, (y_hi - y_lo).max() + 1 + 2 * margin))
-        w = int(min(W, (x_hi - x_lo).max() + 1 + 2 * margin))
-        y0 = (y_lo - margin).clamp(0, H - h)
-        x0 = (x_lo - margin).clamp(0, W - w)
-        r = (y0[:, None] + torch.arange(h))[:, :, None]
-        c = (x0[:, None] + torch.arange(w))[:, None, :]
-        n = torch.arange(N)[:, None, None]
-        return tri[n, r, c], None if depth is None else depth[n, r, c], y0, x0, (h, w)
-
     def update_correspondences(self, pose: torch.Tensor) -> None:
         """Render at ``pose`` (B, P), pick contour lines, estimate the contour displacements (module docstring,
         steps 1–6) and store them as ``self.corr``."""
@@ -387,11 +391,8 @@ class RegionModality(Modality):
         B = pose.shape[0]
         C = len(self.cams)
         L, K, N = len(self.body_links), cfg.lines_per_link, self.n_slots
-        tri_full, depth_full, verts = self.render(pose)
-        self._ensure_cells(tri_full)
-        # 1. everything below runs on per-view windows around the silhouettes
-        tri, depth, y0, x0, _ = self._crops(tri_full.reshape(B * C, self.H, self.W),
-                                            depth_full.reshape(B * C, self.H, self.W), cfg.normal_radius + 1)
+        # 1. everything below runs on per-view windows around the silhouettes (rendered so)
+        tri, depth, y0, x0, verts = self.render(pose, cfg.normal_radius + 1)
         h, w = tri.shape[1:]
         bgd = torch.full_like(tri, -1)
         label = torch.where(tri >= 0, self.face_link[tri.clamp_min(0)], bgd)        # (BC, h, w)
