@@ -154,7 +154,7 @@ def test_track_command_writes_outputs_and_keeps_them_on_error(scene, tmp_path, c
     it0 = metrics["iterations"][0]
     assert it0["iteration"] == 0 and len(it0["per_frame_mm"]) == 3 and it0["max_mm"] < 15
     assert metrics["timing"]["track_ms_per_frame"] > 0
-    assert any(f.name.startswith("events") for f in (run / "tb").iterdir())
+    assert any(f.name.startswith("events") for f in (run / "tb" / "iter0").iterdir())
     capsys.readouterr()
 
     before = {p: p.read_bytes() for p in (run / "iter0").iterdir()} | {run / "metrics.json": (run / "metrics.json").read_bytes()}
@@ -165,7 +165,10 @@ def test_track_command_writes_outputs_and_keeps_them_on_error(scene, tmp_path, c
     after = {p: p.read_bytes() for p in (run / "iter0").iterdir()} | {run / "metrics.json": (run / "metrics.json").read_bytes()}
     assert after == before, "earlier outputs intact"
     assert not [f for f in os.listdir(run / "iter0") if f.endswith(".tmp")]
-    assert main(["track", str(ds), "--out", str(run), "--iterations", "1"]) == 2
+    assert main(["track", str(ds), "--out", str(run), "--iterations", "-1"]) == 2
+    assert "--iterations" in capsys.readouterr().err
+    assert main(["track", str(ds), "--out", str(run), "--initial", str(run)]) == 2    # --initial needs iterations
+    assert "--initial" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------------------------------------- temporal

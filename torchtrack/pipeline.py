@@ -236,6 +236,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                     board.close()
             timing["track_s"] = time.perf_counter() - t0
             timing["track_ms_per_frame"] = float(np.mean(res.ms)) if res.ms else None
+            timing["track_ms_per_frame_median"] = float(np.median(res.ms)) if res.ms else None
             timing["lm_iterations_per_frame"] = float(np.mean(res.lm_iterations)) if res.lm_iterations else None
             save_pass(it_dir, rig, res, ds.fps)
             if res.error_mm is not None:
