@@ -77,6 +77,7 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
     """
     tcfg, rcfg, ccfg = configs
     tracker = Tracker(rig, dataset.cameras, tcfg, rcfg, ccfg)
+    own = list(tracker.modalities)                # region (+ the tracker's temporal / neutral terms if configured)
     T = dataset.n_frames
     poses, errors, counts = [], [], np.zeros(T, dtype=np.int64)
     result = PassResult(pose=torch.empty(0), markers=torch.empty(0), error_mm=None)
@@ -90,7 +91,7 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
             else:
                 mods = prior_modalities(specs, t, rig, tracker, prior_cfg, dataset.fps) if specs else []
                 counts[t] = len(mods)
-                tracker.modalities = [tracker.region, *mods]
+                tracker.modalities = [*own, *mods]
                 pose, info = tracker.step(images)
                 result.ms.append(info.ms)
                 result.lm_iterations.append(int(info.lm_iterations[0]))
