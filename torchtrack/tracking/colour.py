@@ -105,13 +105,23 @@ def quantise_images(images: torch.Tensor, cfg: ColourConfig) -> torch.Tensor:
 
 
 def _smooth3d(h: torch.Tensor, bins: int, sigma: float) -> torch.Tensor:
-    """Separable Gaussian smoothing of histograms (N, bins³) viewed as (N, bins, bins, bins)."""
+    """Separable Gaussian smoothing of histograms (N, bins³) viewed as (N, bins, bins, bins), replicate border.
+    A 3-tap kernel (σ < 0.75, the default 0.5) runs as a weighted sum of shifted copies (4x cheaper than conv3d
+    here), longer kernels as conv3d."""
     if sigma <= 0:
         return h
     r = max(1, int(round(2 * sigma)))
     t = torch.arange(-r, r + 1, dtype=h.dtype)
     k = torch.exp(-0.5 * (t / sigma) ** 2)
     k = k / k.sum()
+    if r == 1:
+        x = h.reshape(-1, bins, bins, bins)
+        k0, k1, k2 = k.tolist()
+        for axis in (1, 2, 3):
+            xp = torch.cat([x.narrow(axis, 0, 1), x, x.narrow(axis, bins - 1, 1)], axis)
+            x = (k0 * xp.narrow(axis, 0, bins)).add_(xp.narrow(axis, 1, bins), alpha=k1) \
+                .add_(xp.narrow(axis, 2, bins), alpha=k2)
+        return x.reshape(h.shape)
     x = h.reshape(-1, 1, bins, bins, bins)
     for shape in ((-1, 1, 1), (1, -1, 1), (1, 1, -1)):
         pad = [0, 0, 0, 0, 0, 0]

@@ -53,6 +53,7 @@ from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
 import torch
+import torch.nn.functional as F
 
 from torchtrack.camera import CameraSet
 from torchtrack.render import Renderer, surface_points
@@ -142,18 +143,6 @@ class Correspondences:
     valid: torch.Tensor
 
 
-def _shift(x: torch.Tensor, dv: int, du: int, fill) -> torch.Tensor:
-    """y[..., v, u] = x[..., v + dv, u + du] (``fill`` outside), for x (..., H, W)."""
-    H, W = x.shape[-2:]
-    y = torch.full_like(x, fill)
-    ys = slice(max(0, -dv), H - max(0, dv))
-    xs = slice(max(0, -du), W - max(0, du))
-    yd = slice(max(0, dv), H - max(0, -dv))
-    xd = slice(max(0, du), W - max(0, -du))
-    y[..., ys, xs] = x[..., yd, xd]
-    return y
-
-
 _NEIGHBOURS = ((-1, 0), (1, 0), (0, -1), (0, 1))
 
 
@@ -178,10 +167,15 @@ def contour_pixels(label: torch.Tensor, group: torch.Tensor, depth: torch.Tensor
     any_far = torch.zeros_like(fg)
     any_near = torch.zeros_like(fg)
     far_group = torch.full_like(label, n_groups)
+    H, W = label.shape[-2:]
+    # one padded copy each; the neighbours are views into it (outside the image: background)
+    lp = F.pad(label, (1, 1, 1, 1), value=-1)
+    dp = F.pad(depth, (1, 1, 1, 1), value=math.inf)
+    gp = F.pad(grp, (1, 1, 1, 1), value=-1)
     for dv, du in _NEIGHBOURS:
-        nl = _shift(label, dv, du, -1)
-        nd = _shift(depth, dv, du, math.inf)
-        ng = _shift(grp, dv, du, -1)
+        nl = lp[..., 1 + dv:1 + dv + H, 1 + du:1 + du + W]
+        nd = dp[..., 1 + dv:1 + dv + H, 1 + du:1 + du + W]
+        ng = gp[..., 1 + dv:1 + dv + H, 1 + du:1 + du + W]
         other = fg & (nl != label)
         bg = other & (nl < 0)
         link = other & (nl >= 0)
@@ -309,12 +303,12 @@ class RegionModality(Modality):
             return
         B, C, H, W = self.images.shape[:4]
         x0, y0, w, h = self._windows(verts, int(self.cfg.roi_margin))
-        r = (y0[:, None] + torch.arange(h))[:, :, None]
-        c = (x0[:, None] + torch.arange(w))[:, None, :]
-        n = torch.arange(B * C)[:, None, None]
-        crop = self.images.reshape(B * C, H, W, 3)[n, r, c]                        # (BC, h, w, 3)
+        imgs = self.images.reshape(B * C, H, W, 3)
+        crop = torch.stack([imgs[i, y:y + h, x:x + w] for i, (y, x) in enumerate(zip(y0.tolist(), x0.tolist()))])
+        q = quantise_images(crop, self.colour.cfg)                                   # (BC, h, w)
         cells = torch.full((B * C, H, W), -1, dtype=torch.long)
-        cells[n, r, c] = quantise_images(crop, self.colour.cfg)
+        for i, (y, x) in enumerate(zip(y0.tolist(), x0.tolist())):
+            cells[i, y:y + h, x:x + w] = q[i]
         self.cells = cells.reshape(B, C, H, W)
 
     def render(self, pose: torch.Tensor, margin: int = 0):
