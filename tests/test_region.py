@@ -68,6 +68,23 @@ def test_colour_model_posterior_and_learning_rate():
     torch.testing.assert_close(model.hist[0, 0, 1], 0.5 * h0[0, 0, 1] + 0.5 * h_new[0, 0, 1])
 
 
+@pytest.mark.parametrize("sigma", [0.5, 1.0])
+def test_histogram_smoothing_is_a_separable_gaussian_with_replicate_border(sigma):
+    import torch.nn.functional as F
+
+    from torchtrack.tracking.colour import _smooth3d
+
+    bins = 6
+    h = torch.rand(3, bins ** 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    r = max(1, int(round(2 * sigma)))
+    k = torch.exp(-0.5 * (torch.arange(-r, r + 1, dtype=torch.float64) / sigma) ** 2)
+    k = k / k.sum()
+    ref = F.pad(h.reshape(3, 1, bins, bins, bins), (r,) * 6, mode="replicate")
+    kernel = k[:, None, None] * k[None, :, None] * k[None, None, :]                 # the 3-D product kernel
+    ref = F.conv3d(ref, kernel[None, None]).reshape(3, -1)
+    torch.testing.assert_close(_smooth3d(h, bins, sigma), ref)
+
+
 def test_nearest_link_at_block_resolution():
     links = torch.full((1, 32, 64), -1)
     links[0, 8:16, 0:8] = 0

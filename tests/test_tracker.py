@@ -235,3 +235,41 @@ def test_uncrossed_legs_swaps_knees_and_ankles_and_the_image_score_prefers_the_t
     torch.testing.assert_close(alt[0, ~legs], pose[~legs])
     s_true, s_alt = tracker.region.image_score(pose[None]), tracker.region.image_score(alt)
     assert s_true.shape == (1,) and s_true[0] > s_alt[0], "the true split explains the images better"
+
+
+def test_mirrored_leg_copies_the_other_leg_and_a_lost_leg_is_recovered(scene):
+    from torchtrack.motion.motion import mirror_pose
+    from torchtrack.tracking.hypotheses import leg_param_mask, mirrored_leg
+
+    rig, cams, renderer, bg, pose, img = scene
+    tc, rc, cc = small_configs(2)
+    tracker = Tracker(rig, cams, tc, rc, cc, renderer=renderer)
+    tracker.start(pose[None], img[None])
+    names = list(rig.param_names)
+    left = leg_param_mask(names, "left")
+    assert left.sum() == 7 and not (left & leg_param_mask(names, "right")).any()
+    alt = mirrored_leg(rig, pose[None], "left", tracker.lower, tracker.upper)[0]
+    torch.testing.assert_close(alt[~left], pose[~left])
+    torch.testing.assert_close(alt[left], mirror_pose(pose)[left])
+    # the markers: the left ankle lands at the mirror image of the right ankle in the pelvis frame, so the two
+    # ankles sit symmetric about the body's sagittal plane (here the root is unrotated: the world x-z plane)
+    m = rig.markers(alt[None])[0]
+    mn = list(rig.marker_names)
+    la, ra, pel = m[mn.index("lankle")], m[mn.index("rankle")], m[mn.index("pelvis")]
+    if pose[names.index("root_rz")].abs() < 1e-6:
+        assert abs((la[1] - pel[1]) + (ra[1] - pel[1])) < 0.03
+    # a lost left leg (swung out): the tracker keeps whichever of it and the refined hypothesis scores higher
+    lost = pose.clone()
+    lost[names.index("left_hip_x")] += 0.9
+    lost[names.index("left_knee")] -= 0.8
+    tracker.cfg.leg_hypotheses = ("mirror_left",)
+    best, switched = tracker.try_leg_hypotheses(lost[None])
+    s_best, s_lost = tracker.region.image_score(best), tracker.region.image_score(lost[None])
+    assert switched == 1.0 and s_best[0] > s_lost[0]
+
+
+def test_leg_hypotheses_are_validated():
+    from torchtrack.tracking.tracker import TrackerConfig
+
+    with pytest.raises(ValueError, match="leg_hypotheses"):
+        TrackerConfig(leg_hypotheses=("sideways",))

@@ -1,4 +1,4 @@
-"""A second hypothesis for the legs: the crossed-legs ambiguity.
+"""Alternative hypotheses for the legs: the crossed-legs ambiguity, and a leg lost over the floor.
 
 Over S4-synth's floor (whose tiles carry the trousers' and shoes' colours) a walking or balancing subject's
 legs are often tracked *crossed*: each hip leads to the other foot (both thighs adducted across the midline).
@@ -8,14 +8,20 @@ region evidence is weak, so the tracker stays in that local minimum for tens of 
 The alternative hypothesis puts each knee and ankle where the *other* leg's knee and ankle are now, found by
 a small least-squares inverse kinematics over the leg parameters only (the shared solver, with a point-target
 modality ``r = (X(χ) − X*) / σ``, 3 rows per point), then refined on the images like any frame. The tracker
-keeps whichever of the two has the better region energy (``RegionModality.image_score``: the seed tracker's
+keeps whichever has the better region energy (``RegionModality.image_score``: the seed tracker's
 segmentation energy, Σ over the projected silhouette of log p_f / (1 − p_f)).
+
+Under image noise a single leg also gets lost: it swings out over floor tiles of its own colour (abducted or
+flexed far from the other leg) and stays there. ``mirrored_leg`` restarts one leg from the mirror image of the
+other leg's joint angles (the sides' Euler conventions from ``motion.mirror_pose``): a pose near the body from
+which the refinement on the images can find the leg again.
 """
 
 from __future__ import annotations
 
 import torch
 
+from torchtrack.motion.motion import mirror_pose
 from torchtrack.tracking.modality import Modality, Residuals
 from torchtrack.tracking.solver import levenberg_marquardt
 
@@ -67,3 +73,19 @@ def uncrossed_legs(rig, pose: torch.Tensor, lower: torch.Tensor, upper: torch.Te
     out, _ = levenberg_marquardt(start, [mod], iters, damping_init=1e-2, lower=lower.double(), upper=upper.double(),
                                  free_mask=leg_mask(rig.param_names), tikhonov=1e-3)
     return out.to(pose.dtype)
+
+
+def leg_param_mask(param_names, side: str) -> torch.Tensor:
+    """(P,) bool: the hip, knee and ankle parameters of one leg (``side`` "left" or "right")."""
+    if side not in ("left", "right"):
+        raise ValueError(f"side must be 'left' or 'right', got {side!r}")
+    return torch.tensor([n.startswith(side + "_") and any(k in n for k in ("_hip_", "_knee", "_ankle_"))
+                         for n in param_names])
+
+
+def mirrored_leg(rig, pose: torch.Tensor, side: str, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
+    """The pose (B, P) whose ``side`` leg takes the mirror image of the other leg's joint angles (the rest of
+    the pose unchanged), clamped into the joint limits."""
+    mask = leg_param_mask(rig.param_names, side)
+    out = torch.where(mask, mirror_pose(pose), pose)
+    return torch.minimum(torch.maximum(out, lower.to(pose.dtype)), upper.to(pose.dtype))

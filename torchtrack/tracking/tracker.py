@@ -27,11 +27,14 @@ from typing import Callable, Optional, Sequence
 import torch
 
 from torchtrack.tracking.colour import ColourConfig
-from torchtrack.tracking.hypotheses import uncrossed_legs
+from torchtrack.tracking.hypotheses import mirrored_leg, uncrossed_legs
 from torchtrack.tracking.modalities.region import RegionConfig, RegionModality
 from torchtrack.tracking.modalities.temporal import neutral_modality, temporal_modality
 from torchtrack.tracking.modality import Modality
 from torchtrack.tracking.solver import levenberg_marquardt
+
+
+LEG_HYPOTHESES = ("uncrossed", "mirror_left", "mirror_right")
 
 
 @dataclass
@@ -50,8 +53,10 @@ class TrackerConfig:
         temporal_sigma_m: its σ on the root translation, metres (0 = translation free).
         neutral_joints, neutral_sigma_deg: joint angles pulled toward 0 with σ degrees (weak anatomical term on
             what silhouettes hardly observe; ``modalities/temporal.py``); 0 or empty = none.
-        leg_hypothesis_every: every this many frames also track the uncrossed-legs hypothesis and keep the
-            one with the better region energy (``hypotheses.py``); 0 = never.
+        leg_hypothesis_every: every this many frames also track the leg hypotheses and keep the one with the
+            best region energy (``hypotheses.py``); 0 = never.
+        leg_hypotheses: which: "uncrossed" (knees and ankles swapped), "mirror_left" / "mirror_right" (that leg
+            restarted from the mirror image of the other).
     """
 
     correspondence_iters: int = 4
@@ -67,6 +72,12 @@ class TrackerConfig:
     neutral_joints: Sequence[str] = ()
     neutral_sigma_deg: float = 0.0
     leg_hypothesis_every: int = 0
+    leg_hypotheses: Sequence[str] = ("uncrossed",)
+
+    def __post_init__(self):
+        bad = [h for h in self.leg_hypotheses if h not in LEG_HYPOTHESES]
+        if bad:
+            raise ValueError(f"tracker.leg_hypotheses: unknown {bad}; expected some of {LEG_HYPOTHESES}")
 
 
 @dataclass
@@ -157,13 +168,24 @@ class Tracker:
         self.switches = 0.0
         return pose0
 
-    def try_uncrossed_legs(self, pose: torch.Tensor) -> tuple[torch.Tensor, float]:
-        """Track the uncrossed-legs hypothesis of ``pose`` (B, P) on the current images and keep, per problem,
-        the better of the two by ``RegionModality.image_score``. Returns the pose and the fraction of problems
-        that switched."""
-        alt, _ = self.solve(uncrossed_legs(self.rig, pose, self.lower, self.upper))
-        better = self.region.image_score(alt) > self.region.image_score(pose)
-        return torch.where(better[:, None], alt, pose), float(better.float().mean())
+    def leg_hypothesis(self, kind: str, pose: torch.Tensor) -> torch.Tensor:
+        """The starting pose (B, P) of leg hypothesis ``kind`` (``TrackerConfig.leg_hypotheses``) from ``pose``."""
+        if kind == "uncrossed":
+            return uncrossed_legs(self.rig, pose, self.lower, self.upper)
+        return mirrored_leg(self.rig, pose, kind.split("_")[1], self.lower, self.upper)
+
+    def try_leg_hypotheses(self, pose: torch.Tensor) -> tuple[torch.Tensor, float]:
+        """Track each configured leg hypothesis of ``pose`` (B, P) on the current images and keep, per problem,
+        the best by ``RegionModality.image_score``. Returns the pose and the fraction of problems that
+        switched."""
+        best, score = pose, self.region.image_score(pose)
+        for kind in self.cfg.leg_hypotheses:
+            alt, _ = self.solve(self.leg_hypothesis(kind, pose))
+            s = self.region.image_score(alt)
+            better = s > score
+            best = torch.where(better[:, None], alt, best)
+            score = torch.where(better, s, score)
+        return best, float((best != pose).any(1).float().mean())
 
     def predict(self) -> torch.Tensor:
         """Constant-velocity prediction (B, P) from the last two poses."""
@@ -186,7 +208,7 @@ class Tracker:
         every = self.cfg.leg_hypothesis_every
         th = time.perf_counter()
         if every > 0 and self.frame % every == 0:
-            pose, switched = self.try_uncrossed_legs(pose)
+            pose, switched = self.try_leg_hypotheses(pose)
             self.switches += switched
         info.timing["hypothesis_ms"] = 1000 * (time.perf_counter() - th)
         t1 = time.perf_counter()
