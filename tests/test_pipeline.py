@@ -66,6 +66,8 @@ def test_iteration_outputs(runs):
         assert len(r["per_frame_mm"]) == 150 and r["max_mm"] >= r["mean_mm"] > 0
     t = metrics["timing"]["iterations"][1]
     assert {"classify_ms", "allocate_ms", "track_s", "hits", "priors"} <= set(t)
+    final = json.loads((run / "final" / "classification.json").read_text())   # of iteration 1's poses
+    assert final["n_frames"] == 150 and final["hits"] == metrics["final_hits"]
 
 
 def test_priors_do_not_depend_on_ground_truth(runs):
@@ -87,3 +89,18 @@ def test_reused_initial_step_gives_the_same_iteration(tiny, runs, tmp_path):
     assert doc["timing"]["iterations"][0]["reused_from"] == str(a.resolve())
     assert [r["mean_mm"] for r in doc["iterations"]] == [r["mean_mm"] for r in doc_a["iterations"]]
     np.testing.assert_array_equal(np.load(tmp_path / "c/iter1/poses.npz")["pose"], np.load(a / "iter1/poses.npz")["pose"])
+
+
+def test_report_prints_table1_and_writes_the_figures(runs, capsys):
+    from torchtrack.cli import main
+
+    (_, run), _ = runs
+    assert main(["report", str(run), "--names", "tiny"]) == 0
+    out = capsys.readouterr().out
+    assert "initial" in out.lower() and "mean" in out.lower()
+    rep = run / "report"
+    for name in ("fig11_error_per_frame.png", "fig9_iter0.png", "fig9_iter1.png", "priors_from_iter0.png",
+                 "fig10_overlays.png"):
+        assert (rep / name).is_file() and (rep / name).stat().st_size > 1000, name
+    assert any(f.name.startswith("events") for f in (run / "tb" / "report").iterdir())
+    assert main(["report", str(run), str(run), str(run)]) == 2                  # at most two runs

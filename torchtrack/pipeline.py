@@ -8,7 +8,8 @@ solver as soft-constraint modalities (Sect. 4). Nothing here reads ground truth 
 (``gt_markers``), which never reaches the tracker, the classification or the priors.
 
 Outputs per iteration in ``RUN/iter<k>/``: poses.npz, markers.npz and, for k ≥ 1, classification.json (+ .npz)
-of the poses the priors were allocated from, and priors.json.
+of the poses the priors were allocated from, and priors.json; after the last iteration, the classification of
+its poses in ``RUN/final/classification.json`` (+ .npz).
 """
 
 from __future__ import annotations
@@ -254,6 +255,18 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                 _log_iteration(out / "tb", k, doc["iterations"][-1] if res.error_mm is not None else None,
                                cls if k > 0 else None)
             previous = res
+        if iterations > 0:
+            # the classification *after* the last iteration (the paper's check that the hits cover walking and
+            # jogging and none lie in the balancing): RUN/final/classification.json (+ .npz)
+            t0 = time.perf_counter()
+            cls = classify_poses(rig, previous.pose, ds.fps, database, tau)
+            write_classification(out / "final" / "classification", cls,
+                                 {"iteration": iterations, "source": f"poses of iteration {iterations}"},
+                                 transfer_all_priors(cls.hits, database.templates))
+            doc["timing"]["final_classify_ms"] = 1000 * (time.perf_counter() - t0)
+            doc["final_hits"] = [h.to_dict() for h in cls.hits]
+            doc["timing"]["total_s"] = time.perf_counter() - t_all
+            atomic_write_json(out / "metrics.json", doc)
     finally:
         ds.close()
     return doc

@@ -1,6 +1,7 @@
 """Print the paper's Table 1 for one run (or two: without and with noise, side by side) and write the figures:
 the per-frame error of each iteration (Fig. 11), Δ^min with the hits for the first and the last iteration's
-poses (Fig. 9) with the priors allocated from them, and pose overlays on the images (Figs. 10, 12)."""
+poses (Fig. 9) with the priors allocated from them, and pose overlays on the images (Figs. 10, 12); the figures
+are also logged as TensorBoard images under RUN/tb/report."""
 
 from __future__ import annotations
 
@@ -17,6 +18,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--templates", default=None, help="template database (default: assets/templates.json)")
     p.add_argument("--tau", type=float, default=None, help="τ for the Fig. 9 plots (default: the run's)")
     p.add_argument("--no-figures", action="store_true", help="only print the table")
+    p.add_argument("--no-tb", action="store_true", help="do not also log the figures as TensorBoard images "
+                                                        "(RUN/tb/report)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -77,7 +80,25 @@ def run(args: argparse.Namespace) -> int:
             ds.close()
         for p in written:
             print(f"  wrote {p}")
+        if not args.no_tb:
+            _log_images(run_dir / "tb" / "report", written)
+            print(f"  logged {len(written)} figures to TensorBoard: {run_dir / 'tb' / 'report'}")
     return 0
+
+
+def _log_images(tb_dir: Path, pngs: list) -> None:
+    """The report's figures (overlays, error curves, Δ^min, priors) as TensorBoard images, one tag per file."""
+    import numpy as np
+    from PIL import Image
+    from torch.utils.tensorboard import SummaryWriter
+
+    w = SummaryWriter(log_dir=str(tb_dir))
+    try:
+        for p in pngs:
+            img = np.asarray(Image.open(p).convert("RGB"))
+            w.add_image(f"report/{Path(p).stem}", img, 0, dataformats="HWC")
+    finally:
+        w.close()
 
 
 def _worst_frames(per_frame, labels, first: int) -> list[int]:

@@ -1,0 +1,92 @@
+"""The loop on S4-synth sequences of other seeds (issue 5: "the same holding on other seeds"), written as JSON.
+
+    .venv/bin/python scripts/seeds.py --seeds 1,2,3 --out runs/seeds [--segments walk:80,walk2jog:30,jog:80,balance:50]
+        [--noise 0] [--iterations 3]
+
+For each seed: ``torchtrack synth`` (the seed changes the room's colours and textures, the subject's limb
+proportions and clothing displacement, and the noise; synth refuses a seed whose measured difficulty falls
+outside benchmark.md's ranges, which is recorded as such), then ``torchtrack track --iterations N``. The summary
+(OUT/seeds.json) holds per seed the mean / σ / max mm of every iteration, the ratio of the last iteration's mean
+to the initial step's, and the classification's hits of the last iteration (class, frames, cost) with the
+ground-truth segment labels they overlap (read only to report).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from torchtrack.cli import main as cli
+from torchtrack.core import atomic_write_json
+
+
+def summarize_run(run: Path, data: Path) -> dict:
+    m = json.loads((run / "metrics.json").read_text())
+    its = [{k: it[k] for k in ("iteration", "mean_mm", "std_mm", "max_mm")} for it in m["iterations"]]
+    out = {"iterations": its, "total_s": m["timing"].get("total_s")}
+    if len(its) > 1:
+        out["ratio_last_to_initial"] = its[-1]["mean_mm"] / its[0]["mean_mm"]
+    last = max(int(p.name[4:]) for p in run.glob("iter*") if (p / "classification.json").is_file()) \
+        if list(run.glob("iter*/classification.json")) else None
+    if last is not None:
+        cls = json.loads((run / f"iter{last}" / "classification.json").read_text())
+        with np.load(data / "groundtruth.npz") as z:
+            labels = [str(x) for x in z["labels"]]
+        hits = []
+        for h in cls["hits"]:
+            seg = sorted(set(labels[h["start"]:h["end"] + 1]))
+            hits.append({"class": h.get("class"), "start": h["start"], "end": h["end"],
+                         "cost": h["cost"], "gt_segments": seg})
+        out["hits_of_iteration"] = last
+        out["hits"] = hits
+        out["hits_in_balance"] = sum("balance" in h["gt_segments"] for h in hits)
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", default="1,2,3")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--segments", default=None, help="segment lengths (default: the full S4-synth of the config)")
+    ap.add_argument("--noise", type=float, default=0.0)
+    ap.add_argument("--iterations", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = {"segments": args.segments, "noise": args.noise, "iterations": args.iterations, "seeds": {}}
+    for seed in [int(s) for s in args.seeds.split(",")]:
+        data, run = out / f"data_seed{seed}", out / f"run_seed{seed}"
+        t0 = time.perf_counter()
+        synth = ["synth", "--out", str(data), "--seed", str(seed), "--overwrite", "--no-progress"]
+        if args.segments:
+            synth += ["--segments", args.segments]
+        if args.noise:
+            synth += ["--noise", str(args.noise)]
+        rc = cli(synth)
+        if rc:
+            summary["seeds"][str(seed)] = {"error": f"synth failed (exit {rc}); see its message above"}
+            atomic_write_json(out / "seeds.json", summary)
+            continue
+        rc = cli(["track", str(data), "--out", str(run), "--iterations", str(args.iterations), "--no-progress",
+                  "--threads", str(args.threads)])
+        entry = summarize_run(run, data) if rc == 0 else {"error": f"track failed (exit {rc})"}
+        entry["wall_s"] = time.perf_counter() - t0
+        summary["seeds"][str(seed)] = entry
+        atomic_write_json(out / "seeds.json", summary)
+        if rc == 0:
+            its = entry["iterations"]
+            print(f"seed {seed}: " + ", ".join(f"iter {i['iteration']} {i['mean_mm']:.1f}" for i in its)
+                  + f" mm; ratio {entry.get('ratio_last_to_initial', float('nan')):.2f}; "
+                    f"{len(entry.get('hits', []))} hits, {entry.get('hits_in_balance', 0)} in balance", flush=True)
+    print(f"wrote {out / 'seeds.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
