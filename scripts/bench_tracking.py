@@ -1,7 +1,7 @@
 """Benchmark the tracker: median ms per frame, LM iterations per frame and peak memory for B = 1 and B = 8
 problems (4 views, 656×490), each B in a fresh subprocess so that its peak RSS is its own.
 
-    .venv/bin/python scripts/bench_tracking.py --out bench_tracking.json [--dataset data/s4] [--frames 12]
+    .venv/bin/python scripts/bench_tracking.py --out bench_tracking.json [--dataset data/s4] [--frames 13]
 
 Without --dataset the scene is the rig mesh rendered over textured backgrounds walking 2 cm per frame with
 swinging legs (the same kind of scene as tests/test_tracker.py, at full resolution). With --dataset the first
@@ -93,8 +93,11 @@ def bench_one(batch: int, frames: int, dataset: str | None, threads: int) -> dic
             stages.append(info.timing)
     _, py_peak = tracemalloc.get_traced_memory()
     ms.sort()
+    mean = sum(ms) / len(ms)
     return {"B": batch, "frames_timed": len(ms), "median_ms_per_frame": ms[len(ms) // 2],
             "median_ms_per_frame_per_problem": ms[len(ms) // 2] / batch,
+            # the mean includes the leg-hypothesis frames (every tracker.leg_hypothesis_every-th), the median not
+            "mean_ms_per_frame": mean, "mean_ms_per_frame_per_problem": mean / batch,
             "lm_iterations_per_frame": sum(iters) / len(iters),
             "stage_ms_mean": {k: sum(s[k] for s in stages) / len(stages) for k in stages[0]},
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -105,7 +108,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="bench_tracking.json")
     ap.add_argument("--dataset", default=None)
-    ap.add_argument("--frames", type=int, default=12)
+    ap.add_argument("--frames", type=int, default=13)   # 10 timed frames, 2 of them leg-hypothesis frames
     ap.add_argument("--batches", default="1,8")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--_one", type=int, default=None, help=argparse.SUPPRESS)
@@ -121,7 +124,8 @@ def main() -> int:
         t0 = time.time()
         out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
         results.append(json.loads(out.strip().splitlines()[-1]))
-        print(f"B={b}: {results[-1]['median_ms_per_frame']:.0f} ms/frame "
+        print(f"B={b}: {results[-1]['median_ms_per_frame']:.0f} ms/frame median, "
+              f"{results[-1]['mean_ms_per_frame']:.0f} mean "
               f"({results[-1]['median_ms_per_frame_per_problem']:.0f} per problem), "
               f"{results[-1]['lm_iterations_per_frame']:.1f} LM iterations/frame, "
               f"peak RSS {results[-1]['peak_rss_mb']:.0f} MB ({time.time() - t0:.0f} s)")
