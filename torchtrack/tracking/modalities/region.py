@@ -161,25 +161,32 @@ def contour_pixels(label: torch.Tensor, group: torch.Tensor, depth: torch.Tensor
         is_contour (N, H, W) bool, outside_model (N, H, W) long (G = background, else the group of the farther
         neighbouring link; meaningful where is_contour).
     """
+    N, H, W = label.shape
     fg = label >= 0
-    grp = group
-    any_bg = torch.zeros_like(fg)
-    any_far = torch.zeros_like(fg)
-    any_near = torch.zeros_like(fg)
-    far_group = torch.full_like(label, n_groups)
-    H, W = label.shape[-2:]
     # one padded copy each; the neighbours are views into it (outside the image: background)
     lp = F.pad(label, (1, 1, 1, 1), value=-1)
     dp = F.pad(depth, (1, 1, 1, 1), value=math.inf)
-    gp = F.pad(grp, (1, 1, 1, 1), value=-1)
-    for dv, du in _NEIGHBOURS:
-        nl = lp[..., 1 + dv:1 + dv + H, 1 + du:1 + du + W]
-        nd = dp[..., 1 + dv:1 + dv + H, 1 + du:1 + du + W]
-        ng = gp[..., 1 + dv:1 + dv + H, 1 + du:1 + du + W]
-        other = fg & (nl != label)
+    gp = F.pad(group, (1, 1, 1, 1), value=-1)
+    views = [(lp[:, 1 + dv:1 + dv + H, 1 + du:1 + du + W], dp[:, 1 + dv:1 + dv + H, 1 + du:1 + du + W],
+              gp[:, 1 + dv:1 + dv + H, 1 + du:1 + du + W]) for dv, du in _NEIGHBOURS]
+    # candidates: foreground pixels with a 4-neighbour of another link (a few % of the window); the depth and
+    # group tests below run on those only
+    cand = torch.zeros_like(fg)
+    for nl, _, _ in views:
+        cand |= nl != label
+    n, v, u = (cand & fg).nonzero(as_tuple=True)
+    lab, dep, grp = label[n, v, u], depth[n, v, u], group[n, v, u]
+    M = lab.shape[0]
+    any_bg = torch.zeros(M, dtype=torch.bool)
+    any_far = torch.zeros(M, dtype=torch.bool)
+    any_near = torch.zeros(M, dtype=torch.bool)
+    far_group = torch.full((M,), n_groups, dtype=label.dtype)
+    for nlv, ndv, ngv in views:
+        nl, nd, ng = nlv[n, v, u], ndv[n, v, u], ngv[n, v, u]
+        other = nl != lab
         bg = other & (nl < 0)
         link = other & (nl >= 0)
-        far = link & (nd > depth + depth_margin)
+        far = link & (nd > dep + depth_margin)
         if inner == "other_group":
             usable = far & (ng != grp)
         elif inner == "all":
@@ -190,8 +197,10 @@ def contour_pixels(label: torch.Tensor, group: torch.Tensor, depth: torch.Tensor
         any_near |= link & ~far
         far_group = torch.where(usable & ~any_far, ng, far_group)
         any_far |= usable
-    is_contour = (any_bg | any_far) & ~any_near
-    outside = torch.where(any_bg, torch.full_like(label, n_groups), far_group)
+    is_contour = torch.zeros_like(fg)
+    is_contour[n, v, u] = (any_bg | any_far) & ~any_near
+    outside = torch.full_like(label, n_groups)
+    outside[n, v, u] = torch.where(any_bg, torch.full_like(far_group, n_groups), far_group)
     return is_contour, outside
 
 
