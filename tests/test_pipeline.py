@@ -104,3 +104,22 @@ def test_report_prints_table1_and_writes_the_figures(runs, capsys):
         assert (rep / name).is_file() and (rep / name).stat().st_size > 1000, name
     assert any(f.name.startswith("events") for f in (run / "tb" / "report").iterdir())
     assert main(["report", str(run), str(run), str(run)]) == 2                  # at most two runs
+
+
+def test_specs_signature_is_exact():
+    from torchtrack.pipeline import specs_signature
+    from torchtrack.priors import HitRef, PriorSpec
+
+    src = HitRef(0, "walk2StepsL", 10, 80, 0.03)
+    foot = PriorSpec("foot_on_ground", "left", 12, 20, 1.0, src)
+    pose = PriorSpec("pose", "both", 30, 31, 1.0, src, target_hit=HitRef(1, "walk2StepsL", 90, 160, 0.05),
+                     targets=np.zeros((2, 3)), reference_frames=np.array([11.0, 12.0]),
+                     joint_names=("left_knee", "right_knee", "chest_x"))
+    assert specs_signature([]) == specs_signature(None)                          # no priors = the initial step
+    assert specs_signature([foot, pose]) == specs_signature([foot, pose])
+    assert specs_signature([foot]) != specs_signature([])
+    nudged = PriorSpec("pose", "both", 30, 31, 1.0, pose.source, target_hit=pose.target_hit,
+                       targets=np.full((2, 3), 1e-12), reference_frames=pose.reference_frames,
+                       joint_names=pose.joint_names)
+    assert specs_signature([foot, nudged]) != specs_signature([foot, pose])       # below any JSON rounding
+    assert specs_signature([pose, foot]) != specs_signature([foot, pose])

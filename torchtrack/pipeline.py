@@ -115,6 +115,21 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
     return result
 
 
+def specs_signature(specs) -> str:
+    """An exact fingerprint of a list of ``PriorSpec`` (every field, arrays by their bytes): two iterations with
+    the same signature track with the same modalities at every frame, and tracking is deterministic, so the
+    second can reuse the first one's pass. No priors = the initial step's signature."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for sp in specs or ():
+        h.update(repr((sp.kind, sp.side, sp.start, sp.end, float(sp.confidence), sp.source, sp.target_hit,
+                       sp.joint_names)).encode())
+        for arr in (sp.targets, sp.reference_frames):
+            h.update(b"-" if arr is None else np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+    return h.hexdigest()
+
+
 def classify_poses(rig, pose: torch.Tensor, fps: float, database, tau: float) -> Classification:
     """MT classification (retrieval.md §5) of tracked poses (T, P) through the nominal rig's points."""
     with intra_op_threads(1):
@@ -208,6 +223,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
            "timing": {"threads": threads, "iterations": []},
            "config": {"track": track_cfg, "retrieval": retrieval_cfg, "priors": prior_cfg}}
     previous = None
+    passes: dict = {}                     # specs signature -> (iteration, PassResult) of the passes tracked so far
     t_all = time.perf_counter()
     try:
         for k in range(iterations + 1):
@@ -220,7 +236,14 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                                                         prior_cfg, k)
                 timing.update(tm, hits=len(cls.hits), priors=len(specs))
             t0 = time.perf_counter()
-            if k == 0 and initial is not None:
+            sig = specs_signature(specs)
+            if k > 0 and sig in passes:
+                # the same priors as an earlier iteration (e.g. none at all: the initial step again)
+                j, res = passes[sig]
+                timing["reused_pass_of_iteration"] = j
+                print(f"iteration {k}: the same priors as iteration {j} ({len(specs)}); its pass is reused "
+                      f"(tracking is deterministic)")
+            elif k == 0 and initial is not None:
                 res = load_pass(Path(initial) / "iter0", rig)
                 if res.pose.shape[0] < stop:
                     raise InputError(str(initial), "iter0", f"has {res.pose.shape[0]} frames, need {stop}")
@@ -236,6 +259,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                                      board=board, progress=progress, desc=f"iter {k}")
                 finally:
                     board.close()
+            passes.setdefault(sig, (k, res))
             timing["track_s"] = time.perf_counter() - t0
             timing["track_ms_per_frame"] = float(np.mean(res.ms)) if res.ms else None
             timing["track_ms_per_frame_median"] = float(np.median(res.ms)) if res.ms else None
