@@ -291,7 +291,14 @@ class Renderer:
         return x0, y0, w, h
 
     def _view_matrices(self, cams: CameraSet) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per view: world → clip (C, 4, 4) float32 and the z_cam row (C, 4) float32."""
+        """Per view: world → clip (C, 4, 4) float32 and the z_cam row (C, 4) float32 (cached per calibration:
+        a tracker renders the same cameras several times per frame)."""
+        key = (cams._K64.numpy().tobytes(), cams._R64.numpy().tobytes(), cams._t64.numpy().tobytes())
+        if getattr(self, "_view_cache", (None,))[0] != key:
+            self._view_cache = (key, self._compute_view_matrices(cams))
+        return self._view_cache[1]
+
+    def _compute_view_matrices(self, cams: CameraSet) -> tuple[torch.Tensor, torch.Tensor]:
         C = len(cams)
         Rt = torch.zeros(C, 4, 4, dtype=torch.float64)
         Rt[:, :3, :3], Rt[:, :3, 3], Rt[:, 3, 3] = cams._R64, cams._t64, 1.0
