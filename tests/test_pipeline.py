@@ -100,6 +100,7 @@ def test_report_prints_table1_and_writes_the_figures(runs, capsys):
     assert "initial" in out.lower() and "mean" in out.lower()
     rep = run / "report"
     for name in ("fig11_error_per_frame.png", "fig9_iter0.png", "fig9_iter1.png", "priors_from_iter0.png",
+                 "priors_used_by_iter1.png",
                  "fig10_overlays.png"):
         assert (rep / name).is_file() and (rep / name).stat().st_size > 1000, name
     assert any(f.name.startswith("events") for f in (run / "tb" / "report").iterdir())

@@ -69,6 +69,10 @@ def run(args: argparse.Namespace) -> int:
             if nxt.is_file():
                 written.append(plot_priors(nxt, out / f"priors_from_iter{k}.png", poses[k].shape[0], labels,
                                            title=f"{name}: priors allocated from iteration {k} (used by {k + 1})"))
+            used = run_dir / f"iter{k}" / "priors.json"
+            if k == its[-1] and k > 0 and used.is_file():     # the last iteration: the priors it tracked with
+                written.append(plot_priors(used, out / f"priors_used_by_iter{k}.png", poses[k].shape[0], labels,
+                                           title=f"{name}: priors used by iteration {k} (from iteration {k - 1})"))
         if data_dir and Path(data_dir).is_dir():
             ds = load_dataset(data_dir)
             first = doc["iterations"][0]
