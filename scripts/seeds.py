@@ -6,7 +6,8 @@
 For each seed: ``torchtrack synth`` (the seed changes the room's colours and textures, the subject's limb
 proportions and clothing displacement, and the noise; synth refuses a seed whose measured difficulty falls
 outside benchmark.md's ranges, which is recorded as such), then ``torchtrack track --iterations N``. The summary
-(OUT/seeds.json) holds per seed the mean / σ / max mm of every iteration, the ratio of the last iteration's mean
+(OUT/seeds.json) holds per seed (seeds whose data set synth refuses are recorded as such and skipped, until
+``--want`` seeds were tracked) the mean / σ / max mm of every iteration, the ratio of the last iteration's mean
 to the initial step's, and the classification's hits of the last iteration (class, frames, cost) with the
 ground-truth segment labels they overlap (read only to report).
 """
@@ -50,7 +51,10 @@ def summarize_run(run: Path, data: Path) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", default="1,2,3")
+    ap.add_argument("--seeds", default="1,2,3,4,5,6,7,8,9,10",
+                    help="candidate seeds, tried in order")
+    ap.add_argument("--want", type=int, default=3,
+                    help="stop after this many seeds whose data set passed synth's difficulty checks were tracked")
     ap.add_argument("--out", required=True)
     ap.add_argument("--segments", default=None, help="segment lengths (default: the full S4-synth of the config)")
     ap.add_argument("--noise", type=float, default=0.0)
@@ -60,7 +64,10 @@ def main() -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summary = {"segments": args.segments, "noise": args.noise, "iterations": args.iterations, "seeds": {}}
+    done = 0
     for seed in [int(s) for s in args.seeds.split(",")]:
+        if done >= args.want:
+            break
         data, run = out / f"data_seed{seed}", out / f"run_seed{seed}"
         t0 = time.perf_counter()
         synth = ["synth", "--out", str(data), "--seed", str(seed), "--overwrite", "--no-progress"]
@@ -76,6 +83,7 @@ def main() -> int:
         rc = cli(["track", str(data), "--out", str(run), "--iterations", str(args.iterations), "--no-progress",
                   "--threads", str(args.threads)])
         entry = summarize_run(run, data) if rc == 0 else {"error": f"track failed (exit {rc})"}
+        done += rc == 0
         entry["wall_s"] = time.perf_counter() - t0
         summary["seeds"][str(seed)] = entry
         atomic_write_json(out / "seeds.json", summary)
