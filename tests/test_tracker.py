@@ -24,6 +24,15 @@ def small_configs(iters=8):
     return TrackerConfig(correspondence_iters=iters), region, ColourConfig(bg_band_px=12)
 
 
+def started_tracker(scene, iters, **kwargs):
+    """A Tracker with ``small_configs(iters)`` started on the scene's base pose and images."""
+    rig, cams, renderer, _, pose, img = scene
+    tc, rc, cc = small_configs(iters)
+    tracker = Tracker(rig, cams, tc, rc, cc, renderer=renderer, **kwargs)
+    tracker.start(pose[None], img[None])
+    return tracker
+
+
 def marker_error_mm(rig, a, b):
     return 1000 * (rig.markers(a) - rig.markers(b)).norm(dim=-1).mean(-1)
 
@@ -38,10 +47,8 @@ def scene():
 
 
 def test_rigid_body_recovers_a_6dof_offset(scene):
-    rig, cams, renderer, bg, pose, img = scene
-    tc, rc, cc = small_configs(6)
-    tracker = Tracker(rig, cams, tc, rc, cc, renderer=renderer, free_mask=torch.arange(rig.n_params) < 6)
-    tracker.start(pose[None], img[None])
+    rig, pose = scene[0], scene[4]
+    tracker = started_tracker(scene, 6, free_mask=torch.arange(rig.n_params) < 6)
     start = pose.clone()
     start[:6] += torch.tensor([0.05, -0.04, 0.03, 0.10, 0.05, -0.05])       # 5 cm, ~6°
     est, info = tracker.solve(start[None])
@@ -50,14 +57,12 @@ def test_rigid_body_recovers_a_6dof_offset(scene):
     assert (est[0, :3] - pose[:3]).abs().max() < 0.01
     assert (est[0, 3:6] - pose[3:6]).abs().max() < math.radians(1.5)
     assert torch.equal(est[0, 6:], start[6:]), "joints outside the free mask stay put"
-    assert info.lm_iterations[0] <= 6 * tc.update_iters
+    assert info.lm_iterations[0] <= 6 * tracker.cfg.update_iters
 
 
 def test_articulated_rig_recovers_10_degree_joint_perturbations(scene):
-    rig, cams, renderer, bg, pose, img = scene
-    tc, rc, cc = small_configs(12)
-    tracker = Tracker(rig, cams, tc, rc, cc, renderer=renderer)
-    tracker.start(pose[None], img[None])
+    rig, pose = scene[0], scene[4]
+    tracker = started_tracker(scene, 12)
     names = list(rig.param_names)
     start = pose.clone()
     start[:6] += torch.tensor([0.03, -0.02, 0.02, 0.05, 0.0, 0.0])
@@ -221,10 +226,8 @@ def test_tracker_sets_the_temporal_target_to_its_prediction(scene):
 def test_uncrossed_legs_swaps_knees_and_ankles_and_the_image_score_prefers_the_truth(scene):
     from torchtrack.tracking.hypotheses import leg_mask, uncrossed_legs
 
-    rig, cams, renderer, bg, pose, img = scene
-    tc, rc, cc = small_configs(2)
-    tracker = Tracker(rig, cams, tc, rc, cc, renderer=renderer)
-    tracker.start(pose[None], img[None])
+    rig, pose = scene[0], scene[4]
+    tracker = started_tracker(scene, 2)
     alt = uncrossed_legs(rig, pose[None], tracker.lower, tracker.upper)
     names = list(rig.marker_names)
     m0, m1 = rig.markers(pose[None])[0], rig.markers(alt)[0]
@@ -237,27 +240,26 @@ def test_uncrossed_legs_swaps_knees_and_ankles_and_the_image_score_prefers_the_t
     assert s_true.shape == (1,) and s_true[0] > s_alt[0], "the true split explains the images better"
 
 
-def test_mirrored_leg_copies_the_other_leg_and_a_lost_leg_is_recovered(scene):
+def test_mirrored_leg_copies_the_other_leg_and_the_better_hypothesis_is_kept(scene):
     from torchtrack.motion.motion import mirror_pose
     from torchtrack.tracking.hypotheses import leg_param_mask, mirrored_leg
 
-    rig, cams, renderer, bg, pose, img = scene
-    tc, rc, cc = small_configs(2)
-    tracker = Tracker(rig, cams, tc, rc, cc, renderer=renderer)
-    tracker.start(pose[None], img[None])
+    rig, pose = scene[0], scene[4]
+    tracker = started_tracker(scene, 2)
     names = list(rig.param_names)
     left = leg_param_mask(names, "left")
     assert left.sum() == 7 and not (left & leg_param_mask(names, "right")).any()
     alt = mirrored_leg(rig, pose[None], "left", tracker.lower, tracker.upper)[0]
     torch.testing.assert_close(alt[~left], pose[~left])
     torch.testing.assert_close(alt[left], mirror_pose(pose)[left])
-    # the markers: the left ankle lands at the mirror image of the right ankle in the pelvis frame, so the two
-    # ankles sit symmetric about the body's sagittal plane (here the root is unrotated: the world x-z plane)
-    m = rig.markers(alt[None])[0]
+    # the markers: without the root's yaw the body's sagittal plane is the world x-z plane, and the left ankle
+    # lands at the mirror image (y -> -y about the pelvis) of the right one
+    upright = pose.clone()
+    upright[names.index("root_rz")] = 0.0
+    m = rig.markers(mirrored_leg(rig, upright[None], "left", tracker.lower, tracker.upper))[0]
     mn = list(rig.marker_names)
-    la, ra, pel = m[mn.index("lankle")], m[mn.index("rankle")], m[mn.index("pelvis")]
-    if pose[names.index("root_rz")].abs() < 1e-6:
-        assert abs((la[1] - pel[1]) + (ra[1] - pel[1])) < 0.03
+    la, ra, pel = (m[mn.index(n)] for n in ("lankle", "rankle", "pelvis"))
+    torch.testing.assert_close(la - pel, (ra - pel) * torch.tensor([1.0, -1.0, 1.0]), atol=1e-5, rtol=0)
     # a lost left leg (swung out): the tracker keeps whichever of it and the refined hypothesis scores higher
     lost = pose.clone()
     lost[names.index("left_hip_x")] += 0.9
