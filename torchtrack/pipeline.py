@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from torchtrack.core import atomic_save_npz
 from torchtrack.priors import active_specs, allocate_priors, save_priors
+from torchtrack.report.metrics import per_frame_error_mm
 from torchtrack.retrieval.classify import Classification, classify_features
 from torchtrack.retrieval.features import compute_features_from_poses
 from torchtrack.retrieval.io import write_classification
@@ -99,7 +100,7 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
             poses.append(pose[0].double())
             post = {}
             if gt_markers is not None:
-                err = float((rig.markers(pose[0]).double() - gt_markers[t].double()).norm(dim=-1).mean() * 1000)
+                err = float(per_frame_error_mm(rig.markers(pose[0])[None], gt_markers[t:t + 1])[0])
                 errors.append(err)
                 post = {"err_mm": f"{err:.0f}", "mean_mm": f"{np.mean(errors):.1f}"}
             if board is not None and info is not None:
@@ -146,8 +147,10 @@ def save_pass(it_dir: Path, rig, res: PassResult, fps: float) -> None:
                     frames=frames)
 
 
-def load_pass(it_dir: Path, rig, gt_markers: Optional[torch.Tensor] = None) -> PassResult:
-    """A finished pass from its poses.npz (e.g. a shared initial step), scored like a fresh one."""
+def load_pass(it_dir: Path, rig, gt_markers: Optional[torch.Tensor] = None, stop: Optional[int] = None
+              ) -> PassResult:
+    """A finished pass from its poses.npz (e.g. a shared initial step), cut to its first ``stop`` frames (tracking
+    is causal: they saw only frames < stop) and scored like a fresh one against ``gt_markers`` (stop, 15, 3)."""
     from torchtrack.core import InputError
 
     path = Path(it_dir) / "poses.npz"
@@ -157,10 +160,12 @@ def load_pass(it_dir: Path, rig, gt_markers: Optional[torch.Tensor] = None) -> P
         if list(z["param_names"]) != list(rig.param_names):
             raise InputError(str(path), "param_names", "do not match the rig's")
         pose = torch.as_tensor(z["pose"], dtype=torch.float64)
+    if stop is not None:
+        if pose.shape[0] < stop:
+            raise InputError(str(path), "pose", f"has {pose.shape[0]} frames, need {stop}")
+        pose = pose[:stop]
     markers = rig.markers(pose.float()).double()
-    err = None
-    if gt_markers is not None:
-        err = ((markers - gt_markers.double()).norm(dim=-1).mean(-1) * 1000).numpy()
+    err = None if gt_markers is None else per_frame_error_mm(markers, gt_markers)
     return PassResult(pose=pose, markers=markers, error_mm=err, prior_count=np.zeros(len(pose), dtype=np.int64))
 
 
@@ -244,13 +249,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                 print(f"iteration {k}: the same priors as iteration {j} ({len(specs)}); its pass is reused "
                       f"(tracking is deterministic)")
             elif k == 0 and initial is not None:
-                res = load_pass(Path(initial) / "iter0", rig)
-                if res.pose.shape[0] < stop:
-                    raise InputError(str(initial), "iter0", f"has {res.pose.shape[0]} frames, need {stop}")
-                res = PassResult(pose=res.pose[:stop], markers=res.markers[:stop], error_mm=None,
-                                 prior_count=res.prior_count[:stop])  # causal: frames < stop saw frames < stop
-                if gt_markers is not None:
-                    res.error_mm = ((res.markers - gt_markers.double()).norm(dim=-1).mean(-1) * 1000).numpy()
+                res = load_pass(Path(initial) / "iter0", rig, gt_markers, stop)
                 timing["reused_from"] = str(Path(initial).resolve())
             else:
                 board = TrackingBoard(out / "tb" / f"iter{k}", enabled=tensorboard)
