@@ -81,8 +81,8 @@ def run(args: argparse.Namespace) -> int:
     track_cfg = apply_overrides(load_config(args.config, "track.toml"), sets["track"])
     retrieval_cfg = apply_overrides(load_config(args.retrieval_config, "retrieval.toml"), sets["retrieval"])
     prior_cfg = apply_overrides(load_config(args.priors_config, "priors.toml"), sets["priors"])
-    n = load_dataset(args.dataset).n_frames
-    frames = parse_frames(args.frames, n)
+    with load_dataset(args.dataset) as ds:          # only its frame count, to check --frames before tracking
+        frames = parse_frames(args.frames, ds.n_frames)
     run_pipeline(args.dataset, args.out, iterations=args.iterations, track_cfg=track_cfg,
                  retrieval_cfg=retrieval_cfg, prior_cfg=prior_cfg, frames=frames, progress=not args.no_progress,
                  tensorboard=not args.no_tb, threads=args.threads, templates=args.templates, initial=args.initial)

@@ -148,6 +148,7 @@ class Renderer:
         self._fb_views = 0
         self._attachments: dict[str, moderngl.Renderbuffer | moderngl.Texture] = {}
         self._fbos: dict[tuple, moderngl.Framebuffer] = {}
+        self._view_cache: tuple = (None, None)         # (calibration bytes, view matrices) of the last cameras
 
     # ------------------------------------------------------------------ public
     def render(self, vertices: torch.Tensor, faces: torch.Tensor, cameras: CameraSet | Sequence[Camera] | Camera,
@@ -294,7 +295,7 @@ class Renderer:
         """Per view: world → clip (C, 4, 4) float32 and the z_cam row (C, 4) float32 (cached per calibration:
         a tracker renders the same cameras several times per frame)."""
         key = (cams._K64.numpy().tobytes(), cams._R64.numpy().tobytes(), cams._t64.numpy().tobytes())
-        if getattr(self, "_view_cache", (None,))[0] != key:
+        if self._view_cache[0] != key:
             self._view_cache = (key, self._compute_view_matrices(cams))
         return self._view_cache[1]
 

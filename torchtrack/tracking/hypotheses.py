@@ -53,9 +53,12 @@ class PointTargetModality(Modality):
         return Residuals(r=r, J=J, name=self.name, group=3)
 
 
+LEG_JOINTS = ("_hip_", "_knee", "_ankle_")
+
+
 def leg_mask(param_names) -> torch.Tensor:
     """(P,) bool: the hip, knee and ankle parameters of both legs."""
-    return torch.tensor([any(k in n for k in ("_hip_", "_knee", "_ankle_")) for n in param_names])
+    return leg_param_mask(param_names, "left") | leg_param_mask(param_names, "right")
 
 
 def uncrossed_legs(rig, pose: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, iters: int = 10
@@ -79,8 +82,7 @@ def leg_param_mask(param_names, side: str) -> torch.Tensor:
     """(P,) bool: the hip, knee and ankle parameters of one leg (``side`` "left" or "right")."""
     if side not in ("left", "right"):
         raise ValueError(f"side must be 'left' or 'right', got {side!r}")
-    return torch.tensor([n.startswith(side + "_") and any(k in n for k in ("_hip_", "_knee", "_ankle_"))
-                         for n in param_names])
+    return torch.tensor([n.startswith(side + "_") and any(k in n for k in LEG_JOINTS) for n in param_names])
 
 
 def mirrored_leg(rig, pose: torch.Tensor, side: str, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:

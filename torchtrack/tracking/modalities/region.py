@@ -262,7 +262,6 @@ class RegionModality(Modality):
         self.slot_rig_link = self.body_links[self.slot_link]                        # (N,) rig link index
         K64, R64 = self.cams._K64, self.cams._R64
         self._Kinv = torch.linalg.inv(K64).float()                                  # (C, 3, 3)
-        self._K, self._R, self._t = K64.float(), R64.float(), self.cams._t64.float()  # world -> camera -> pixel
         self._Rt = R64.transpose(1, 2).float()                                      # (C, 3, 3) camera -> world
         self._centers = self.cams.centers.float()                                   # (C, 3)
         self._focal = ((K64[:, 0, 0] + K64[:, 1, 1]) / 2).float()                   # (C,)
@@ -287,14 +286,10 @@ class RegionModality(Modality):
 
         Args: verts (B, V, 3) world vertices. Returns x0, y0 (B·C,) long window origins (problem-major) and w, h.
         The projected vertices bound the rendered silhouette, so nothing rendered falls outside its window."""
-        B = verts.shape[0]
         H, W = self.H, self.W
-        Xc = torch.einsum("cij,bvj->bcvi", self._R, verts.float()) + self._t[None, :, None, :]   # (B, C, V, 3)
-        z = Xc[..., 2].clamp_min(1e-6)
-        u = (self._K[None, :, None, 0, 0] * Xc[..., 0] + self._K[None, :, None, 0, 1] * Xc[..., 1]) / z \
-            + self._K[None, :, None, 0, 2]
-        v = self._K[None, :, None, 1, 1] * Xc[..., 1] / z + self._K[None, :, None, 1, 2]
-        behind = (Xc[..., 2] <= 1e-3).any(-1)                                       # (B, C): whole image
+        uv, z = self.cams.project_points(verts.float())                            # (B, V, C, 2), (B, V, C)
+        u, v = uv[..., 0].transpose(1, 2), uv[..., 1].transpose(1, 2)               # (B, C, V)
+        behind = (z <= 1e-3).any(1)                                                 # (B, C): whole image
         x_lo = torch.where(behind, 0, u.amin(-1).floor().long() - margin).clamp(0, W - 1).reshape(-1)
         x_hi = torch.where(behind, W - 1, u.amax(-1).ceil().long() + margin).clamp(0, W - 1).reshape(-1)
         y_lo = torch.where(behind, 0, v.amin(-1).floor().long() - margin).clamp(0, H - 1).reshape(-1)
