@@ -6,6 +6,7 @@ import shutil
 
 import numpy as np
 import pytest
+import torch
 
 from torchtrack.core import apply_overrides, load_config
 from torchtrack.pipeline import run_pipeline
@@ -124,3 +125,56 @@ def test_specs_signature_is_exact():
                        joint_names=pose.joint_names)
     assert specs_signature([foot, nudged]) != specs_signature([foot, pose])       # below any JSON rounding
     assert specs_signature([pose, foot]) != specs_signature([foot, pose])
+
+
+def test_keep_better_earlier_keeps_the_earlier_pose_only_where_no_prior_acts(tiny):
+    """track_pass(earlier=...) scores the earlier pass's pose at every frame where no prior acts and keeps it,
+    exactly, where it explains the images better; frames where a prior acts never take it. The earlier pass
+    here is the true motion (a test-only stand-in for a better pass), every 3rd frame shifted by 12 cm."""
+    from torchtrack.data import load_dataset, load_groundtruth
+    from torchtrack.pipeline import track_pass
+    from torchtrack.priors import HitRef, PriorSpec
+    from torchtrack.rig import Rig
+    from torchtrack.tracking.tracker import config_from_dict
+
+    root, track = tiny
+    rig = Rig.load()
+    ds = load_dataset(root / "data", param_names=rig.param_names)
+    gt = load_groundtruth(root / "data")
+    T = 40
+    earlier = gt.pose[:T].double().clone()
+    spoiled = torch.arange(T) % 3 == 0
+    earlier[spoiled, rig.param_names.index("root_tx")] += 0.12
+    src = HitRef(0, "walk2StepsL", 0, 30, 0.03)
+    specs = [PriorSpec("foot_on_ground", "left", 10, 19, 1.0, src)]
+    view = _First(ds, T)
+    try:
+        res = track_pass(view, rig, config_from_dict(track), specs=specs, prior_cfg=load_config(None, "priors.toml"),
+                         progress=False, earlier=earlier)
+    finally:
+        ds.close()
+    kept = np.concatenate([[False], np.asarray(res.taken) > 0.5])
+    assert (res.prior_count[10:20] > 0).all() and (res.prior_count[20:] == 0).all()
+    assert not kept[10:20].any() and not kept[spoiled.numpy()].any()
+    assert kept.sum() >= 5
+    np.testing.assert_array_equal(res.pose[kept].numpy(), earlier[kept].clamp(
+        rig.lower.double(), rig.upper.double()).float().double().numpy())
+
+
+class _First:
+    def __init__(self, ds, n):
+        self.ds, self.n_frames, self.cameras, self.fps, self.init_pose = ds, n, ds.cameras, ds.fps, ds.init_pose
+
+    def frames(self, t):
+        return self.ds.frames(t)
+
+
+def test_loop_options_are_validated(tiny, runs, tmp_path):
+    root, track = tiny
+    (_, a), _ = runs
+    assert "earlier_kept" not in np.load(a / "iter1/poses.npz")              # off by default
+    with pytest.raises(ValueError, match="loop"):
+        run_pipeline(root / "data", tmp_path / "bad", iterations=1, track_cfg=track,
+                     retrieval_cfg=load_config(None, "retrieval.toml"),
+                     prior_cfg=apply_overrides(load_config(None, "priors.toml"), ["loop.sideways=true"]),
+                     progress=False, tensorboard=False, initial=a)

@@ -275,3 +275,23 @@ def test_leg_hypotheses_are_validated():
 
     with pytest.raises(ValueError, match="leg_hypotheses"):
         TrackerConfig(leg_hypotheses=("sideways",))
+
+
+def test_keep_better_takes_the_candidate_only_where_it_explains_the_images_better(scene):
+    rig, pose = scene[0], scene[4]
+    tracker = started_tracker(scene, 2)
+    names = list(rig.param_names)
+    off = pose.clone()
+    off[names.index("left_hip_x")] += 0.6
+    off[names.index("right_shoulder_z")] -= 0.5
+    kept, taken = tracker.keep_better(off[None], pose[None])          # tracked badly: the candidate is taken
+    assert taken.tolist() == [True]
+    torch.testing.assert_close(kept[0], pose)
+    kept, taken = tracker.keep_better(pose[None], off[None])          # tracked well: kept
+    assert taken.tolist() == [False]
+    torch.testing.assert_close(kept[0], pose)
+    # through step(): a candidate worse than what the frame tracks to is not taken
+    _, img = scene[4], scene[5]
+    tracker.step(img[None], candidates=off[None])
+    out, info = tracker.step(img[None], candidates=off[None])
+    assert info.timing["candidate_taken"] == 0.0 and marker_error_mm(rig, out[0], pose) < 20

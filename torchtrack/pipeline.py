@@ -40,7 +40,8 @@ class PassResult:
     """One tracking pass over frames 0..T−1.
 
     Attributes: pose (T, P) float64, markers (T, 15, 3) float64, per-frame error in mm (T,) or None,
-    ms / lm_iterations per tracked frame (frame 0 is given), prior_count (T,) active priors per frame.
+    ms / lm_iterations per tracked frame (frame 0 is given), prior_count (T,) active priors per frame, taken: per
+    tracked frame, 1 where the earlier pass's pose was kept (``track_pass(earlier=...)``).
     """
 
     pose: torch.Tensor
@@ -49,6 +50,7 @@ class PassResult:
     ms: list[float] = field(default_factory=list)
     lm_iterations: list[int] = field(default_factory=list)
     prior_count: Optional[np.ndarray] = None
+    taken: list[float] = field(default_factory=list)
 
 
 def prior_modalities(specs, frame: int, rig, tracker: Tracker, prior_cfg: dict, fps: float) -> list:
@@ -67,7 +69,7 @@ def prior_modalities(specs, frame: int, rig, tracker: Tracker, prior_cfg: dict, 
 
 def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[dict] = None,
                gt_markers: Optional[torch.Tensor] = None, board=None, progress: bool = True,
-               desc: str = "track") -> PassResult:
+               desc: str = "track", earlier: Optional[torch.Tensor] = None) -> PassResult:
     """Track every frame of ``dataset`` from its given first-frame pose, with the priors in ``specs`` (a list of
     ``PriorSpec``; none for the initial step) added per frame as modalities.
 
@@ -76,6 +78,10 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
         configs: (TrackerConfig, RegionConfig, ColourConfig).
         gt_markers: (T, 15, 3) in the rig's marker order, only to score and show progress.
         board: optional ``report.tb.TrackingBoard``-like object with ``frame(t, info, err)``.
+        earlier: optional (T, P) poses of an earlier pass (the previous iteration): at every frame where no prior
+            acts, its pose replaces the tracked one if it explains the images better (``Tracker.keep_better``,
+            region energy), so that a re-track cannot lose, far from the priors, what an earlier pass had
+            tracked well (``[loop] keep_better_earlier``). Frames where a prior acts keep the prior's effect.
     """
     tcfg, rcfg, ccfg = configs
     tracker = Tracker(rig, dataset.cameras, tcfg, rcfg, ccfg)
@@ -94,7 +100,10 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                 mods = prior_modalities(specs, t, rig, tracker, prior_cfg, dataset.fps) if specs else []
                 counts[t] = len(mods)
                 tracker.modalities = [*own, *mods]
-                pose, info = tracker.step(images)
+                cand = earlier[t][None] if earlier is not None and not mods else None
+                pose, info = tracker.step(images, candidates=cand)
+                if earlier is not None:
+                    result.taken.append(info.timing.get("candidate_taken", 0.0))
                 result.ms.append(info.ms)
                 result.lm_iterations.append(int(info.lm_iterations[0]))
             poses.append(pose[0].double())
@@ -139,10 +148,17 @@ def classify_poses(rig, pose: torch.Tensor, fps: float, database, tau: float) ->
 
 
 def save_pass(it_dir: Path, rig, res: PassResult, fps: float) -> None:
-    """poses.npz (pose (T, P), param_names, fps, frames) and markers.npz of one pass, written atomically."""
-    frames = np.arange(res.pose.shape[0])
+    """poses.npz (pose (T, P), param_names, fps, frames, prior_count (T,) priors active per frame and, with
+    ``[loop] keep_better_earlier``, earlier_kept (T,) bool) and markers.npz of one pass, written atomically."""
+    T = res.pose.shape[0]
+    frames = np.arange(T)
+    extra = {}
+    if res.prior_count is not None:
+        extra["prior_count"] = np.asarray(res.prior_count)
+    if res.taken:                          # frame 0 is given
+        extra["earlier_kept"] = np.concatenate([[False], np.asarray(res.taken) > 0.5])
     atomic_save_npz(it_dir / "poses.npz", pose=res.pose.numpy(), param_names=np.array(rig.param_names),
-                    fps=np.float64(fps), frames=frames)
+                    fps=np.float64(fps), frames=frames, **extra)
     atomic_save_npz(it_dir / "markers.npz", markers=res.markers.numpy(), marker_names=np.array(rig.marker_names),
                     frames=frames)
 
@@ -227,6 +243,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     doc = {"dataset": str(Path(dataset_dir).resolve()), "iterations": [],
            "timing": {"threads": threads, "iterations": []},
            "config": {"track": track_cfg, "retrieval": retrieval_cfg, "priors": prior_cfg}}
+    keep_earlier = _loop_option(prior_cfg, "keep_better_earlier")
     previous = None
     passes: dict = {}                     # specs signature -> (iteration, PassResult) of the passes tracked so far
     t_all = time.perf_counter()
@@ -241,7 +258,10 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                                                         prior_cfg, k)
                 timing.update(tm, hits=len(cls.hits), priors=len(specs))
             t0 = time.perf_counter()
+            earlier = previous.pose if k > 0 and keep_earlier else None
             sig = specs_signature(specs)
+            if earlier is not None:   # the pass then also depends on the earlier poses it may keep
+                sig += ":" + _array_digest(earlier)
             if k > 0 and sig in passes:
                 # the same priors as an earlier iteration (e.g. none at all: the initial step again)
                 j, res = passes[sig]
@@ -255,13 +275,15 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                 board = TrackingBoard(out / "tb" / f"iter{k}", enabled=tensorboard)
                 try:
                     res = track_pass(view, rig, configs, specs=specs, prior_cfg=prior_cfg, gt_markers=gt_markers,
-                                     board=board, progress=progress, desc=f"iter {k}")
+                                     board=board, progress=progress, desc=f"iter {k}", earlier=earlier)
                 finally:
                     board.close()
             passes.setdefault(sig, (k, res))
             timing["track_s"] = time.perf_counter() - t0
             timing["track_ms_per_frame"] = float(np.mean(res.ms)) if res.ms else None
             timing["track_ms_per_frame_median"] = float(np.median(res.ms)) if res.ms else None
+            if earlier is not None:
+                timing["earlier_pose_kept_frames"] = int(round(sum(res.taken)))
             timing["lm_iterations_per_frame"] = float(np.mean(res.lm_iterations)) if res.lm_iterations else None
             save_pass(it_dir, rig, res, ds.fps)
             if res.error_mm is not None:
@@ -293,6 +315,23 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     finally:
         ds.close()
     return doc
+
+
+def _loop_option(prior_cfg: dict, key: str) -> bool:
+    """``[loop] key`` of configs/priors.toml (the only key so far: keep_better_earlier, default off)."""
+    from torchtrack.core import InputError
+
+    loop = dict(prior_cfg.get("loop", {}))
+    unknown = sorted(set(loop) - {"keep_better_earlier"})
+    if unknown:
+        raise InputError("configs/priors.toml", "loop", f"unknown keys {unknown}; expected keep_better_earlier")
+    return bool(loop.get(key, False))
+
+
+def _array_digest(x: torch.Tensor) -> str:
+    import hashlib
+
+    return hashlib.sha256(np.ascontiguousarray(x.detach().double().numpy()).tobytes()).hexdigest()
 
 
 class _FirstFrames:

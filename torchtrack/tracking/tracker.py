@@ -196,8 +196,21 @@ class Tracker:
             return x1
         return self.clamp(x1 + self.cfg.velocity * (x1 - self.history[-2]))
 
-    def step(self, images: torch.Tensor) -> tuple[torch.Tensor, FrameInfo]:
-        """Track the next frame from its images (B, C, H, W, 3) uint8; returns the pose (B, P) and a FrameInfo."""
+    def keep_better(self, pose: torch.Tensor, candidates: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per problem, the better of the tracked ``pose`` (B, P) and ``candidates`` (B, P) by
+        ``RegionModality.image_score`` on the current images (the candidates are scored as they are, not
+        refined). Returns the pose (B, P) and (B,) bool, True where the candidate was taken."""
+        cand = self.clamp(candidates.to(pose.dtype))
+        better = self.region.image_score(cand) > self.region.image_score(pose)
+        return torch.where(better[:, None], cand, pose), better
+
+    def step(self, images: torch.Tensor, candidates: Optional[torch.Tensor] = None
+             ) -> tuple[torch.Tensor, FrameInfo]:
+        """Track the next frame from its images (B, C, H, W, 3) uint8; returns the pose (B, P) and a FrameInfo.
+
+        ``candidates`` (B, P), optional: poses of this frame from elsewhere (the loop passes the previous
+        iteration's pose where no prior acts, ``pipeline.track_pass``); each replaces the tracked pose if its
+        region energy is better (``keep_better``; FrameInfo.timing["candidate_taken"])."""
         t0 = time.perf_counter()
         self.region.set_images(images)
         pose = self.predict()
@@ -211,6 +224,11 @@ class Tracker:
             pose, switched = self.try_leg_hypotheses(pose)
             self.switches += switched
         info.timing["hypothesis_ms"] = 1000 * (time.perf_counter() - th)
+        if candidates is not None:
+            tc = time.perf_counter()
+            pose, taken = self.keep_better(pose, candidates)
+            info.timing["candidate_ms"] = 1000 * (time.perf_counter() - tc)
+            info.timing["candidate_taken"] = float(taken.float().mean())
         t1 = time.perf_counter()
         self.region.update_colours(pose)
         info.timing["colour_ms"] = 1000 * (time.perf_counter() - t1)
