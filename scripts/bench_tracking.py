@@ -6,7 +6,8 @@ problems (4 views, 656×490), each B in a fresh subprocess so that its peak RSS 
 Without --dataset the scene is the rig mesh rendered over textured backgrounds walking 2 cm per frame with
 swinging legs (the same kind of scene as tests/test_tracker.py, at full resolution). With --dataset the first
 frames of that data set are tracked (its init pose; B copies of the sequence). The first two tracked frames
-are warm-up and not timed.
+are warm-up and not timed. Memory is the subprocess's peak RSS (tracemalloc is not used: it slowed the tracked
+frames by 20-25 %, measured with and without it on the same scene).
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ import resource
 import subprocess
 import sys
 import time
-import tracemalloc
 
 
 def scene(width=656, height=490, frames=12):
@@ -71,7 +71,6 @@ def bench_one(batch: int, frames: int, dataset: str | None, threads: int) -> dic
     from torchtrack.tracking.tracker import Tracker, config_from_dict
 
     torch.set_num_threads(threads)
-    tracemalloc.start()
     if dataset:
         from torchtrack.data import load_dataset
         rig = Rig.load()
@@ -91,7 +90,6 @@ def bench_one(batch: int, frames: int, dataset: str | None, threads: int) -> dic
             ms.append(info.ms)
             iters.append(float(info.lm_iterations.float().mean()))
             stages.append(info.timing)
-    _, py_peak = tracemalloc.get_traced_memory()
     ms.sort()
     mean = sum(ms) / len(ms)
     return {"B": batch, "frames_timed": len(ms), "median_ms_per_frame": ms[len(ms) // 2],
@@ -101,7 +99,26 @@ def bench_one(batch: int, frames: int, dataset: str | None, threads: int) -> dic
             "lm_iterations_per_frame": sum(iters) / len(iters),
             "stage_ms_mean": {k: sum(s[k] for s in stages) / len(stages) for k in stages[0]},
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-            "peak_python_heap_mb": py_peak / 2**20, "threads": threads}
+            "threads": threads}
+
+
+def reference_ms(repeats: int = 5) -> float:
+    """Milliseconds of a fixed single-thread workload (20 float32 256×256 matrix products and a 1e6-element
+    sort), the best of ``repeats``: how fast the host is right now, since this VM's speed drifts ~2.5× between
+    runs; divide a frame time by it to compare runs."""
+    import torch
+
+    torch.set_num_threads(1)
+    g = torch.Generator().manual_seed(0)
+    a, x = torch.randn(256, 256, generator=g), torch.randn(1_000_000, generator=g)
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        for _ in range(20):
+            a = torch.tanh(a @ a)
+        torch.sort(x)
+        best = min(best, time.perf_counter() - t)
+    return 1000 * best
 
 
 def main() -> int:
@@ -116,6 +133,7 @@ def main() -> int:
     if args._one is not None:
         print(json.dumps(bench_one(args._one, args.frames, args.dataset, args.threads)))
         return 0
+    ref_before = reference_ms()
     results = []
     for b in (int(x) for x in args.batches.split(",")):
         cmd = [sys.executable, __file__, "--_one", str(b), "--frames", str(args.frames), "--threads", str(args.threads)]
@@ -130,7 +148,8 @@ def main() -> int:
               f"{results[-1]['lm_iterations_per_frame']:.1f} LM iterations/frame, "
               f"peak RSS {results[-1]['peak_rss_mb']:.0f} MB ({time.time() - t0:.0f} s)")
     report = {"machine": {"cpu_count": os.cpu_count(), "load_avg_1min": os.getloadavg()[0],
-                          "python": platform.python_version()},
+                          "python": platform.python_version(), "reference_ms_before": ref_before,
+                          "reference_ms_after": reference_ms()},
               "images": "4 views 656x490", "source": args.dataset or "rendered rig scene", "results": results}
     with open(args.out, "w") as f:
         json.dump(report, f, indent=2)

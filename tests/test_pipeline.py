@@ -105,7 +105,27 @@ def test_report_prints_table1_and_writes_the_figures(runs, capsys):
                  "fig10_overlays.png"):
         assert (rep / name).is_file() and (rep / name).stat().st_size > 1000, name
     assert any(f.name.startswith("events") for f in (run / "tb" / "report").iterdir())
+    assert "error change where each prior kind acted" in out
+    assert json.loads((rep / "prior_effect.json").read_text())["rows"][-1]["kind"] == "none"
     assert main(["report", str(run), str(run), str(run)]) == 2                  # at most two runs
+
+
+def test_prior_effect_splits_the_error_change_by_prior_kind(tmp_path):
+    from torchtrack.report.table import prior_effect
+
+    e0 = np.full(10, 50.0)
+    e1 = e0.copy()
+    e1[2:5] = 20.0                        # better where the foot prior acted
+    e1[7:] = 80.0                         # worse where none did
+    doc = {"iterations": [{"iteration": 0, "per_frame_mm": e0.tolist(), "frames": [0, 10]},
+                          {"iteration": 1, "per_frame_mm": e1.tolist(), "frames": [0, 10]}]}
+    (tmp_path / "iter1").mkdir()
+    (tmp_path / "iter1/priors.json").write_text(json.dumps({"priors": [
+        {"kind": "foot_on_ground", "start": 2, "end": 4}, {"kind": "pose", "start": 3, "end": 5}]}))
+    rows = {r["kind"]: r for r in prior_effect(doc, tmp_path)}
+    assert rows["foot_on_ground"]["frames"] == 3 and rows["foot_on_ground"]["vs_initial_mm"] == -30.0
+    assert rows["pose"]["frames"] == 3 and rows["pose"]["vs_previous_mm"] == -20.0
+    assert rows["none"]["frames"] == 6 and rows["none"]["vs_initial_mm"] == 15.0
 
 
 def test_specs_signature_is_exact():

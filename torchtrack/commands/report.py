@@ -26,8 +26,8 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
 
-    from torchtrack.core import InputError
-    from torchtrack.report.table import load_metrics, plot_errors, plot_priors, table1
+    from torchtrack.core import InputError, atomic_write_json
+    from torchtrack.report.table import format_prior_effect, load_metrics, plot_errors, plot_priors, prior_effect, table1
 
     if len(args.runs) > 2:
         raise InputError("RUN", " ".join(args.runs), "give one or two runs")
@@ -36,6 +36,13 @@ def run(args: argparse.Namespace) -> int:
     if len(names) != len(docs):
         raise InputError("--names", args.names, f"expected {len(docs)} names")
     print(table1(list(zip(names, docs))))
+    for run_dir, doc, name in zip(args.runs, docs, names):
+        rows = prior_effect(doc, run_dir)
+        if rows:   # where the priors acted and where not, against the initial step and the previous iteration
+            print(f"\n{name}: error change where each prior kind acted (negative = better)")
+            print(format_prior_effect(rows))
+            out = Path(args.out) / name if args.out else Path(run_dir) / "report"
+            atomic_write_json(out / "prior_effect.json", {"rows": rows})
     if args.no_figures:
         return 0
     from torchtrack.data import load_dataset, load_groundtruth

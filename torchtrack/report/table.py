@@ -47,6 +47,52 @@ def table1(runs: Sequence[tuple[str, dict]]) -> str:
     return "\n".join(lines)
 
 
+def prior_effect(doc: dict, run: str | Path) -> list[dict]:
+    """Where the priors helped: for every iteration k ≥ 1 and prior kind, the frames that kind acted on
+    (RUN/iter<k>/priors.json) and the mean change of the per-frame error there against the initial step and
+    against iteration k−1 (mm; negative = better), plus the same for the frames where no prior acted.
+
+    Returns rows {"iteration", "kind", "frames", "vs_initial_mm", "vs_previous_mm"} (kind "none" = no prior)."""
+    its = {r["iteration"]: r for r in doc["iterations"]}
+    if 0 not in its:
+        return []
+    first = its[0].get("frames", [0])[0]
+    err = {k: np.asarray(r["per_frame_mm"], dtype=float) for k, r in its.items()}
+    T = len(err[0])
+    rows = []
+    for k in sorted(k for k in its if k > 0 and k - 1 in its):
+        path = Path(run) / f"iter{k}" / "priors.json"
+        if not path.is_file():
+            continue
+        specs = read_json_object(path, "'priors'").get("priors", [])
+        masks: dict[str, np.ndarray] = {}
+        for sp in specs:
+            m = masks.setdefault(sp["kind"], np.zeros(T, dtype=bool))
+            lo, hi = max(int(sp["start"]) - first, 0), min(int(sp["end"]) + 1 - first, T)
+            if hi > lo:
+                m[lo:hi] = True
+        acted = np.zeros(T, dtype=bool)
+        for m in masks.values():
+            acted |= m
+        masks["none"] = ~acted
+        for kind, m in masks.items():
+            n = int(m.sum())
+            rows.append({"iteration": k, "kind": kind, "frames": n,
+                         "vs_initial_mm": float(np.mean(err[k][m] - err[0][m])) if n else None,
+                         "vs_previous_mm": float(np.mean(err[k][m] - err[k - 1][m])) if n else None})
+    return rows
+
+
+def format_prior_effect(rows: Sequence[dict]) -> str:
+    """``prior_effect`` rows as a text table."""
+    lines = [f"{'iteration':>9} {'prior kind':<16}{'frames':>7}{'vs initial':>12}{'vs previous':>13}  (mm)"]
+    for r in rows:
+        f = lambda x: f"{x:+12.1f}" if x is not None else f"{'–':>12}"   # noqa: E731
+        lines.append(f"{r['iteration']:>9} {r['kind']:<16}{r['frames']:>7}{f(r['vs_initial_mm'])}"
+                     f"{f(r['vs_previous_mm'])[1:]:>13}")
+    return "\n".join(lines)
+
+
 def _fig_bytes(fig) -> bytes:
     import matplotlib.pyplot as plt
 
