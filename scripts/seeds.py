@@ -1,7 +1,7 @@
 """The loop on S4-synth sequences of other seeds (issue 5: "the same holding on other seeds"), written as JSON.
 
     .venv/bin/python scripts/seeds.py --seeds 1,2,3 --out runs/seeds [--segments walk:80,walk2jog:30,jog:80,balance:50]
-        [--noise 0] [--iterations 3]
+        [--noise 0] [--iterations 3] [--set priors.loop.keep_better_earlier=true] [--reuse runs/seeds_old]
 
 For each seed: ``torchtrack synth`` (the seed changes the room's colours and textures, the subject's limb
 proportions and clothing displacement, and the noise; synth refuses a seed whose measured difficulty falls
@@ -9,7 +9,10 @@ outside benchmark.md's ranges, which is recorded as such), then ``torchtrack tra
 (OUT/seeds.json) holds per seed (seeds whose data set synth refuses are recorded as such and skipped, until
 ``--want`` seeds were tracked) the mean / σ / max mm of every iteration, the ratio of the last iteration's mean
 to the initial step's, and the classification's hits of the last iteration (class, frames, cost) with the
-ground-truth segment labels they overlap (read only to report).
+ground-truth segment labels they overlap (read only to report). ``--reuse DIR`` takes each seed's data set
+and initial step from an earlier summary folder DIR (``data_seed<N>``, ``run_seed<N>/iter0``) instead of
+synthesizing and tracking them again (ablations of the loop's options on the same sequences); ``--set`` is
+passed on to ``torchtrack track``.
 """
 
 from __future__ import annotations
@@ -60,28 +63,39 @@ def main() -> int:
     ap.add_argument("--noise", type=float, default=0.0)
     ap.add_argument("--iterations", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="passed on to torchtrack track")
+    ap.add_argument("--reuse", default=None, help="earlier summary folder: its data sets and initial steps")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    summary = {"segments": args.segments, "noise": args.noise, "iterations": args.iterations, "seeds": {}}
+    summary = {"segments": args.segments, "noise": args.noise, "iterations": args.iterations, "set": args.set,
+               "reuse": args.reuse, "seeds": {}}
     done = 0
     for seed in [int(s) for s in args.seeds.split(",")]:
         if done >= args.want:
             break
         data, run = out / f"data_seed{seed}", out / f"run_seed{seed}"
         t0 = time.perf_counter()
+        extra = [x for kv in args.set for x in ("--set", kv)]
+        if args.reuse:
+            data, initial = Path(args.reuse) / f"data_seed{seed}", Path(args.reuse) / f"run_seed{seed}"
+            if not (data / "cameras.json").is_file() or not (initial / "iter0" / "poses.npz").is_file():
+                summary["seeds"][str(seed)] = {"error": f"--reuse: no data set or initial step of seed {seed}"}
+                atomic_write_json(out / "seeds.json", summary)
+                continue
+            extra += ["--initial", str(initial)]
         synth = ["synth", "--out", str(data), "--seed", str(seed), "--overwrite", "--no-progress"]
         if args.segments:
             synth += ["--segments", args.segments]
         if args.noise:
             synth += ["--noise", str(args.noise)]
-        rc = cli(synth)
+        rc = 0 if args.reuse else cli(synth)
         if rc:
             summary["seeds"][str(seed)] = {"error": f"synth failed (exit {rc}); see its message above"}
             atomic_write_json(out / "seeds.json", summary)
             continue
         rc = cli(["track", str(data), "--out", str(run), "--iterations", str(args.iterations), "--no-progress",
-                  "--threads", str(args.threads)])
+                  "--threads", str(args.threads), *extra])
         entry = summarize_run(run, data) if rc == 0 else {"error": f"track failed (exit {rc})"}
         done += rc == 0
         entry["wall_s"] = time.perf_counter() - t0
