@@ -171,8 +171,17 @@ def test_keep_better_earlier_keeps_the_earlier_pose_only_where_no_prior_acts(tin
     try:
         res = track_pass(view, rig, config_from_dict(track), specs=specs, prior_cfg=load_config(None, "priors.toml"),
                          progress=False, earlier=earlier)
+        # also at the prior frames (earlier_at_prior_frames), where the true pose must also be no worse on the
+        # foot prior (the unit rule: tests/test_tracker.py)
+        res_all = track_pass(view, rig, config_from_dict(track), specs=specs,
+                             prior_cfg=load_config(None, "priors.toml"), progress=False, earlier=earlier,
+                             earlier_at_priors=True)
     finally:
         ds.close()
+    kept_all = np.concatenate([[False], np.asarray(res_all.taken) > 0.5])
+    assert kept_all[10:20].any() and not kept_all[spoiled.numpy()].any()
+    np.testing.assert_array_equal(res_all.pose[kept_all].numpy(), earlier[kept_all].clamp(
+        rig.lower.double(), rig.upper.double()).float().double().numpy())
     kept = np.concatenate([[False], np.asarray(res.taken) > 0.5])
     assert (res.prior_count[10:20] > 0).all() and (res.prior_count[20:] == 0).all()
     assert not kept[10:20].any() and not kept[spoiled.numpy()].any()
@@ -192,7 +201,7 @@ class _First:
 def test_loop_options_are_validated(tiny, runs, tmp_path):
     root, track = tiny
     (_, a), _ = runs
-    assert "earlier_kept" not in np.load(a / "iter1/poses.npz")              # off by default
+    assert "earlier_kept" in np.load(a / "iter1/poses.npz")                  # on by default
     with pytest.raises(ValueError, match="loop"):
         run_pipeline(root / "data", tmp_path / "bad", iterations=1, track_cfg=track,
                      retrieval_cfg=load_config(None, "retrieval.toml"),

@@ -290,6 +290,16 @@ def test_keep_better_takes_the_candidate_only_where_it_explains_the_images_bette
     kept, taken = tracker.keep_better(pose[None], off[None])          # tracked well: kept
     assert taken.tolist() == [False]
     torch.testing.assert_close(kept[0], pose)
+    # a better-explaining candidate that a prior of the frame likes less is not taken
+    from torchtrack.tracking.hypotheses import PointTargetModality
+
+    link_idx, local = rig.marker_binding()
+    target = rig.markers(off[None].double())
+    tracker.modalities.append(PointTargetModality(rig, link_idx, local, target, sigma=0.05))
+    kept, taken = tracker.keep_better(off[None], pose[None])
+    assert taken.tolist() == [False]
+    torch.testing.assert_close(kept[0], off)
+    tracker.modalities.pop()
     # through step(): a candidate worse than what the frame tracks to is not taken
     _, img = scene[4], scene[5]
     tracker.step(img[None], candidates=off[None])

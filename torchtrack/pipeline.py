@@ -69,7 +69,8 @@ def prior_modalities(specs, frame: int, rig, tracker: Tracker, prior_cfg: dict, 
 
 def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[dict] = None,
                gt_markers: Optional[torch.Tensor] = None, board=None, progress: bool = True,
-               desc: str = "track", earlier: Optional[torch.Tensor] = None) -> PassResult:
+               desc: str = "track", earlier: Optional[torch.Tensor] = None,
+               earlier_at_priors: bool = False) -> PassResult:
     """Track every frame of ``dataset`` from its given first-frame pose, with the priors in ``specs`` (a list of
     ``PriorSpec``; none for the initial step) added per frame as modalities.
 
@@ -81,7 +82,9 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
         earlier: optional (T, P) poses of an earlier pass (the previous iteration): at every frame where no prior
             acts, its pose replaces the tracked one if it explains the images better (``Tracker.keep_better``,
             region energy), so that a re-track cannot lose, far from the priors, what an earlier pass had
-            tracked well (``[loop] keep_better_earlier``). Frames where a prior acts keep the prior's effect.
+            tracked well (``[loop] keep_better_earlier``).
+        earlier_at_priors: also at frames where priors act, where the earlier pose must then also cost no more
+            on each active prior (``Tracker.keep_better``; ``[loop] earlier_at_prior_frames``).
     """
     tcfg, rcfg, ccfg = configs
     tracker = Tracker(rig, dataset.cameras, tcfg, rcfg, ccfg)
@@ -100,7 +103,9 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                 mods = prior_modalities(specs, t, rig, tracker, prior_cfg, dataset.fps) if specs else []
                 counts[t] = len(mods)
                 tracker.modalities = [*own, *mods]
-                cand = earlier[t][None] if earlier is not None and not mods else None
+                cand = None
+                if earlier is not None and (earlier_at_priors or not mods):
+                    cand = earlier[t][None]
                 pose, info = tracker.step(images, candidates=cand)
                 if earlier is not None:
                     result.taken.append(info.timing.get("candidate_taken", 0.0))
@@ -244,6 +249,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
            "timing": {"threads": threads, "iterations": []},
            "config": {"track": track_cfg, "retrieval": retrieval_cfg, "priors": prior_cfg}}
     keep_earlier = _loop_option(prior_cfg, "keep_better_earlier")
+    earlier_at_priors = _loop_option(prior_cfg, "earlier_at_prior_frames")
     previous = None
     passes: dict = {}                     # specs signature -> (iteration, PassResult) of the passes tracked so far
     t_all = time.perf_counter()
@@ -261,7 +267,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
             earlier = previous.pose if k > 0 and keep_earlier else None
             sig = specs_signature(specs)
             if earlier is not None:   # the pass then also depends on the earlier poses it may keep
-                sig += ":" + _array_digest(earlier)
+                sig += f":{earlier_at_priors}:" + _array_digest(earlier)
             if k > 0 and sig in passes:
                 # the same priors as an earlier iteration (e.g. none at all: the initial step again)
                 j, res = passes[sig]
@@ -275,7 +281,8 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                 board = TrackingBoard(out / "tb" / f"iter{k}", enabled=tensorboard)
                 try:
                     res = track_pass(view, rig, configs, specs=specs, prior_cfg=prior_cfg, gt_markers=gt_markers,
-                                     board=board, progress=progress, desc=f"iter {k}", earlier=earlier)
+                                     board=board, progress=progress, desc=f"iter {k}", earlier=earlier,
+                                     earlier_at_priors=earlier_at_priors)
                 finally:
                     board.close()
             passes.setdefault(sig, (k, res))
@@ -318,13 +325,14 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
 
 
 def _loop_option(prior_cfg: dict, key: str) -> bool:
-    """``[loop] key`` of configs/priors.toml (the only key so far: keep_better_earlier, default off)."""
+    """``[loop] key`` of configs/priors.toml (keep_better_earlier, earlier_at_prior_frames; default off)."""
     from torchtrack.core import InputError
 
+    keys = {"keep_better_earlier", "earlier_at_prior_frames"}
     loop = dict(prior_cfg.get("loop", {}))
-    unknown = sorted(set(loop) - {"keep_better_earlier"})
+    unknown = sorted(set(loop) - keys)
     if unknown:
-        raise InputError("configs/priors.toml", "loop", f"unknown keys {unknown}; expected keep_better_earlier")
+        raise InputError("configs/priors.toml", "loop", f"unknown keys {unknown}; expected some of {sorted(keys)}")
     return bool(loop.get(key, False))
 
 

@@ -31,7 +31,7 @@ from torchtrack.tracking.hypotheses import mirrored_leg, uncrossed_legs
 from torchtrack.tracking.modalities.region import RegionConfig, RegionModality
 from torchtrack.tracking.modalities.temporal import neutral_modality, temporal_modality
 from torchtrack.tracking.modality import Modality
-from torchtrack.tracking.solver import levenberg_marquardt
+from torchtrack.tracking.solver import evaluate_modalities, levenberg_marquardt, robust_cost
 
 
 LEG_HYPOTHESES = ("uncrossed", "mirror_left", "mirror_right")
@@ -197,11 +197,20 @@ class Tracker:
         return self.clamp(x1 + self.cfg.velocity * (x1 - self.history[-2]))
 
     def keep_better(self, pose: torch.Tensor, candidates: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per problem, the better of the tracked ``pose`` (B, P) and ``candidates`` (B, P) by
-        ``RegionModality.image_score`` on the current images (the candidates are scored as they are, not
-        refined). Returns the pose (B, P) and (B,) bool, True where the candidate was taken."""
+        """Per problem, the candidate (B, P) instead of the tracked ``pose`` (B, P) where it explains the current
+        images better (``RegionModality.image_score``) *and* no other modality of the tracker (the priors
+        active at this frame, a temporal or neutral term) costs more at it: the candidate is at least as good on
+        every term of the energy, so no weighting between the image and the priors is needed. Candidates are
+        scored as they are, not refined. Returns the pose (B, P) and (B,) bool, True where the candidate was
+        taken."""
         cand = self.clamp(candidates.to(pose.dtype))
         better = self.region.image_score(cand) > self.region.image_score(pose)
+        others = [m for m in self.modalities if m is not self.region]
+        if others and bool(better.any()):
+            _, at_pose = robust_cost(evaluate_modalities(others, pose.double(), with_jacobian=False), others)
+            _, at_cand = robust_cost(evaluate_modalities(others, cand.double(), with_jacobian=False), others)
+            for name, c in at_cand.items():
+                better &= c <= at_pose[name] * (1 + 1e-9) + 1e-12
         return torch.where(better[:, None], cand, pose), better
 
     def step(self, images: torch.Tensor, candidates: Optional[torch.Tensor] = None
@@ -209,8 +218,8 @@ class Tracker:
         """Track the next frame from its images (B, C, H, W, 3) uint8; returns the pose (B, P) and a FrameInfo.
 
         ``candidates`` (B, P), optional: poses of this frame from elsewhere (the loop passes the previous
-        iteration's pose where no prior acts, ``pipeline.track_pass``); each replaces the tracked pose if its
-        region energy is better (``keep_better``; FrameInfo.timing["candidate_taken"])."""
+        iteration's pose, ``pipeline.track_pass``); each replaces the tracked pose where it is better on the
+        images and no worse on every other modality (``keep_better``; FrameInfo.timing["candidate_taken"])."""
         t0 = time.perf_counter()
         self.region.set_images(images)
         pose = self.predict()
