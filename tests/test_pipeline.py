@@ -144,6 +144,10 @@ def test_specs_signature_is_exact():
                        targets=np.full((2, 3), 1e-12), reference_frames=pose.reference_frames,
                        joint_names=pose.joint_names)
     assert specs_signature([foot, nudged]) != specs_signature([foot, pose])       # below any JSON rounding
+    earlier = torch.zeros(3, 4, dtype=torch.float64)
+    assert specs_signature([foot], earlier) != specs_signature([foot])            # the poses it may keep count
+    assert specs_signature([foot], earlier) == specs_signature([foot], earlier.clone())
+    assert specs_signature([foot], earlier, True) != specs_signature([foot], earlier)
     assert specs_signature([pose, foot]) != specs_signature([foot, pose])
 
 
@@ -152,7 +156,7 @@ def test_keep_better_earlier_keeps_the_earlier_pose_only_where_no_prior_acts(tin
     exactly, where it explains the images better; frames where a prior acts never take it. The earlier pass
     here is the true motion (a test-only stand-in for a better pass), every 3rd frame shifted by 12 cm."""
     from torchtrack.data import load_dataset, load_groundtruth
-    from torchtrack.pipeline import track_pass
+    from torchtrack.pipeline import _FirstFrames, track_pass
     from torchtrack.priors import HitRef, PriorSpec
     from torchtrack.rig import Rig
     from torchtrack.tracking.tracker import config_from_dict
@@ -167,7 +171,7 @@ def test_keep_better_earlier_keeps_the_earlier_pose_only_where_no_prior_acts(tin
     earlier[spoiled, rig.param_names.index("root_tx")] += 0.12
     src = HitRef(0, "walk2StepsL", 0, 30, 0.03)
     specs = [PriorSpec("foot_on_ground", "left", 10, 19, 1.0, src)]
-    view = _First(ds, T)
+    view = _FirstFrames(ds, T)
     try:
         res = track_pass(view, rig, config_from_dict(track), specs=specs, prior_cfg=load_config(None, "priors.toml"),
                          progress=False, earlier=earlier)
@@ -188,14 +192,6 @@ def test_keep_better_earlier_keeps_the_earlier_pose_only_where_no_prior_acts(tin
     assert kept.sum() >= 5
     np.testing.assert_array_equal(res.pose[kept].numpy(), earlier[kept].clamp(
         rig.lower.double(), rig.upper.double()).float().double().numpy())
-
-
-class _First:
-    def __init__(self, ds, n):
-        self.ds, self.n_frames, self.cameras, self.fps, self.init_pose = ds, n, ds.cameras, ds.fps, ds.init_pose
-
-    def frames(self, t):
-        return self.ds.frames(t)
 
 
 def test_loop_options_are_validated(tiny, runs, tmp_path):

@@ -135,10 +135,12 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
     return result
 
 
-def specs_signature(specs) -> str:
-    """An exact fingerprint of a list of ``PriorSpec`` (every field, arrays by their bytes): two iterations with
-    the same signature track with the same modalities at every frame, and tracking is deterministic, so the
-    second can reuse the first one's pass. No priors = the initial step's signature."""
+def specs_signature(specs, earlier: Optional[torch.Tensor] = None, earlier_at_priors: bool = False) -> str:
+    """An exact fingerprint of what a pass depends on besides the data: the list of ``PriorSpec`` (every field,
+    arrays by their bytes) and, with ``[loop] keep_better_earlier``, the earlier poses it may keep and where.
+    Two iterations with the same signature track with the same modalities and candidates at every frame, and
+    tracking is deterministic, so the second can reuse the first one's pass. No priors and no earlier poses =
+    the initial step's signature."""
     import hashlib
 
     h = hashlib.sha256()
@@ -147,6 +149,9 @@ def specs_signature(specs) -> str:
                        sp.joint_names)).encode())
         for arr in (sp.targets, sp.reference_frames):
             h.update(b"-" if arr is None else np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+    if earlier is not None:
+        h.update(f"earlier:{bool(earlier_at_priors)}".encode())
+        h.update(np.ascontiguousarray(earlier.detach().double().numpy()).tobytes())
     return h.hexdigest()
 
 
@@ -253,8 +258,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     doc = {"dataset": str(Path(dataset_dir).resolve()), "iterations": [],
            "timing": {"threads": threads, "iterations": []},
            "config": {"track": track_cfg, "retrieval": retrieval_cfg, "priors": prior_cfg}}
-    keep_earlier = _loop_option(prior_cfg, "keep_better_earlier")
-    earlier_at_priors = _loop_option(prior_cfg, "earlier_at_prior_frames")
+    keep_earlier, earlier_at_priors = _loop_options(prior_cfg)
     previous = None
     passes: dict = {}                     # specs signature -> (iteration, PassResult) of the passes tracked so far
     t_all = time.perf_counter()
@@ -270,9 +274,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                 timing.update(tm, hits=len(cls.hits), priors=len(specs))
             t0 = time.perf_counter()
             earlier = previous.pose if k > 0 and keep_earlier else None
-            sig = specs_signature(specs)
-            if earlier is not None:   # the pass then also depends on the earlier poses it may keep
-                sig += f":{earlier_at_priors}:" + _array_digest(earlier)
+            sig = specs_signature(specs, earlier, earlier_at_priors)
             if k > 0 and sig in passes:
                 # the same priors as an earlier iteration (e.g. none at all: the initial step again)
                 j, res = passes[sig]
@@ -329,22 +331,17 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     return doc
 
 
-def _loop_option(prior_cfg: dict, key: str) -> bool:
-    """``[loop] key`` of configs/priors.toml (keep_better_earlier, earlier_at_prior_frames; default off)."""
+def _loop_options(prior_cfg: dict) -> tuple[bool, bool]:
+    """(keep_better_earlier, earlier_at_prior_frames) of configs/priors.toml's ``[loop]`` (a missing key is off;
+    an unknown key is an error)."""
     from torchtrack.core import InputError
 
-    keys = {"keep_better_earlier", "earlier_at_prior_frames"}
+    keys = ("keep_better_earlier", "earlier_at_prior_frames")
     loop = dict(prior_cfg.get("loop", {}))
-    unknown = sorted(set(loop) - keys)
+    unknown = sorted(set(loop) - set(keys))
     if unknown:
         raise InputError("configs/priors.toml", "loop", f"unknown keys {unknown}; expected some of {sorted(keys)}")
-    return bool(loop.get(key, False))
-
-
-def _array_digest(x: torch.Tensor) -> str:
-    import hashlib
-
-    return hashlib.sha256(np.ascontiguousarray(x.detach().double().numpy()).tobytes()).hexdigest()
+    return bool(loop.get(keys[0], False)), bool(loop.get(keys[1], False))
 
 
 class _FirstFrames:
