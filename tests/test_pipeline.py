@@ -148,6 +148,7 @@ def test_specs_signature_is_exact():
     assert specs_signature([foot], earlier) != specs_signature([foot])            # the poses it may keep count
     assert specs_signature([foot], earlier) == specs_signature([foot], earlier.clone())
     assert specs_signature([foot], earlier, True) != specs_signature([foot], earlier)
+    assert specs_signature([foot], earlier, True, 0.1) != specs_signature([foot], earlier, True)
     assert specs_signature([pose, foot]) != specs_signature([foot, pose])
 
 
@@ -180,12 +181,18 @@ def test_keep_better_earlier_keeps_the_earlier_pose_only_where_no_prior_acts(tin
         res_all = track_pass(view, rig, config_from_dict(track), specs=specs,
                              prior_cfg=load_config(None, "priors.toml"), progress=False, earlier=earlier,
                              earlier_at_priors=True)
+        # at the prior frames by the image margin alone (0: wherever the images prefer it, whatever the prior)
+        res_m = track_pass(view, rig, config_from_dict(track), specs=specs,
+                           prior_cfg=load_config(None, "priors.toml"), progress=False, earlier=earlier,
+                           earlier_margin=0.0)
     finally:
         ds.close()
     kept_all = np.concatenate([[False], np.asarray(res_all.taken) > 0.5])
     assert kept_all[10:20].any() and not kept_all[spoiled.numpy()].any()
     np.testing.assert_array_equal(res_all.pose[kept_all].numpy(), earlier[kept_all].clamp(
         rig.lower.double(), rig.upper.double()).float().double().numpy())
+    kept_m = np.concatenate([[False], np.asarray(res_m.taken) > 0.5])
+    assert kept_m[10:20].any() and not kept_m[spoiled.numpy()].any()
     kept = np.concatenate([[False], np.asarray(res.taken) > 0.5])
     assert (res.prior_count[10:20] > 0).all() and (res.prior_count[20:] == 0).all()
     assert not kept[10:20].any() and not kept[spoiled.numpy()].any()
@@ -202,4 +209,9 @@ def test_loop_options_are_validated(tiny, runs, tmp_path):
         run_pipeline(root / "data", tmp_path / "bad", iterations=1, track_cfg=track,
                      retrieval_cfg=load_config(None, "retrieval.toml"),
                      prior_cfg=apply_overrides(load_config(None, "priors.toml"), ["loop.sideways=true"]),
+                     progress=False, tensorboard=False, initial=a)
+    with pytest.raises(ValueError, match="image_margin"):
+        run_pipeline(root / "data", tmp_path / "bad", iterations=1, track_cfg=track,
+                     retrieval_cfg=load_config(None, "retrieval.toml"),
+                     prior_cfg=apply_overrides(load_config(None, "priors.toml"), ['loop.image_margin="big"']),
                      progress=False, tensorboard=False, initial=a)

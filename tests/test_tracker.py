@@ -299,6 +299,21 @@ def test_keep_better_takes_the_candidate_only_where_it_explains_the_images_bette
     kept, taken = tracker.keep_better(off[None], pose[None])
     assert taken.tolist() == [False]
     torch.testing.assert_close(kept[0], off)
+    # ... unless it explains the images better by more than the margin (a fraction of its image energy)
+    s_c, s_p = float(tracker.region.image_score(pose[None])), float(tracker.region.image_score(off[None]))
+    gap = (s_c - s_p) / abs(s_c)
+    assert gap > 0
+    kept, taken = tracker.keep_better(off[None], pose[None], margin=0.5 * gap)
+    assert taken.tolist() == [True]
+    torch.testing.assert_close(kept[0], pose)
+    assert tracker.keep_better(off[None], pose[None], margin=2.0 * gap)[1].tolist() == [False]
+    assert tracker.keep_better(off[None], pose[None], margin=0.5 * gap, dominance=False)[1].tolist() == [True]
+    tracker.modalities.pop()
+    # without the margin rule and without dominance nothing is taken where other modalities are present
+    tracker.modalities.append(PointTargetModality(rig, link_idx, local, rig.markers(pose[None].double()),
+                                                  sigma=0.05))
+    assert tracker.keep_better(off[None], pose[None], dominance=False)[1].tolist() == [False]
+    assert tracker.keep_better(off[None], pose[None])[1].tolist() == [True]      # the prior likes it too
     tracker.modalities.pop()
     # through step(): a candidate worse than what the frame tracks to is not taken
     _, img = scene[4], scene[5]

@@ -75,7 +75,7 @@ def prior_modalities(specs, frame: int, rig, tracker: Tracker, prior_cfg: dict, 
 def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[dict] = None,
                gt_markers: Optional[torch.Tensor] = None, board=None, progress: bool = True,
                desc: str = "track", earlier: Optional[torch.Tensor] = None,
-               earlier_at_priors: bool = False) -> PassResult:
+               earlier_at_priors: bool = False, earlier_margin: Optional[float] = None) -> PassResult:
     """Track every frame of ``dataset`` from its given first-frame pose, with the priors in ``specs`` (a list of
     ``PriorSpec``; none for the initial step) added per frame as modalities.
 
@@ -90,6 +90,9 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
             tracked well (``[loop] keep_better_earlier``).
         earlier_at_priors: also at frames where priors act, where the earlier pose must then also cost no more
             on each active prior (``Tracker.keep_better``; ``[loop] earlier_at_prior_frames``).
+        earlier_margin: at frames where priors act, also keep the earlier pose where it explains the images
+            better by more than this fraction of its image energy, whatever the priors say (``[loop]
+            image_margin``; None = not).
     """
     tcfg, rcfg, ccfg = configs
     tracker = Tracker(rig, dataset.cameras, tcfg, rcfg, ccfg)
@@ -109,9 +112,10 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                 counts[t] = len(mods)
                 tracker.modalities = [*own, *mods]
                 cand = None
-                if earlier is not None and (earlier_at_priors or not mods):
+                if earlier is not None and (earlier_at_priors or earlier_margin is not None or not mods):
                     cand = earlier[t][None]
-                pose, info = tracker.step(images, candidates=cand)
+                pose, info = tracker.step(images, candidates=cand, margin=earlier_margin,
+                                          dominance=earlier_at_priors or not mods)
                 if earlier is not None:
                     result.taken.append(info.timing.get("candidate_taken", 0.0))
                 result.ms.append(info.ms)
@@ -135,7 +139,8 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
     return result
 
 
-def specs_signature(specs, earlier: Optional[torch.Tensor] = None, earlier_at_priors: bool = False) -> str:
+def specs_signature(specs, earlier: Optional[torch.Tensor] = None, earlier_at_priors: bool = False,
+                    earlier_margin: Optional[float] = None) -> str:
     """An exact fingerprint of what a pass depends on besides the data: the list of ``PriorSpec`` (every field,
     arrays by their bytes) and, with ``[loop] keep_better_earlier``, the earlier poses it may keep and where.
     Two iterations with the same signature track with the same modalities and candidates at every frame, and
@@ -150,7 +155,7 @@ def specs_signature(specs, earlier: Optional[torch.Tensor] = None, earlier_at_pr
         for arr in (sp.targets, sp.reference_frames):
             h.update(b"-" if arr is None else np.ascontiguousarray(arr, dtype=np.float64).tobytes())
     if earlier is not None:
-        h.update(f"earlier:{bool(earlier_at_priors)}".encode())
+        h.update(f"earlier:{bool(earlier_at_priors)}:{earlier_margin!r}".encode())
         h.update(np.ascontiguousarray(earlier.detach().double().numpy()).tobytes())
     return h.hexdigest()
 
@@ -258,7 +263,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     doc = {"dataset": str(Path(dataset_dir).resolve()), "iterations": [],
            "timing": {"threads": threads, "iterations": []},
            "config": {"track": track_cfg, "retrieval": retrieval_cfg, "priors": prior_cfg}}
-    keep_earlier, earlier_at_priors = _loop_options(prior_cfg)
+    keep_earlier, earlier_at_priors, earlier_margin = _loop_options(prior_cfg)
     previous = None
     passes: dict = {}                     # specs signature -> (iteration, PassResult) of the passes tracked so far
     t_all = time.perf_counter()
@@ -274,7 +279,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                 timing.update(tm, hits=len(cls.hits), priors=len(specs))
             t0 = time.perf_counter()
             earlier = previous.pose if k > 0 and keep_earlier else None
-            sig = specs_signature(specs, earlier, earlier_at_priors)
+            sig = specs_signature(specs, earlier, earlier_at_priors, earlier_margin)
             if k > 0 and sig in passes:
                 # the same priors as an earlier iteration (e.g. none at all: the initial step again)
                 j, res = passes[sig]
@@ -289,7 +294,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                 try:
                     res = track_pass(view, rig, configs, specs=specs, prior_cfg=prior_cfg, gt_markers=gt_markers,
                                      board=board, progress=progress, desc=f"iter {k}", earlier=earlier,
-                                     earlier_at_priors=earlier_at_priors)
+                                     earlier_at_priors=earlier_at_priors, earlier_margin=earlier_margin)
                 finally:
                     board.close()
             passes.setdefault(sig, (k, res))
@@ -331,17 +336,21 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     return doc
 
 
-def _loop_options(prior_cfg: dict) -> tuple[bool, bool]:
-    """(keep_better_earlier, earlier_at_prior_frames) of configs/priors.toml's ``[loop]`` (a missing key is off;
-    an unknown key is an error)."""
+def _loop_options(prior_cfg: dict) -> tuple[bool, bool, Optional[float]]:
+    """(keep_better_earlier, earlier_at_prior_frames, image_margin or None) of configs/priors.toml's ``[loop]``
+    (a missing key is off, a negative image_margin too; an unknown key is an error)."""
     from torchtrack.core import InputError
 
-    keys = ("keep_better_earlier", "earlier_at_prior_frames")
+    keys = ("keep_better_earlier", "earlier_at_prior_frames", "image_margin")
     loop = dict(prior_cfg.get("loop", {}))
     unknown = sorted(set(loop) - set(keys))
     if unknown:
         raise InputError("configs/priors.toml", "loop", f"unknown keys {unknown}; expected some of {sorted(keys)}")
-    return bool(loop.get(keys[0], False)), bool(loop.get(keys[1], False))
+    margin = loop.get("image_margin", -1.0)
+    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or margin != margin:
+        raise InputError("configs/priors.toml", "loop.image_margin", f"expected a number, got {margin!r}")
+    return (bool(loop.get(keys[0], False)), bool(loop.get(keys[1], False)),
+            float(margin) if margin >= 0 else None)
 
 
 class _FirstFrames:

@@ -196,30 +196,42 @@ class Tracker:
             return x1
         return self.clamp(x1 + self.cfg.velocity * (x1 - self.history[-2]))
 
-    def keep_better(self, pose: torch.Tensor, candidates: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def keep_better(self, pose: torch.Tensor, candidates: torch.Tensor, margin: Optional[float] = None,
+                    dominance: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """Per problem, the candidate (B, P) instead of the tracked ``pose`` (B, P) where it explains the current
         images better (``RegionModality.image_score``) *and* no other modality of the tracker (the priors
         active at this frame, a temporal or neutral term) costs more at it: the candidate is at least as good on
-        every term of the energy, so no weighting between the image and the priors is needed. Candidates are
+        every term of the energy, so no weighting between the image and the priors is needed.
+
+        ``margin`` (optional, ≥ 0): the candidate is also taken where it explains the images better by more
+        than this fraction of its image energy, s_c − s_p > margin·|s_c|, whatever the other modalities say: a
+        prior may decide where the images are ambiguous, not overrule them by that much (``[loop]
+        image_margin``). ``dominance`` False: only that rule (where other modalities are present). Candidates are
         scored as they are, not refined. Returns the pose (B, P) and (B,) bool, True where the candidate was
         taken."""
         cand = self.clamp(candidates.to(pose.dtype))
-        better = self.region.image_score(cand) > self.region.image_score(pose)
+        s_c, s_p = self.region.image_score(cand), self.region.image_score(pose)
+        better = s_c > s_p
         others = [m for m in self.modalities if m is not self.region]
         if others and bool(better.any()):
+            dominates = torch.full_like(better, bool(dominance))
             _, at_pose = robust_cost(evaluate_modalities(others, pose.double(), with_jacobian=False), others)
             _, at_cand = robust_cost(evaluate_modalities(others, cand.double(), with_jacobian=False), others)
             for name, c in at_cand.items():
-                better &= c <= at_pose[name] * (1 + 1e-9) + 1e-12
+                dominates &= c <= at_pose[name] * (1 + 1e-9) + 1e-12
+            if margin is not None:
+                dominates |= (s_c - s_p) > float(margin) * s_c.abs()
+            better &= dominates
         return torch.where(better[:, None], cand, pose), better
 
-    def step(self, images: torch.Tensor, candidates: Optional[torch.Tensor] = None
-             ) -> tuple[torch.Tensor, FrameInfo]:
+    def step(self, images: torch.Tensor, candidates: Optional[torch.Tensor] = None,
+             margin: Optional[float] = None, dominance: bool = True) -> tuple[torch.Tensor, FrameInfo]:
         """Track the next frame from its images (B, C, H, W, 3) uint8; returns the pose (B, P) and a FrameInfo.
 
         ``candidates`` (B, P), optional: poses of this frame from elsewhere (the loop passes the previous
         iteration's pose, ``pipeline.track_pass``); each replaces the tracked pose where it is better on the
-        images and no worse on every other modality (``keep_better``; FrameInfo.timing["candidate_taken"])."""
+        images and no worse on every other modality (``dominance``), or better on the images by more than
+        ``margin`` (``keep_better``; FrameInfo.timing["candidate_taken"])."""
         t0 = time.perf_counter()
         self.region.set_images(images)
         pose = self.predict()
@@ -235,7 +247,7 @@ class Tracker:
         info.timing["hypothesis_ms"] = 1000 * (time.perf_counter() - th)
         if candidates is not None:
             tc = time.perf_counter()
-            pose, taken = self.keep_better(pose, candidates)
+            pose, taken = self.keep_better(pose, candidates, margin, dominance)
             info.timing["candidate_ms"] = 1000 * (time.perf_counter() - tc)
             info.timing["candidate_taken"] = float(taken.float().mean())
         t1 = time.perf_counter()
