@@ -5,10 +5,12 @@ the poses of iteration k−1 with the motion templates (subsequence DTW, retriev
 of the hits as constraint specs (tracking priors along the DTW paths, MT-mediated pose priors; §6) and tracks
 the whole sequence again from the given first-frame pose with the specs active at each frame added to the
 solver as soft-constraint modalities (Sect. 4). Beyond the paper (``[loop]`` in configs/priors.toml), each
-re-track also scores the previous iteration's pose at every frame where no prior acts (optionally at all frames)
-and keeps it where it explains the images better and costs no more on any active prior (``Tracker.keep_better``):
-without it a re-track lost, in stretches where no prior acts, what the previous pass had tracked well (S4-synth's
-balancing, 27 -> 80 mm at iteration 3), since the unconstrained tracker is sensitive to its state. Nothing here
+re-track also scores the previous iteration's pose at every frame and keeps it where it explains the images
+better and costs no more on any active prior, or explains them better by more than ``image_margin`` of their
+energy whatever the priors say (``Tracker.keep_better``): without it a re-track lost, in stretches where no prior
+acts, what the previous pass had tracked well (S4-synth's balancing, 27 -> 80 mm at iteration 3), since the
+unconstrained tracker is sensitive to its state, and a re-aligned prior could drag the body into a pose the
+images reject (a 60° root-yaw error at 84 % less image energy, S4-synth frames 127–129). Nothing here
 reads ground truth except to *score* a pass
 (``gt_markers``), which never reaches the tracker, the classification or the priors.
 
