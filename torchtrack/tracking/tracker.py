@@ -214,14 +214,16 @@ class Tracker:
         better = s_c > s_p
         others = [m for m in self.modalities if m is not self.region]
         if others and bool(better.any()):
-            dominates = torch.full_like(better, bool(dominance))
-            _, at_pose = robust_cost(evaluate_modalities(others, pose.double(), with_jacobian=False), others)
-            _, at_cand = robust_cost(evaluate_modalities(others, cand.double(), with_jacobian=False), others)
-            for name, c in at_cand.items():
-                dominates &= c <= at_pose[name] * (1 + 1e-9) + 1e-12
+            ok = torch.zeros_like(better)
+            if dominance:
+                ok = torch.ones_like(better)
+                _, at_pose = robust_cost(evaluate_modalities(others, pose.double(), with_jacobian=False), others)
+                _, at_cand = robust_cost(evaluate_modalities(others, cand.double(), with_jacobian=False), others)
+                for name, c in at_cand.items():
+                    ok &= c <= at_pose[name] * (1 + 1e-9) + 1e-12
             if margin is not None:
-                dominates |= (s_c - s_p) > float(margin) * s_c.abs()
-            better &= dominates
+                ok |= (s_c - s_p) > float(margin) * s_c.abs()
+            better &= ok
         return torch.where(better[:, None], cand, pose), better
 
     def step(self, images: torch.Tensor, candidates: Optional[torch.Tensor] = None,
