@@ -216,3 +216,20 @@ def test_templates_show(capsys):
     assert main(["templates", "show"]) == 0
     out = capsys.readouterr().out
     assert all(c in out for c in CLASS_NAMES)
+
+
+def test_ignored_features_leave_the_mt_cost(rig, db, clips):
+    F = features(rig, clips["walk"])
+    legs = [15, 16, 20, 21, 25, 26, 40, 41]
+    spoiled = F.clone()
+    spoiled[[f - 1 for f in legs]] = ~spoiled[[f - 1 for f in legs]]      # every leg row of the track wrong
+    clean = classify_features(db.templates, F, 60.0, 0.07, ignore=legs)
+    full = classify_features(db.templates, spoiled, 60.0, 0.07)
+    masked = classify_features(db.templates, spoiled, 60.0, 0.07, ignore=legs)
+    assert torch.equal(masked.deltas, clean.deltas)           # the ignored rows do not enter Eq. 5 at all
+    assert masked.delta_min.min() < full.delta_min.min() - 0.02
+    assert masked.hits and all(h.class_index in (0, 1) for h in masked.hits)
+    assert len(full.hits) < len(masked.hits)
+    for bad in ([0], [42], ["15"], [True], [1.5]):
+        with pytest.raises(ValueError, match="feature numbers"):
+            classify_features(db.templates, F, 60.0, 0.07, ignore=bad)

@@ -215,3 +215,20 @@ def test_loop_options_are_validated(tiny, runs, tmp_path):
                      retrieval_cfg=load_config(None, "retrieval.toml"),
                      prior_cfg=apply_overrides(load_config(None, "priors.toml"), ['loop.image_margin="big"']),
                      progress=False, tensorboard=False, initial=a)
+
+
+def test_tracked_ignore_features_are_recorded_and_validated(tiny, runs, tmp_path):
+    from torchtrack.pipeline import tracked_ignore_features
+
+    root, track = tiny
+    (_, a), _ = runs
+    default = tracked_ignore_features(load_config(None, "retrieval.toml"))
+    assert default and all(1 <= f <= 41 for f in default)
+    assert json.loads((a / "iter1/classification.json").read_text())["ignored_features"] == default
+    assert tracked_ignore_features({"classify": {}}) == []
+    for bad in ("classify.tracked_ignore_features=7", "classify.tracked_ignore_features=[0, 3]"):
+        with pytest.raises(ValueError, match="tracked_ignore_features"):
+            run_pipeline(root / "data", tmp_path / "bad", iterations=1, track_cfg=track,
+                         retrieval_cfg=apply_overrides(load_config(None, "retrieval.toml"), [bad]),
+                         prior_cfg=load_config(None, "priors.toml"), progress=False, tensorboard=False, initial=a)
+        assert not (tmp_path / "bad" / "iter1").exists()

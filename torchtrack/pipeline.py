@@ -10,7 +10,10 @@ better and costs no more on any active prior, or explains them better by more th
 energy whatever the priors say (``Tracker.keep_better``): without it a re-track lost, in stretches where no prior
 acts, what the previous pass had tracked well (S4-synth's balancing, 27 -> 80 mm at iteration 3), since the
 unconstrained tracker is sensitive to its state, and a re-aligned prior could drag the body into a pose the
-images reject (a 60° root-yaw error at 84 % less image energy, S4-synth frames 127–129). Nothing here
+images reject (a 60° root-yaw error at 84 % less image energy, S4-synth frames 127–129). The classification of
+a tracked pass leaves the leg rows out of the MT cost (``[classify] tracked_ignore_features`` in
+configs/retrieval.toml): the tracked legs are the least reliable part of a track, and matching on them hid the
+gait that the arms and trunk still showed (one hit on the noisy S4-synth's initial step instead of 12). Nothing here
 reads ground truth except to *score* a pass
 (``gt_markers``), which never reaches the tracker, the classification or the priors.
 
@@ -24,7 +27,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 import torch
@@ -162,11 +165,28 @@ def specs_signature(specs, earlier: Optional[torch.Tensor] = None, earlier_at_pr
     return h.hexdigest()
 
 
-def classify_poses(rig, pose: torch.Tensor, fps: float, database, tau: float) -> Classification:
-    """MT classification (retrieval.md §5) of tracked poses (T, P) through the nominal rig's points."""
+def classify_poses(rig, pose: torch.Tensor, fps: float, database, tau: float,
+                   ignore: Sequence[int] = ()) -> Classification:
+    """MT classification (retrieval.md §5) of tracked poses (T, P) through the nominal rig's points, leaving the
+    1-based features ``ignore`` out of the MT cost (``[classify] tracked_ignore_features``)."""
     with intra_op_threads(1):
         features = compute_features_from_poses(rig, pose.double()[None], fps)[0]
-    return classify_features(database.templates, features, fps, tau)
+    return classify_features(database.templates, features, fps, tau, ignore)
+
+
+def tracked_ignore_features(retrieval_cfg: dict) -> list[int]:
+    """``[classify] tracked_ignore_features`` of configs/retrieval.toml, validated (missing = none)."""
+    from torchtrack.core import InputError
+    from torchtrack.retrieval.classify import check_ignored_features
+
+    value = retrieval_cfg.get("classify", {}).get("tracked_ignore_features", [])
+    if not isinstance(value, (list, tuple)):
+        raise InputError("configs/retrieval.toml", "classify.tracked_ignore_features",
+                         f"expected a list of feature numbers, got {value!r}")
+    try:
+        return check_ignored_features(value, "classify.tracked_ignore_features")
+    except ValueError as e:
+        raise InputError("configs/retrieval.toml", "classify.tracked_ignore_features", str(e)) from None
 
 
 def save_pass(it_dir: Path, rig, res: PassResult, fps: float) -> None:
@@ -208,15 +228,17 @@ def load_pass(it_dir: Path, rig, gt_markers: Optional[torch.Tensor] = None, stop
 
 
 def allocate_for_iteration(it_dir: Path, rig, previous: torch.Tensor, fps: float, database, tau: float,
-                           prior_cfg: dict, iteration: int) -> tuple[list, Classification, dict]:
-    """Classify the previous pass and allocate its priors; writes classification.json/.npz and priors.json.
-    Returns (specs, classification, timing in ms)."""
+                           prior_cfg: dict, iteration: int, ignore: Sequence[int] = ()
+                           ) -> tuple[list, Classification, dict]:
+    """Classify the previous pass (features ``ignore`` left out of the cost) and allocate its priors; writes
+    classification.json/.npz and priors.json. Returns (specs, classification, timing in ms)."""
     t0 = time.perf_counter()
-    cls = classify_poses(rig, previous, fps, database, tau)
+    cls = classify_poses(rig, previous, fps, database, tau, ignore)
     t1 = time.perf_counter()
     specs = allocate_priors(cls, database, fps, previous, prior_cfg, param_names=rig.param_names)
     t2 = time.perf_counter()
-    write_classification(it_dir / "classification", cls, {"iteration": iteration, "source": "previous pass"},
+    write_classification(it_dir / "classification", cls, {"iteration": iteration, "source": "previous pass",
+                                                          "ignored_features": list(ignore)},
                          transfer_all_priors(cls.hits, database.templates))
     save_priors(it_dir / "priors.json", specs, {"fps": fps, "tau": tau, "iteration": iteration})
     return specs, cls, {"classify_ms": 1000 * (t1 - t0), "allocate_ms": 1000 * (t2 - t1)}
@@ -262,6 +284,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     view = _FirstFrames(ds, stop)
     database = load_database(templates) if iterations else None
     tau = float(retrieval_cfg["classify"]["tau"])
+    ignore = tracked_ignore_features(retrieval_cfg)
     doc = {"dataset": str(Path(dataset_dir).resolve()), "iterations": [],
            "timing": {"threads": threads, "iterations": []},
            "config": {"track": track_cfg, "retrieval": retrieval_cfg, "priors": prior_cfg}}
@@ -277,7 +300,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
             specs = None
             if k > 0:
                 specs, cls, tm = allocate_for_iteration(it_dir, rig, previous.pose, ds.fps, database, tau,
-                                                        prior_cfg, k)
+                                                        prior_cfg, k, ignore)
                 timing.update(tm, hits=len(cls.hits), priors=len(specs))
             t0 = time.perf_counter()
             earlier = previous.pose if k > 0 and keep_earlier else None
@@ -325,9 +348,10 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
             # the classification *after* the last iteration (the paper's check that the hits cover walking and
             # jogging and none lie in the balancing): RUN/final/classification.json (+ .npz)
             t0 = time.perf_counter()
-            cls = classify_poses(rig, previous.pose, ds.fps, database, tau)
+            cls = classify_poses(rig, previous.pose, ds.fps, database, tau, ignore)
             write_classification(out / "final" / "classification", cls,
-                                 {"iteration": iterations, "source": f"poses of iteration {iterations}"},
+                                 {"iteration": iterations, "source": f"poses of iteration {iterations}",
+                                  "ignored_features": list(ignore)},
                                  transfer_all_priors(cls.hits, database.templates))
             doc["timing"]["final_classify_ms"] = 1000 * (time.perf_counter() - t0)
             doc["final_hits"] = [h.to_dict() for h in cls.hits]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -92,16 +93,41 @@ def frame_ranges_for(n_frames: int, fps: float) -> tuple[np.ndarray, np.ndarray]
 
 
 @single_threaded
-def compute_delta_functions(templates: list[MotionTemplate], features30: torch.Tensor) -> dict:
+def check_ignored_features(ignore: Sequence[int], where: str = "ignore") -> list[int]:
+    """Validated 1-based feature numbers (retrieval.md §3) to leave out of the MT cost: sorted, unique ints in
+    [1, 41]; raises ValueError naming ``where`` otherwise."""
+    out = []
+    for f in ignore:
+        if isinstance(f, bool) or not isinstance(f, (int, np.integer)) or not 1 <= int(f) <= N_FEATURES:
+            raise ValueError(f"{where}: feature numbers must be integers in [1, {N_FEATURES}], got {f!r}")
+        out.append(int(f))
+    return sorted(set(out))
+
+
+def ignore_template_rows(values: torch.Tensor, ignore: Sequence[int]) -> torch.Tensor:
+    """A quantized template (41, n) with the rows of the 1-based features ``ignore`` set to '*' (don't care), so
+    that Eq. 5's cost counts neither their mismatches nor them in its normaliser."""
+    if not ignore:
+        return values
+    out = values.clone()
+    out[[f - 1 for f in ignore]] = STAR
+    return out
+
+
+def compute_delta_functions(templates: list[MotionTemplate], features30: torch.Tensor,
+                            ignore: Sequence[int] = ()) -> dict:
     """Δ_p for every template over one 30 Hz feature sequence.
 
     Args:
         templates: P MTs; features30: (41, L) bool.
+        ignore: 1-based feature numbers treated as '*' in every template (e.g. the leg rows of a track whose legs
+            the images do not pin down; ``[classify] tracked_ignore_features``).
     Returns:
         dict with deltas (P, L), starts (P, L), steps (list of (n_p, L) int8), origins (list of (n_p,) long),
         costs (list of (n_p, L)).
     """
-    expanded = [t.expanded() for t in templates]
+    ignore = check_ignored_features(ignore)
+    expanded = [(ignore_template_rows(v, ignore), w, o) for v, w, o in (t.expanded() for t in templates)]
     n_max = max(e[0].shape[1] for e in expanded)
     L = features30.shape[-1]
     # Pad each cost matrix at the bottom: rows beyond n_p never influence rows < n_p, so one batched DTW serves
@@ -122,16 +148,17 @@ def compute_delta_functions(templates: list[MotionTemplate], features30: torch.T
 
 @single_threaded
 def classify_features(templates: list[MotionTemplate], features: torch.Tensor, fps: float,
-                      tau: float) -> Classification:
+                      tau: float, ignore: Sequence[int] = ()) -> Classification:
     """Classify a capture-rate feature sequence (41, T) bool: sub-sample to 30 Hz, Δ_p, Δ^min/Δ^arg, hits (§5),
-    per-frame labels (a frame belongs to the lowest-cost hit covering it)."""
+    per-frame labels (a frame belongs to the lowest-cost hit covering it). ``ignore``: 1-based feature numbers
+    left out of the cost (``compute_delta_functions``)."""
     check_shape(features, (N_FEATURES, None), "features")
     if not tau > 0:
         raise ValueError(f"tau must be positive, got {tau}")
     T = features.shape[-1]
     kept, ranges = frame_ranges_for(T, fps)
     f30 = features[..., torch.from_numpy(kept)]
-    out = compute_delta_functions(templates, f30)
+    out = compute_delta_functions(templates, f30, ignore)
     deltas, starts = out["deltas"], out["starts"]
     dmin, darg = compute_delta_min(deltas)
     start_min = torch.gather(starts, 0, darg[None])[0]
