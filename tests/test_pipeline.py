@@ -107,6 +107,9 @@ def test_report_prints_table1_and_writes_the_figures(runs, capsys):
     assert any(f.name.startswith("events") for f in (run / "tb" / "report").iterdir())
     assert "error change where each prior kind acted" in out
     assert json.loads((rep / "prior_effect.json").read_text())["rows"][-1]["kind"] == "none"
+    # Fig. 9 classifies iteration 0's poses as the loop did (the run's ignored features): the hits of iter1
+    n_hits = len(json.loads((run / "iter1/classification.json").read_text())["hits"])
+    assert f"tiny: Fig. 9 of iteration 0's poses: {n_hits} hits" in out
     assert main(["report", str(run), str(run), str(run)]) == 2                  # at most two runs
 
 
