@@ -92,7 +92,6 @@ def frame_ranges_for(n_frames: int, fps: float) -> tuple[np.ndarray, np.ndarray]
     return kept, np.stack([kept, np.maximum(kept, last)], axis=1)
 
 
-@single_threaded
 def check_ignored_features(ignore: Sequence[int], where: str = "ignore") -> list[int]:
     """Validated 1-based feature numbers (retrieval.md §3) to leave out of the MT cost: sorted, unique ints in
     [1, 41]; raises ValueError naming ``where`` otherwise."""
@@ -114,6 +113,7 @@ def ignore_template_rows(values: torch.Tensor, ignore: Sequence[int]) -> torch.T
     return out
 
 
+@single_threaded
 def compute_delta_functions(templates: list[MotionTemplate], features30: torch.Tensor,
                             ignore: Sequence[int] = ()) -> dict:
     """Δ_p for every template over one 30 Hz feature sequence.
