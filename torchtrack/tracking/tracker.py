@@ -214,9 +214,8 @@ class Tracker:
         better = s_c > s_p
         others = [m for m in self.modalities if m is not self.region]
         if others and bool(better.any()):
-            ok = torch.zeros_like(better)
+            ok = torch.full_like(better, bool(dominance))
             if dominance:
-                ok = torch.ones_like(better)
                 _, at_pose = robust_cost(evaluate_modalities(others, pose.double(), with_jacobian=False), others)
                 _, at_cand = robust_cost(evaluate_modalities(others, cand.double(), with_jacobian=False), others)
                 for name, c in at_cand.items():
