@@ -10,7 +10,8 @@ import torch
 from torchtrack.cli import main
 from torchtrack.core import InputError, load_config
 from torchtrack.retrieval.classify import (
-    Hit, classify_features, compute_mt_cost, contact_lifts, starting_foot_ok,
+    Hit, classify_features, combine_classifications, compute_mt_cost, contact_lifts, frame_labels, frame_overlap,
+    starting_foot_ok,
 )
 from torchtrack.retrieval.database import (
     CLASS_NAMES, find_lifts, generate_clip, load_database, select_units, two_step_units,
@@ -233,3 +234,46 @@ def test_ignored_features_leave_the_mt_cost(rig, db, clips):
     for bad in ([0], [42], ["15"], [True], [1.5]):
         with pytest.raises(ValueError, match="feature numbers"):
             classify_features(db.templates, F, 60.0, 0.07, ignore=bad)
+
+
+def test_hybrid_keeps_all_feature_hits_and_fills_in_with_reduced_ones(rig, db, clips):
+    F = features(rig, clips["walk"])
+    legs = [15, 16, 20, 21, 25, 26, 40, 41]
+    T = F.shape[1]
+    spoiled = F.clone()
+    rows = [f - 1 for f in legs]
+    spoiled[rows, T // 2:] = ~spoiled[rows, T // 2:]         # the legs of the second half tracked wrong
+    full = classify_features(db.templates, spoiled, 60.0, 0.07)
+    reduced = classify_features(db.templates, spoiled, 60.0, 0.07, ignore=legs)
+    assert full.hits and all(h.ignored == () for h in full.hits)
+    assert all(h.ignored == tuple(sorted(legs)) for h in reduced.hits)
+    assert max(h.end for h in full.hits) < max(h.end for h in reduced.hits)   # full misses the spoiled half
+    both = combine_classifications(full, reduced, 0.5)
+    ids = {id(h) for h in both.hits}
+    assert all(id(h) in ids for h in full.hits)                 # every all-feature hit is kept
+    extra = [h for h in both.hits if h.ignored]
+    assert extra and all(frame_overlap(h, full.hits) <= 0.5 * (h.end - h.start + 1) for h in extra)
+    left_out = [h for h in reduced.hits if id(h) not in ids]
+    assert all(frame_overlap(h, full.hits) > 0.5 * (h.end - h.start + 1) for h in left_out)
+    assert (both.labels >= 0).sum() > (full.labels >= 0).sum()  # the reduced hits cover the spoiled half
+    assert [h.cost for h in both.hits] == sorted(h.cost for h in both.hits)
+    np.testing.assert_array_equal(both.labels, frame_labels(both.hits, T))
+    assert torch.equal(both.delta_min, reduced.delta_min)
+    assert len(combine_classifications(full, reduced, 1.0).hits) == len(full.hits) + len(reduced.hits)
+    none = combine_classifications(full, reduced, 0.0)
+    assert all(frame_overlap(h, full.hits) == 0 for h in none.hits if h.ignored)
+    assert both.hits[0].to_dict()["ignored_features"] in ([], sorted(legs))
+    with pytest.raises(ValueError, match="max_overlap"):
+        combine_classifications(full, reduced, 1.5)
+    other = classify_features(db.templates, spoiled[:, : T // 2], 60.0, 0.07)
+    with pytest.raises(ValueError, match="same sequence"):
+        combine_classifications(other, reduced, 0.5)
+
+
+def test_frame_labels_prefer_the_lowest_cost_hit():
+    def hit(c, s, e, cost):
+        return Hit(f"c{c}", c, s, e, cost, 0, 0, np.zeros((1, 2), int), np.zeros(1, int), np.zeros((1, 2), int))
+    hits = [hit(1, 5, 14, 0.05), hit(0, 0, 9, 0.02)]
+    lab = frame_labels(hits, 20)
+    assert list(lab[:10]) == [0] * 10 and list(lab[10:15]) == [1] * 5 and list(lab[15:]) == [-1] * 5
+    assert frame_overlap(hits[0], [hits[1]]) == 5 and frame_overlap(hits[1], []) == 0

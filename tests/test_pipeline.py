@@ -235,3 +235,40 @@ def test_tracked_ignore_features_are_recorded_and_validated(tiny, runs, tmp_path
                          retrieval_cfg=apply_overrides(load_config(None, "retrieval.toml"), [bad]),
                          prior_cfg=load_config(None, "priors.toml"), progress=False, tensorboard=False, initial=a)
         assert not (tmp_path / "bad" / "iter1").exists()
+
+
+def test_tracked_hybrid_is_validated_and_recorded(tiny, runs, tmp_path):
+    from torchtrack.pipeline import tracked_hybrid_overlap
+
+    root, track = tiny
+    (_, a), _ = runs
+    assert tracked_hybrid_overlap({"classify": {}}) is None
+    assert tracked_hybrid_overlap({"classify": {"tracked_hybrid": True}}) == 0.5
+    assert tracked_hybrid_overlap({"classify": {"tracked_hybrid": True, "hybrid_max_overlap": 0}}) == 0.0
+    assert tracked_hybrid_overlap({"classify": {"tracked_hybrid": False, "hybrid_max_overlap": 7}}) is None
+    for bad, key in (("classify.tracked_hybrid=1", "tracked_hybrid"),
+                     ("classify.hybrid_max_overlap=1.5", "hybrid_max_overlap")):
+        cfg = apply_overrides(load_config(None, "retrieval.toml"), [bad, "classify.tracked_hybrid=true"]
+                              if key == "hybrid_max_overlap" else [bad])
+        with pytest.raises(ValueError, match=key):
+            run_pipeline(root / "data", tmp_path / "bad", iterations=1, track_cfg=track, retrieval_cfg=cfg,
+                         prior_cfg=load_config(None, "priors.toml"), progress=False, tensorboard=False, initial=a)
+        assert not (tmp_path / "bad" / "iter1").exists()
+    recorded = json.loads((a / "iter1/classification.json").read_text())
+    expect = tracked_hybrid_overlap(load_config(None, "retrieval.toml"))
+    assert recorded["hybrid_max_overlap"] == expect
+    assert all("ignored_features" in h for h in recorded["hits"])
+    # the hybrid classification (of the true poses: the tiny track's legs are too poor for any hit)
+    from torchtrack.pipeline import classify_poses, tracked_ignore_features
+    from torchtrack.retrieval.database import load_database
+    from torchtrack.rig import Rig
+    rig, db = Rig.load(), load_database()
+    with np.load(root / "data" / "groundtruth.npz") as z:
+        pose, fps = torch.as_tensor(z["pose"]), float(z["fps"])
+    ignore = tracked_ignore_features(load_config(None, "retrieval.toml"))
+    full = classify_poses(rig, pose, fps, db, 0.07)
+    reduced = classify_poses(rig, pose, fps, db, 0.07, ignore)
+    both = classify_poses(rig, pose, fps, db, 0.07, ignore, 0.5)
+    key = lambda h: (h.class_name, h.start, h.end, h.ignored)      # noqa: E731
+    assert {key(h) for h in full.hits} <= {key(h) for h in both.hits} <= {key(h) for h in full.hits + reduced.hits}
+    assert len(both.hits) >= max(len(full.hits), 1)

@@ -36,7 +36,7 @@ from tqdm import tqdm
 from torchtrack.core import atomic_save_npz
 from torchtrack.priors import active_specs, allocate_priors, save_priors
 from torchtrack.report.metrics import per_frame_error_mm
-from torchtrack.retrieval.classify import Classification, classify_features
+from torchtrack.retrieval.classify import Classification, classify_features, combine_classifications
 from torchtrack.retrieval.features import compute_features_from_poses
 from torchtrack.retrieval.io import write_classification
 from torchtrack.retrieval.priors import transfer_all_priors
@@ -165,13 +165,20 @@ def specs_signature(specs, earlier: Optional[torch.Tensor] = None, earlier_at_pr
     return h.hexdigest()
 
 
-def classify_poses(rig, pose: torch.Tensor, fps: float, database, tau: float,
-                   ignore: Sequence[int] = ()) -> Classification:
+def classify_poses(rig, pose: torch.Tensor, fps: float, database, tau: float, ignore: Sequence[int] = (),
+                   hybrid_overlap: Optional[float] = None) -> Classification:
     """MT classification (retrieval.md §5) of tracked poses (T, P) through the nominal rig's points, leaving the
-    1-based features ``ignore`` out of the MT cost (``[classify] tracked_ignore_features``)."""
+    1-based features ``ignore`` out of the MT cost (``[classify] tracked_ignore_features``). With
+    ``hybrid_overlap`` (``[classify] tracked_hybrid``), the poses are matched both on all 41 features and without
+    ``ignore``, and the hits combined (``combine_classifications``: all-feature hits, plus reduced ones overlapping
+    them on at most that fraction of their frames)."""
     with intra_op_threads(1):
         features = compute_features_from_poses(rig, pose.double()[None], fps)[0]
-    return classify_features(database.templates, features, fps, tau, ignore)
+    reduced = classify_features(database.templates, features, fps, tau, ignore)
+    if hybrid_overlap is None or not ignore:
+        return reduced
+    full = classify_features(database.templates, features, fps, tau)
+    return combine_classifications(full, reduced, hybrid_overlap)
 
 
 def tracked_ignore_features(retrieval_cfg: dict) -> list[int]:
@@ -187,6 +194,24 @@ def tracked_ignore_features(retrieval_cfg: dict) -> list[int]:
         return check_ignored_features(value, "classify.tracked_ignore_features")
     except ValueError as e:
         raise InputError("configs/retrieval.toml", "classify.tracked_ignore_features", str(e)) from None
+
+
+def tracked_hybrid_overlap(retrieval_cfg: dict) -> Optional[float]:
+    """``[classify] tracked_hybrid`` and ``hybrid_max_overlap`` of configs/retrieval.toml, validated: the overlap
+    fraction for ``classify_poses`` when the hybrid matching is on, None when off (or missing)."""
+    from torchtrack.core import InputError
+
+    c = retrieval_cfg.get("classify", {})
+    on = c.get("tracked_hybrid", False)
+    if not isinstance(on, bool):
+        raise InputError("configs/retrieval.toml", "classify.tracked_hybrid", f"expected true or false, got {on!r}")
+    if not on:
+        return None
+    v = c.get("hybrid_max_overlap", 0.5)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= float(v) <= 1.0:
+        raise InputError("configs/retrieval.toml", "classify.hybrid_max_overlap",
+                         f"expected a fraction in [0, 1], got {v!r}")
+    return float(v)
 
 
 def save_pass(it_dir: Path, rig, res: PassResult, fps: float) -> None:
@@ -228,17 +253,18 @@ def load_pass(it_dir: Path, rig, gt_markers: Optional[torch.Tensor] = None, stop
 
 
 def allocate_for_iteration(it_dir: Path, rig, previous: torch.Tensor, fps: float, database, tau: float,
-                           prior_cfg: dict, iteration: int, ignore: Sequence[int] = ()
-                           ) -> tuple[list, Classification, dict]:
-    """Classify the previous pass (features ``ignore`` left out of the cost) and allocate its priors; writes
-    classification.json/.npz and priors.json. Returns (specs, classification, timing in ms)."""
+                           prior_cfg: dict, iteration: int, ignore: Sequence[int] = (),
+                           hybrid_overlap: Optional[float] = None) -> tuple[list, Classification, dict]:
+    """Classify the previous pass (``classify_poses`` with ``ignore`` and ``hybrid_overlap``) and allocate its
+    priors; writes classification.json/.npz and priors.json. Returns (specs, classification, timing in ms)."""
     t0 = time.perf_counter()
-    cls = classify_poses(rig, previous, fps, database, tau, ignore)
+    cls = classify_poses(rig, previous, fps, database, tau, ignore, hybrid_overlap)
     t1 = time.perf_counter()
     specs = allocate_priors(cls, database, fps, previous, prior_cfg, param_names=rig.param_names)
     t2 = time.perf_counter()
     write_classification(it_dir / "classification", cls, {"iteration": iteration, "source": "previous pass",
-                                                          "ignored_features": list(ignore)},
+                                                          "ignored_features": list(ignore),
+                                                          "hybrid_max_overlap": hybrid_overlap},
                          transfer_all_priors(cls.hits, database.templates))
     save_priors(it_dir / "priors.json", specs, {"fps": fps, "tau": tau, "iteration": iteration})
     return specs, cls, {"classify_ms": 1000 * (t1 - t0), "allocate_ms": 1000 * (t2 - t1)}
@@ -285,6 +311,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     database = load_database(templates) if iterations else None
     tau = float(retrieval_cfg["classify"]["tau"])
     ignore = tracked_ignore_features(retrieval_cfg)
+    hybrid = tracked_hybrid_overlap(retrieval_cfg)
     doc = {"dataset": str(Path(dataset_dir).resolve()), "iterations": [],
            "timing": {"threads": threads, "iterations": []},
            "config": {"track": track_cfg, "retrieval": retrieval_cfg, "priors": prior_cfg}}
@@ -300,7 +327,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
             specs = None
             if k > 0:
                 specs, cls, tm = allocate_for_iteration(it_dir, rig, previous.pose, ds.fps, database, tau,
-                                                        prior_cfg, k, ignore)
+                                                        prior_cfg, k, ignore, hybrid)
                 timing.update(tm, hits=len(cls.hits), priors=len(specs))
             t0 = time.perf_counter()
             earlier = previous.pose if k > 0 and keep_earlier else None
@@ -348,10 +375,10 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
             # the classification *after* the last iteration (the paper's check that the hits cover walking and
             # jogging and none lie in the balancing): RUN/final/classification.json (+ .npz)
             t0 = time.perf_counter()
-            cls = classify_poses(rig, previous.pose, ds.fps, database, tau, ignore)
+            cls = classify_poses(rig, previous.pose, ds.fps, database, tau, ignore, hybrid)
             write_classification(out / "final" / "classification", cls,
                                  {"iteration": iterations, "source": f"poses of iteration {iterations}",
-                                  "ignored_features": list(ignore)},
+                                  "ignored_features": list(ignore), "hybrid_max_overlap": hybrid},
                                  transfer_all_priors(cls.hits, database.templates))
             doc["timing"]["final_classify_ms"] = 1000 * (time.perf_counter() - t0)
             doc["final_hits"] = [h.to_dict() for h in cls.hits]

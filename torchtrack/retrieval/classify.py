@@ -63,10 +63,11 @@ class Hit:
     path: np.ndarray = field(repr=False)
     origin: np.ndarray = field(repr=False)
     frame_ranges: np.ndarray = field(repr=False)
+    ignored: tuple[int, ...] = ()      # 1-based features left out of the cost this hit was matched with
 
     def to_dict(self) -> dict:
         return {"class": self.class_name, "start": self.start, "end": self.end, "cost": round(self.cost, 6),
-                "start30": self.start30, "end30": self.end30}
+                "start30": self.start30, "end30": self.end30, "ignored_features": list(self.ignored)}
 
 
 @dataclass
@@ -163,18 +164,56 @@ def classify_features(templates: list[MotionTemplate], features: torch.Tensor, f
     dmin, darg = compute_delta_min(deltas)
     start_min = torch.gather(starts, 0, darg[None])[0]
     raw = select_hits(dmin, start_min, tau, darg)
-    hits, labels = [], np.full(T, -1, dtype=np.int64)
+    hits, ignored = [], tuple(check_ignored_features(ignore))
     for h in raw:
         path = backtrack_subsequence_path(out["steps"][h.class_index], h.end).numpy()
         if path[0, 1] != h.start:   # the propagated start and the backtracked path must agree
             raise RuntimeError(f"classify: path of the hit ending at {h.end} starts at {path[0, 1]}, not {h.start}")
         s, e = int(ranges[h.start, 0]), int(ranges[h.end, 1])
         hits.append(Hit(templates[h.class_index].name, h.class_index, s, e, h.cost, h.start, h.end, path,
-                        out["origins"][h.class_index].numpy(), ranges))
-        free = labels[s: e + 1] < 0
-        labels[s: e + 1][free] = h.class_index
-    return Classification([t.name for t in templates], deltas, starts, dmin, darg, hits, labels, float(tau),
-                          float(fps), kept)
+                        out["origins"][h.class_index].numpy(), ranges, ignored))
+    return Classification([t.name for t in templates], deltas, starts, dmin, darg, hits, frame_labels(hits, T),
+                          float(tau), float(fps), kept)
+
+
+def frame_labels(hits: list[Hit], n_frames: int) -> np.ndarray:
+    """(T,) class index of the lowest-cost hit covering each capture frame, -1 where none does."""
+    labels = np.full(n_frames, -1, dtype=np.int64)
+    for h in sorted(hits, key=lambda h: h.cost):
+        free = labels[h.start: h.end + 1] < 0
+        labels[h.start: h.end + 1][free] = h.class_index
+    return labels
+
+
+def frame_overlap(hit: Hit, others: list[Hit]) -> int:
+    """Number of ``hit``'s capture frames that some hit of ``others`` also covers."""
+    covered = np.zeros(hit.end - hit.start + 1, dtype=bool)
+    for g in others:
+        a, b = max(hit.start, g.start), min(hit.end, g.end)
+        if a <= b:
+            covered[a - hit.start: b - hit.start + 1] = True
+    return int(covered.sum())
+
+
+def combine_classifications(primary: Classification, secondary: Classification,
+                            max_overlap: float) -> Classification:
+    """Hybrid classification (ours): every hit of ``primary`` (e.g. matched on all 41 features) and each hit of
+    ``secondary`` (e.g. matched without the leg rows) whose capture frames overlap primary's hits on at most
+    ``max_overlap`` (0-1) of its length. Where the tracked legs are good enough for the full MT cost to find a
+    hit, that hit's alignment (which the leg rows sharpen) gives the priors; elsewhere the reduced matching fills
+    in. Hits are ordered by cost, labels recomputed; Δ_p, Δ^min and Δ^arg are secondary's (the broader ones)."""
+    if primary.class_names != secondary.class_names or primary.labels.shape != secondary.labels.shape \
+            or abs(primary.fps - secondary.fps) > 1e-9 or primary.tau != secondary.tau:
+        raise ValueError("combine_classifications: the two classifications must be of the same sequence, "
+                         "templates, fps and tau")
+    if not 0.0 <= max_overlap <= 1.0:
+        raise ValueError(f"combine_classifications: max_overlap must lie in [0, 1], got {max_overlap}")
+    extra = [h for h in secondary.hits
+             if frame_overlap(h, primary.hits) <= max_overlap * (h.end - h.start + 1)]
+    hits = sorted(primary.hits + extra, key=lambda h: h.cost)
+    return Classification(secondary.class_names, secondary.deltas, secondary.starts, secondary.delta_min,
+                          secondary.delta_arg, hits, frame_labels(hits, len(secondary.labels)), secondary.tau,
+                          secondary.fps, secondary.frames30)
 
 
 def classify_points(templates: list[MotionTemplate], points: torch.Tensor, fps: float, tau: float,
