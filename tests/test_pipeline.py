@@ -272,3 +272,30 @@ def test_tracked_hybrid_is_validated_and_recorded(tiny, runs, tmp_path):
     key = lambda h: (h.class_name, h.start, h.end, h.ignored)      # noqa: E731
     assert {key(h) for h in full.hits} <= {key(h) for h in both.hits} <= {key(h) for h in full.hits + reduced.hits}
     assert len(both.hits) >= max(len(full.hits), 1)
+
+
+def test_oracle_floor_script(tiny, tmp_path):
+    """scripts/oracle_floor.py: the true pose through the nominal rig and solved from there, as JSON."""
+    import importlib.util
+    from pathlib import Path
+
+    from torchtrack.data import load_groundtruth
+    from torchtrack.report.metrics import per_frame_error_mm
+    from torchtrack.rig import Rig
+
+    root, _ = tiny
+    spec = importlib.util.spec_from_file_location("oracle_floor", Path(__file__).parents[1] / "scripts/oracle_floor.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "floor.json"
+    assert mod.main([str(root / "data"), "--out", str(out), "--every", "50", "--batch", "2"]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["frames"] == [1, 51, 101]
+    rig, gt = Rig.load(), load_groundtruth(root / "data")
+    names = list(gt.marker_names)
+    f = doc["frames"]
+    want = per_frame_error_mm(rig.markers(gt.pose[f].float()).double(),
+                              gt.markers[f][:, [names.index(n) for n in rig.marker_names]].double())
+    assert doc["true_pose_nominal_rig"]["mean_mm"] == pytest.approx(float(np.mean(want)), rel=1e-4)
+    assert 0 < doc["oracle_solved"]["mean_mm"] < 100
+    assert set(doc["oracle_solved"]["by_segment"]) <= {"walk", "balance"}
