@@ -180,14 +180,25 @@ def test_classify_command_outputs(tmp_path, rig, clips):
     # a run that starts at data-set frame 100: same hits, numbered from 100
     src = _write_npz(tmp_path / "late.npz", pose=m.pose.numpy(), param_names=np.array(rig.param_names),
                      fps=np.array(60.0), frames=100 + np.arange(m.n_frames))
-    assert main(["classify", src, "--out", str(tmp_path / "late"), "--tau", "0.07", "--no-figures"]) == 0
-    late = json.loads((tmp_path / "late.json").read_text())
+    assert main(["classify", src, "--out", str(tmp_path / "late"), "--tau", "0.07", "--no-figures"]) == 2
+    assert main(["classify", src, "--out", str(tmp_path / "late.json"), "--no-figures"]) == 2   # the input's npz
+    assert np.load(src)["pose"].shape == m.pose.shape                    # refused before writing anything
+    assert main(["classify", src, "--out", str(tmp_path / "late_cls"), "--tau", "0.07", "--no-figures"]) == 0
+    late = json.loads((tmp_path / "late_cls.json").read_text())
     assert late["first_frame"] == 100
     assert [h["start"] - 100 for h in late["hits"]] == [h["start"] for h in doc["hits"]]
     z = np.load(tmp_path / "out" / "cls.npz")
     assert z["deltas"].shape[0] == 6 and z["delta_min"].shape == z["delta_arg"].shape == z["frames30"].shape
     for fig in ("cls_fig9.png", "cls_fig4.png"):
         assert (tmp_path / "out" / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert doc["ignored_features"] == [] and doc["hybrid_max_overlap"] is None
+    # --tracked: as the loop classifies a tracked pass (the config's ignored rows; hybrid when switched on)
+    ignore = load_config(None, "retrieval.toml")["classify"]["tracked_ignore_features"]
+    for extra, hybrid in (([], None), (["--set", "classify.tracked_hybrid=true"], 0.5)):
+        assert main(["classify", src, "--out", str(tmp_path / "tr"), "--tracked", "--no-figures", *extra]) == 0
+        tr = json.loads((tmp_path / "tr.json").read_text())
+        assert tr["ignored_features"] == ignore and tr["hybrid_max_overlap"] == hybrid and tr["hits"]
+        assert all(h["ignored_features"] == ignore for h in tr["hits"]) == (hybrid is None)
 
 
 def test_bad_inputs_are_input_errors(tmp_path, rig, capsys):

@@ -4,7 +4,10 @@ INPUT is a ``groundtruth.npz`` (or its data-set folder) or a tracking run's ``po
 ``param_names``, ``fps`` (and a run's ``frames``: hit frames are then data-set frame numbers). Features are computed from the poses through the nominal rig. Writes, for
 ``--out STEM`` (a trailing .json is dropped): STEM.json (hits with class/start/end/cost in capture frames, tau,
 per-frame labels, the MT priors transferred along each hit), STEM.npz (Δ_p, Δ^min, Δ^arg), STEM_fig9.png
-(Δ^min with the hits, like the paper's Fig. 9) and STEM_fig4.png (a quantized MT with its priors, Fig. 4)."""
+(Δ^min with the hits, like the paper's Fig. 9) and STEM_fig4.png (a quantized MT with its priors, Fig. 4).
+``--tracked`` classifies as the loop of ``torchtrack track --iterations`` classifies a tracked pass
+(``[classify] tracked_ignore_features`` left out of the cost, and ``tracked_hybrid``); the default matches on
+all 41 features, as for mocap."""
 
 from __future__ import annotations
 
@@ -25,6 +28,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mt-class", default=None, help="class whose MT Fig. 4 shows (default: most hits)")
     p.add_argument("--config", default=None, help="TOML config (default: configs/retrieval.toml)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value")
+    p.add_argument("--tracked", action="store_true",
+                   help="classify as the loop does a tracked pass: without [classify] tracked_ignore_features "
+                        "(and with tracked_hybrid when on)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNGs")
 
 
@@ -32,7 +38,8 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from torchtrack.core import InputError
-    from torchtrack.retrieval.classify import classify_features
+    from torchtrack.pipeline import tracked_hybrid_overlap, tracked_ignore_features
+    from torchtrack.retrieval.classify import classify_features, combine_classifications
     from torchtrack.retrieval.database import load_database
     from torchtrack.retrieval.features import compute_features_from_poses
     from torchtrack.retrieval.io import plot_fig4, plot_fig9, read_pose_file, write_classification
@@ -45,20 +52,29 @@ def run(args: argparse.Namespace) -> int:
     if not tau > 0:
         raise InputError("--tau", None, f"must be positive, got {tau}")
     tpath = args.templates or (None if cfg["classify"]["templates"] == "default" else cfg["classify"]["templates"])
+    stem = Path(args.out)
+    if stem.suffix == ".json":
+        stem = stem.with_suffix("")
+    outputs = [stem.with_suffix(".json"), stem.with_suffix(".npz"), stem.with_name(stem.name + "_fig9.png"),
+               stem.with_name(stem.name + "_fig4.png")]
+    source = Path(args.input).resolve()
+    if any(o.resolve() == source for o in outputs):
+        raise InputError("--out", args.out, f"would overwrite the input {args.input}")
+    ignore, hybrid = (tracked_ignore_features(cfg), tracked_hybrid_overlap(cfg)) if args.tracked else ([], None)
     db = load_database(tpath)
     rig = Rig.load(dtype=torch.float64)
     data = read_pose_file(args.input, tuple(rig.param_names))
     t0 = time.perf_counter()
     with intra_op_threads(1):
         F = compute_features_from_poses(rig, data["pose"][None], data["fps"])[0]
-    result = classify_features(db.templates, F, data["fps"], tau)
+    result = classify_features(db.templates, F, data["fps"], tau, ignore)
+    if ignore and hybrid is not None:
+        result = combine_classifications(classify_features(db.templates, F, data["fps"], tau), result, hybrid)
     dt = time.perf_counter() - t0
     priors = transfer_all_priors(result.hits, db.templates)
 
-    stem = Path(args.out)
-    if stem.suffix == ".json":
-        stem = stem.with_suffix("")
-    written = write_classification(stem, result, {"input": data["source"], "templates": str(tpath or "default")},
+    written = write_classification(stem, result, {"input": data["source"], "templates": str(tpath or "default"),
+                                                  "ignored_features": ignore, "hybrid_max_overlap": hybrid},
                                    priors, data["first_frame"])
     if not args.no_figures:
         written.append(plot_fig9(stem.with_name(stem.name + "_fig9.png"), result, data.get("labels"),
