@@ -188,6 +188,12 @@ def test_keep_better_earlier_keeps_the_earlier_pose_only_where_no_prior_acts(tin
         res_m = track_pass(view, rig, config_from_dict(track), specs=specs,
                            prior_cfg=load_config(None, "priors.toml"), progress=False, earlier=earlier,
                            earlier_margin=0.0)
+        # two earlier passes ([loop] earlier_passes): the second is true exactly where the first is shifted
+        other = gt.pose[:T].double().clone()
+        other[~spoiled, rig.param_names.index("root_tx")] += 0.12
+        res_2 = track_pass(view, rig, config_from_dict(track), specs=specs,
+                           prior_cfg=load_config(None, "priors.toml"), progress=False,
+                           earlier=torch.stack([earlier, other]))
     finally:
         ds.close()
     kept_all = np.concatenate([[False], np.asarray(res_all.taken) > 0.5])
@@ -202,6 +208,10 @@ def test_keep_better_earlier_keeps_the_earlier_pose_only_where_no_prior_acts(tin
     assert kept.sum() >= 5
     np.testing.assert_array_equal(res.pose[kept].numpy(), earlier[kept].clamp(
         rig.lower.double(), rig.upper.double()).float().double().numpy())
+    kept_2 = np.concatenate([[False], np.asarray(res_2.taken) > 0.5])
+    assert not kept_2[10:20].any() and kept_2[spoiled.numpy()].any() and kept_2.sum() > kept.sum()
+    truth = gt.pose[:T].double().clamp(rig.lower.double(), rig.upper.double()).float().double()
+    np.testing.assert_array_equal(res_2.pose[kept_2].numpy(), truth[kept_2].numpy())   # the true one of the two
 
 
 def test_loop_options_are_validated(tiny, runs, tmp_path):
@@ -218,6 +228,52 @@ def test_loop_options_are_validated(tiny, runs, tmp_path):
                      retrieval_cfg=load_config(None, "retrieval.toml"),
                      prior_cfg=apply_overrides(load_config(None, "priors.toml"), ['loop.image_margin="big"']),
                      progress=False, tensorboard=False, initial=a)
+    for bad in ("loop.earlier_passes=0", "loop.earlier_passes=1.5"):
+        with pytest.raises(ValueError, match="earlier_passes"):
+            run_pipeline(root / "data", tmp_path / "bad", iterations=1, track_cfg=track,
+                         retrieval_cfg=load_config(None, "retrieval.toml"),
+                         prior_cfg=apply_overrides(load_config(None, "priors.toml"), [bad]),
+                         progress=False, tensorboard=False, initial=a)
+
+
+def test_initial_upto_reuses_earlier_iterations_only_when_they_match(tiny, runs, tmp_path):
+    """--initial RUN --initial-upto 1: RUN's iteration 1 is reused (its priors re-allocated and checked), the
+    next iteration tracked with two earlier passes on offer; a changed configuration is refused."""
+    root, track = tiny
+    (doc_a, a), _ = runs
+    retrieval = load_config(None, "retrieval.toml")
+    priors2 = apply_overrides(load_config(None, "priors.toml"), ["loop.earlier_passes=2"])
+    doc = run_pipeline(root / "data", tmp_path / "c", iterations=2, track_cfg=track, retrieval_cfg=retrieval,
+                       prior_cfg=priors2, progress=False, tensorboard=False, initial=a, initial_upto=1)
+    assert doc["timing"]["iterations"][1]["reused_from"] == str(a.resolve())
+    assert doc["iterations"][1]["mean_mm"] == doc_a["iterations"][1]["mean_mm"]
+    mine, theirs = np.load(tmp_path / "c/iter1/poses.npz"), np.load(a / "iter1/poses.npz")
+    for key in ("pose", "prior_count", "earlier_kept"):
+        np.testing.assert_array_equal(mine[key], theirs[key])
+    assert (tmp_path / "c/iter2/poses.npz").is_file() and "earlier_pose_kept_frames" in doc["timing"]["iterations"][2]
+    bad_track = apply_overrides(track, ["tracker.correspondence_iters=1"])
+    with pytest.raises(ValueError, match="config.track"):
+        run_pipeline(root / "data", tmp_path / "bad", iterations=2, track_cfg=bad_track, retrieval_cfg=retrieval,
+                     prior_cfg=priors2, progress=False, tensorboard=False, initial=a, initial_upto=1)
+    other = apply_overrides(load_config(None, "priors.toml"), ["allocation.trim_frames=5"])
+    with pytest.raises(ValueError, match="priors"):
+        run_pipeline(root / "data", tmp_path / "bad2", iterations=2, track_cfg=track, retrieval_cfg=retrieval,
+                     prior_cfg=other, progress=False, tensorboard=False, initial=a, initial_upto=1)
+    assert not (tmp_path / "bad" / "iter1").exists() and not (tmp_path / "bad2" / "iter1").exists()
+    from torchtrack.pipeline import check_same_priors
+    from torchtrack.priors import HitRef, PriorSpec, save_priors
+    spec = PriorSpec("foot_on_ground", "left", 10, 19, 0.123456789, HitRef(0, "walk2StepsL", 0, 30, 0.03))
+    save_priors(tmp_path / "p.json", [spec])
+    check_same_priors([spec], tmp_path / "p.json", 1)                # a fresh spec equals its saved round trip
+    moved = PriorSpec("foot_on_ground", "left", 11, 19, 0.123456789, HitRef(0, "walk2StepsL", 0, 30, 0.03))
+    for specs in ([moved], [spec, spec], []):
+        with pytest.raises(ValueError, match="cannot be reused"):
+            check_same_priors(specs, tmp_path / "p.json", 1)
+    for n, its in ((1, 1), (2, 2)):
+        with pytest.raises(ValueError, match="initial-upto"):
+            run_pipeline(root / "data", tmp_path / "bad3", iterations=its, track_cfg=track,
+                         retrieval_cfg=retrieval, prior_cfg=priors2, progress=False, tensorboard=False,
+                         initial=a if n == 1 else None, initial_upto=n)
 
 
 def test_tracked_ignore_features_are_recorded_and_validated(tiny, runs, tmp_path):

@@ -24,6 +24,7 @@ its poses in ``RUN/final/classification.json`` (+ .npz).
 
 from __future__ import annotations
 
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -89,10 +90,11 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
         configs: (TrackerConfig, RegionConfig, ColourConfig).
         gt_markers: (T, 15, 3) in the rig's marker order, only to score and show progress.
         board: optional ``report.tb.TrackingBoard``-like object with ``frame(t, info, err)``.
-        earlier: optional (T, P) poses of an earlier pass (the previous iteration): at every frame where no prior
-            acts, its pose replaces the tracked one if it explains the images better (``Tracker.keep_better``,
-            region energy), so that a re-track cannot lose, far from the priors, what an earlier pass had
-            tracked well (``[loop] keep_better_earlier``).
+        earlier: optional (T, P) poses of an earlier pass (the previous iteration), or (K, T, P) of K earlier
+            passes (newest first, ``[loop] earlier_passes``): at every frame where no prior acts, an earlier pose
+            replaces the tracked one if it explains the images better (``Tracker.keep_better``, region energy), so
+            that a re-track cannot lose, far from the priors, what an earlier pass had tracked well (``[loop]
+            keep_better_earlier``).
         earlier_at_priors: also at frames where priors act, where the earlier pose must then also cost no more
             on each active prior (``Tracker.keep_better``; ``[loop] earlier_at_prior_frames``).
         earlier_margin: at frames where priors act, also keep the earlier pose where it explains the images
@@ -118,7 +120,7 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                 tracker.modalities = [*own, *mods]
                 cand = None
                 if earlier is not None and (earlier_at_priors or earlier_margin is not None or not mods):
-                    cand = earlier[t][None]
+                    cand = earlier[t][None] if earlier.dim() == 2 else earlier[:, t, None]
                 pose, info = tracker.step(images, candidates=cand, margin=earlier_margin,
                                           dominance=earlier_at_priors or not mods)
                 if earlier is not None:
@@ -243,13 +245,58 @@ def load_pass(it_dir: Path, rig, gt_markers: Optional[torch.Tensor] = None, stop
         if list(z["param_names"]) != list(rig.param_names):
             raise InputError(str(path), "param_names", "do not match the rig's")
         pose = torch.as_tensor(z["pose"], dtype=torch.float64)
+        count = np.asarray(z["prior_count"]) if "prior_count" in z else np.zeros(len(pose), dtype=np.int64)
+        kept = np.asarray(z["earlier_kept"], dtype=np.float64) if "earlier_kept" in z else None
     if stop is not None:
         if pose.shape[0] < stop:
             raise InputError(str(path), "pose", f"has {pose.shape[0]} frames, need {stop}")
-        pose = pose[:stop]
+        pose, count = pose[:stop], count[:stop]
+        kept = None if kept is None else kept[:stop]
     markers = rig.markers(pose.float()).double()
     err = None if gt_markers is None else per_frame_error_mm(markers, gt_markers)
-    return PassResult(pose=pose, markers=markers, error_mm=err, prior_count=np.zeros(len(pose), dtype=np.int64))
+    return PassResult(pose=pose, markers=markers, error_mm=err, prior_count=count,
+                      taken=[] if kept is None else kept[1:].tolist())
+
+
+def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iteration: int) -> None:
+    """Raise an InputError unless the run whose metrics.json is ``path`` tracked its iteration ``iteration`` with
+    this tracker configuration and these priors/loop settings (``[loop] earlier_passes`` may differ where it
+    offers the same passes at that iteration)."""
+    import json
+
+    from torchtrack.core import InputError
+
+    if not path.is_file():
+        raise InputError(str(path), None, "not found (the run whose iterations are reused)")
+    cfg = json.loads(path.read_text()).get("config", {})
+
+    def passes(c):
+        return min(iteration, int(c.get("loop", {}).get("earlier_passes", 1)))
+
+    def rest(c):
+        return {**c, "loop": {k: v for k, v in c.get("loop", {}).items() if k != "earlier_passes"}}
+
+    if cfg.get("track") != track_cfg:
+        raise InputError(str(path), "config.track", "differs from this run's: its passes cannot be reused")
+    theirs = cfg.get("priors", {})
+    if rest(theirs) != rest(prior_cfg) or passes(theirs) != passes(prior_cfg):
+        raise InputError(str(path), "config.priors", f"differs from this run's for iteration {iteration}: that "
+                                                     "pass cannot be reused")
+
+
+def check_same_priors(specs, path: Path, iteration: int) -> None:
+    """Raise an InputError unless the priors saved at ``path`` (an earlier run's iteration) equal ``specs``."""
+    from torchtrack.core import InputError
+    from torchtrack.priors import load_priors
+
+    if not path.is_file():
+        raise InputError(str(path), None, "not found (the iteration to reuse)")
+    theirs, _ = load_priors(path)
+    mine = [s.to_dict() for s in specs]
+    # a fresh spec rounds as it is written; its round trip through the file is what the other run wrote
+    if [s.to_dict() for s in theirs] != [type(s).from_dict(d).to_dict() for s, d in zip(specs, mine)]:
+        raise InputError(str(path), None, f"differs from the priors this run allocates for iteration {iteration} "
+                                          "(another configuration?): that pass cannot be reused")
 
 
 def allocate_for_iteration(it_dir: Path, rig, previous: torch.Tensor, fps: float, database, tau: float,
@@ -273,13 +320,15 @@ def allocate_for_iteration(it_dir: Path, rig, previous: torch.Tensor, fps: float
 def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, track_cfg: dict,
                  retrieval_cfg: dict, prior_cfg: dict, frames: Optional[tuple[int, int]] = None,
                  progress: bool = True, tensorboard: bool = True, threads: int = 1, templates=None,
-                 initial: Optional[str | Path] = None) -> dict:
+                 initial: Optional[str | Path] = None, initial_upto: int = 0) -> dict:
     """Iteration 0 (the initial step) and ``iterations`` prior-stabilised iterations on a data set.
 
     Writes ``RUN/iter<k>/`` for every pass and rewrites ``RUN/metrics.json`` after each pass (atomically), so a
     crash or Ctrl-C keeps the finished iterations. Tracking always runs from frame 0 (the given pose) to
     ``frames[1]``; ``frames[0]`` only limits what is scored. ``initial``: a run folder whose iteration 0 is
-    reused instead of tracking it again (ablations of the priors share one initial step). Returns the metrics
+    reused instead of tracking it again (ablations of the priors share one initial step); ``initial_upto`` = n
+    also reuses its iterations 1..n (a variant that changes only later iterations), after checking that the
+    priors this run allocates for each of them equal the ones that run tracked with. Returns the metrics
     document.
     """
     from torchtrack.core import InputError, atomic_write_json
@@ -292,6 +341,9 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
 
     if iterations < 0:
         raise InputError("--iterations", str(iterations), "must be 0 or more")
+    if initial_upto and (initial is None or not 0 <= initial_upto < iterations):
+        raise InputError("--initial-upto", str(initial_upto),
+                         f"needs --initial and 0 <= N < --iterations ({iterations})")
     try:
         configs = config_from_dict(track_cfg)
     except (ValueError, TypeError) as e:
@@ -315,8 +367,10 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     doc = {"dataset": str(Path(dataset_dir).resolve()), "iterations": [],
            "timing": {"threads": threads, "iterations": []},
            "config": {"track": track_cfg, "retrieval": retrieval_cfg, "priors": prior_cfg}}
-    keep_earlier, earlier_at_priors, earlier_margin = _loop_options(prior_cfg)
-    previous = None
+    keep_earlier, earlier_at_priors, earlier_margin, earlier_passes = _loop_options(prior_cfg)
+    for k in range(1, initial_upto + 1):
+        check_same_pass_config(Path(initial) / "metrics.json", track_cfg, prior_cfg, k)
+    previous, history = None, []          # history: the poses of every pass so far, oldest first
     passes: dict = {}                     # specs signature -> (iteration, PassResult) of the passes tracked so far
     t_all = time.perf_counter()
     try:
@@ -330,9 +384,21 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                                                         prior_cfg, k, ignore, hybrid)
                 timing.update(tm, hits=len(cls.hits), priors=len(specs))
             t0 = time.perf_counter()
-            earlier = previous.pose if k > 0 and keep_earlier else None
+            earlier = None
+            if k > 0 and keep_earlier:            # the last earlier_passes passes, newest first
+                recent = history[::-1][:earlier_passes]
+                earlier = recent[0] if len(recent) == 1 else torch.stack(recent)
             sig = specs_signature(specs, earlier, earlier_at_priors, earlier_margin)
-            if k > 0 and sig in passes:
+            if 0 < k <= initial_upto:
+                src = Path(initial) / f"iter{k}"
+                try:
+                    check_same_priors(specs, src / "priors.json", k)
+                except InputError:
+                    shutil.rmtree(it_dir)            # only this iteration's classification and priors
+                    raise
+                res = load_pass(src, rig, gt_markers, stop)
+                timing["reused_from"] = str(Path(initial).resolve())
+            elif k > 0 and sig in passes:
                 # the same priors as an earlier iteration (e.g. none at all: the initial step again)
                 j, res = passes[sig]
                 timing["reused_pass_of_iteration"] = j
@@ -371,6 +437,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                 _log_iteration(out / "tb", k, doc["iterations"][-1] if res.error_mm is not None else None,
                                cls if k > 0 else None)
             previous = res
+            history.append(res.pose)
         if iterations > 0:
             # the classification *after* the last iteration (the paper's check that the hits cover walking and
             # jogging and none lie in the balancing): RUN/final/classification.json (+ .npz)
@@ -389,12 +456,13 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     return doc
 
 
-def _loop_options(prior_cfg: dict) -> tuple[bool, bool, Optional[float]]:
-    """(keep_better_earlier, earlier_at_prior_frames, image_margin or None) of configs/priors.toml's ``[loop]``
-    (a missing key is off, a negative image_margin too; an unknown key is an error)."""
+def _loop_options(prior_cfg: dict) -> tuple[bool, bool, Optional[float], int]:
+    """(keep_better_earlier, earlier_at_prior_frames, image_margin or None, earlier_passes) of configs/priors.toml's
+    ``[loop]`` (a missing key is off, a negative image_margin too, earlier_passes defaults to 1; an unknown key is
+    an error)."""
     from torchtrack.core import InputError
 
-    keys = ("keep_better_earlier", "earlier_at_prior_frames", "image_margin")
+    keys = ("keep_better_earlier", "earlier_at_prior_frames", "image_margin", "earlier_passes")
     loop = dict(prior_cfg.get("loop", {}))
     unknown = sorted(set(loop) - set(keys))
     if unknown:
@@ -402,8 +470,11 @@ def _loop_options(prior_cfg: dict) -> tuple[bool, bool, Optional[float]]:
     margin = loop.get("image_margin", -1.0)
     if isinstance(margin, bool) or not isinstance(margin, (int, float)) or margin != margin:
         raise InputError("configs/priors.toml", "loop.image_margin", f"expected a number, got {margin!r}")
+    n = loop.get("earlier_passes", 1)
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise InputError("configs/priors.toml", "loop.earlier_passes", f"expected an integer >= 1, got {n!r}")
     return (bool(loop.get(keys[0], False)), bool(loop.get(keys[1], False)),
-            float(margin) if margin >= 0 else None)
+            float(margin) if margin >= 0 else None, n)
 
 
 class _FirstFrames:

@@ -26,6 +26,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--initial", default=None, metavar="RUN0",
                    help="with --iterations: reuse RUN0/iter0 as the initial step instead of tracking it again "
                         "(ablations of the priors sharing one initial step)")
+    p.add_argument("--initial-upto", type=int, default=0, metavar="N",
+                   help="with --initial: also reuse RUN0's iterations 1..N (a variant that changes only later "
+                        "iterations); the priors allocated for each must equal the ones RUN0 used")
     p.add_argument("--config", default=None, help="TOML config (default: configs/track.toml)")
     p.add_argument("--frames", default=None, metavar="A:B",
                    help="track frames 0..B-1 (tracking always starts at frame 0, whose pose is the given one) and "
@@ -85,5 +88,6 @@ def run(args: argparse.Namespace) -> int:
         frames = parse_frames(args.frames, ds.n_frames)
     run_pipeline(args.dataset, args.out, iterations=args.iterations, track_cfg=track_cfg,
                  retrieval_cfg=retrieval_cfg, prior_cfg=prior_cfg, frames=frames, progress=not args.no_progress,
-                 tensorboard=not args.no_tb, threads=args.threads, templates=args.templates, initial=args.initial)
+                 tensorboard=not args.no_tb, threads=args.threads, templates=args.templates, initial=args.initial,
+                 initial_upto=args.initial_upto)
     return 0

@@ -229,10 +229,11 @@ class Tracker:
              margin: Optional[float] = None, dominance: bool = True) -> tuple[torch.Tensor, FrameInfo]:
         """Track the next frame from its images (B, C, H, W, 3) uint8; returns the pose (B, P) and a FrameInfo.
 
-        ``candidates`` (B, P), optional: poses of this frame from elsewhere (the loop passes the previous
-        iteration's pose, ``pipeline.track_pass``); each replaces the tracked pose where it is better on the
-        images and no worse on every other modality (``dominance``), or better on the images by more than
-        ``margin`` (``keep_better``; FrameInfo.timing["candidate_taken"])."""
+        ``candidates`` (B, P) or (K, B, P), optional: poses of this frame from elsewhere (the loop passes the
+        earlier iterations' poses, ``pipeline.track_pass``); each replaces the tracked pose where it is better on
+        the images and no worse on every other modality (``dominance``), or better on the images by more than
+        ``margin`` (``keep_better``; FrameInfo.timing["candidate_taken"]). K candidates are offered in turn, each
+        against the pose the ones before it left."""
         t0 = time.perf_counter()
         self.region.set_images(images)
         pose = self.predict()
@@ -248,7 +249,11 @@ class Tracker:
         info.timing["hypothesis_ms"] = 1000 * (time.perf_counter() - th)
         if candidates is not None:
             tc = time.perf_counter()
-            pose, taken = self.keep_better(pose, candidates, margin, dominance)
+            stack = candidates if candidates.dim() == 3 else candidates[None]
+            taken = torch.zeros(pose.shape[0], dtype=torch.bool)
+            for cand in stack:
+                pose, took = self.keep_better(pose, cand, margin, dominance)
+                taken |= took
             info.timing["candidate_ms"] = 1000 * (time.perf_counter() - tc)
             info.timing["candidate_taken"] = float(taken.float().mean())
         t1 = time.perf_counter()
