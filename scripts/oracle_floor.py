@@ -13,7 +13,6 @@ at every frame, e.g. whether 0.6 x the initial step's error is within reach.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path

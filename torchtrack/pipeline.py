@@ -259,9 +259,9 @@ def load_pass(it_dir: Path, rig, gt_markers: Optional[torch.Tensor] = None, stop
 
 
 def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iteration: int) -> None:
-    """Raise an InputError unless the run whose metrics.json is ``path`` tracked its iteration ``iteration`` with
-    this tracker configuration and these priors/loop settings (``[loop] earlier_passes`` may differ where it
-    offers the same passes at that iteration)."""
+    """Raise an InputError unless the run whose metrics.json is ``path`` tracked its iterations 1..``iteration``
+    with this tracker configuration and these priors/loop settings (``[loop] earlier_passes`` may differ where it
+    offers the same passes up to that iteration: min(iteration, N) equal)."""
     import json
 
     from torchtrack.core import InputError
@@ -287,14 +287,13 @@ def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iterati
 def check_same_priors(specs, path: Path, iteration: int) -> None:
     """Raise an InputError unless the priors saved at ``path`` (an earlier run's iteration) equal ``specs``."""
     from torchtrack.core import InputError
-    from torchtrack.priors import load_priors
+    from torchtrack.priors import PriorSpec, load_priors
 
     if not path.is_file():
         raise InputError(str(path), None, "not found (the iteration to reuse)")
     theirs, _ = load_priors(path)
-    mine = [s.to_dict() for s in specs]
     # a fresh spec rounds as it is written; its round trip through the file is what the other run wrote
-    if [s.to_dict() for s in theirs] != [type(s).from_dict(d).to_dict() for s, d in zip(specs, mine)]:
+    if [s.to_dict() for s in theirs] != [PriorSpec.from_dict(s.to_dict()).to_dict() for s in specs]:
         raise InputError(str(path), None, f"differs from the priors this run allocates for iteration {iteration} "
                                           "(another configuration?): that pass cannot be reused")
 
@@ -368,8 +367,8 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
            "timing": {"threads": threads, "iterations": []},
            "config": {"track": track_cfg, "retrieval": retrieval_cfg, "priors": prior_cfg}}
     keep_earlier, earlier_at_priors, earlier_margin, earlier_passes = _loop_options(prior_cfg)
-    for k in range(1, initial_upto + 1):
-        check_same_pass_config(Path(initial) / "metrics.json", track_cfg, prior_cfg, k)
+    if initial_upto:
+        check_same_pass_config(Path(initial) / "metrics.json", track_cfg, prior_cfg, initial_upto)
     previous, history = None, []          # history: the poses of every pass so far, oldest first
     passes: dict = {}                     # specs signature -> (iteration, PassResult) of the passes tracked so far
     t_all = time.perf_counter()
@@ -385,9 +384,8 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                 timing.update(tm, hits=len(cls.hits), priors=len(specs))
             t0 = time.perf_counter()
             earlier = None
-            if k > 0 and keep_earlier:            # the last earlier_passes passes, newest first
-                recent = history[::-1][:earlier_passes]
-                earlier = recent[0] if len(recent) == 1 else torch.stack(recent)
+            if k > 0 and keep_earlier:            # (K, T, P): the last earlier_passes passes, newest first
+                earlier = torch.stack(history[::-1][:earlier_passes])
             sig = specs_signature(specs, earlier, earlier_at_priors, earlier_margin)
             if 0 < k <= initial_upto:
                 src = Path(initial) / f"iter{k}"

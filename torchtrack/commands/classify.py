@@ -38,13 +38,10 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from torchtrack.core import InputError
-    from torchtrack.pipeline import tracked_hybrid_overlap, tracked_ignore_features
-    from torchtrack.retrieval.classify import classify_features, combine_classifications
+    from torchtrack.pipeline import classify_poses, tracked_hybrid_overlap, tracked_ignore_features
     from torchtrack.retrieval.database import load_database
-    from torchtrack.retrieval.features import compute_features_from_poses
     from torchtrack.retrieval.io import plot_fig4, plot_fig9, read_pose_file, write_classification
     from torchtrack.retrieval.priors import transfer_all_priors
-    from torchtrack.retrieval.threads import intra_op_threads
     from torchtrack.rig import Rig
 
     cfg = apply_overrides(load_config(args.config, "retrieval.toml"), args.set)
@@ -65,11 +62,7 @@ def run(args: argparse.Namespace) -> int:
     rig = Rig.load(dtype=torch.float64)
     data = read_pose_file(args.input, tuple(rig.param_names))
     t0 = time.perf_counter()
-    with intra_op_threads(1):
-        F = compute_features_from_poses(rig, data["pose"][None], data["fps"])[0]
-    result = classify_features(db.templates, F, data["fps"], tau, ignore)
-    if ignore and hybrid is not None:
-        result = combine_classifications(classify_features(db.templates, F, data["fps"], tau), result, hybrid)
+    result = classify_poses(rig, data["pose"], data["fps"], db, tau, ignore, hybrid)
     dt = time.perf_counter() - t0
     priors = transfer_all_priors(result.hits, db.templates)
 
@@ -89,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     by_class = {}
     for h in result.hits:
         by_class[h.class_name] = by_class.get(h.class_name, 0) + 1
-    print(f"{data['source']}: {F.shape[-1]} frames at {data['fps']:g} fps, {len(result.hits)} hits (τ = {tau}) "
+    print(f"{data['source']}: {data['pose'].shape[0]} frames at {data['fps']:g} fps, {len(result.hits)} hits (τ = {tau}) "
           f"in {1000 * dt:.0f} ms: " + (", ".join(f"{k} {v}" for k, v in by_class.items()) or "none"))
     for p in written:
         print(f"  wrote {p}")

@@ -64,8 +64,8 @@ def run(args: argparse.Namespace) -> int:
             labels = list(gt.labels)
         written = [plot_errors(doc, out / "fig11_error_per_frame.png", labels, title=f"{name}: error per frame")]
         its = sorted(r["iteration"] for r in doc["iterations"])
-        tau = args.tau or doc.get("config", {}).get("retrieval", {}).get("classify", {}).get("tau", 0.07)
         run_retrieval = doc.get("config", {}).get("retrieval", {})
+        tau = args.tau or run_retrieval.get("classify", {}).get("tau", 0.07)
         ignore = tracked_ignore_features(run_retrieval)          # as the run's loop did
         hybrid = tracked_hybrid_overlap(run_retrieval)
         poses = {}
