@@ -12,7 +12,7 @@ import torch
 from torchtrack.core import InputError
 from torchtrack.priors import (
     KINDS, PriorSpec, active_specs, allocate_priors, corresponding_frames, dumps_priors, frame_coverage,
-    load_priors, save_priors,
+    interpolate_rows, load_priors, save_priors,
 )
 from torchtrack.retrieval.classify import classify_features
 from torchtrack.retrieval.database import load_database
@@ -101,6 +101,47 @@ def test_pose_priors_come_from_the_lowest_cost_hit_of_the_class(jog, db):
             err = np.degrees(np.sqrt(((s.targets - angles[t]) ** 2).mean(1))).mean()
             shifted = np.degrees(np.sqrt(((np.roll(s.targets, 8, 0) - angles[t]) ** 2).mean(1))).mean()
             assert err < 6.0 and shifted > 3 * err, (err, shifted)
+
+
+def test_consensus_pose_priors_are_the_median_of_the_other_repetitions(jog, db):
+    """[allocation] pose_reference = "consensus": in a class of >= 3 hits every hit (the lowest-cost one too) is
+    a target, of the median of the other hits at the MT-corresponding frames; one badly tracked repetition
+    (its angles off by 0.5 rad) passes nothing on, where with the paper's rule, as the reference, it passes on
+    everything."""
+    pose, cls = jog
+    cfg = {"allocation": {"pose_reference": "consensus"}}
+    members = by_class(cls)["jog2StepsR"]
+    assert len(members) >= 4
+    angles = pose[:, 6:].numpy()
+    specs = [s for s in allocate_priors(cls, db, FPS, pose, cfg) if s.kind == "pose"]
+    assert sorted(s.target_hit.index for s in specs) == sorted(members)
+    for s in specs:
+        h = cls.hits[s.target_hit.index]
+        others = [k for k in members if k != s.target_hit.index]
+        assert s.details["consensus_of"] == sorted(others, key=lambda k: (cls.hits[k].cost, cls.hits[k].start))
+        t = np.arange(h.start, h.end + 1.0)
+        want = np.median([interpolate_rows(angles, corresponding_frames(h, cls.hits[k], t)) for k in others], 0)
+        np.testing.assert_allclose(s.targets, want, atol=1e-12)
+        assert s.source.index == s.details["consensus_of"][0] and s.confidence == 1.0
+    ref = min(members, key=lambda k: (cls.hits[k].cost, cls.hits[k].start))
+    bad = pose.clone()
+    r = cls.hits[ref]
+    bad[r.start: r.end + 1, 6:] += 0.5                     # the reference repetition tracked badly
+    paper = [s for s in allocate_priors(cls, db, FPS, bad) if s.kind == "pose"]
+    cons = {s.target_hit.index: s for s in allocate_priors(cls, db, FPS, bad, cfg) if s.kind == "pose"}
+    clean = {s.target_hit.index: s for s in specs}
+    assert paper and all(np.abs(s.targets - angles[s.start: s.end + 1]).mean() > 0.4 for s in paper)
+    for k in members:
+        if k != ref:
+            assert np.abs(cons[k].targets - clean[k].targets).max() < np.radians(5.0)
+    # two hits of a class keep the paper's rule
+    two = type(cls)(cls.class_names, cls.deltas, cls.starts, cls.delta_min, cls.delta_arg,
+                    [cls.hits[members[0]], cls.hits[members[-1]]], cls.labels, cls.tau, cls.fps, cls.frames30)
+    a = [s.to_dict() for s in allocate_priors(two, db, FPS, pose, cfg) if s.kind == "pose"]
+    b = [s.to_dict() for s in allocate_priors(two, db, FPS, pose) if s.kind == "pose"]
+    assert a == b and len(a) == 1
+    with pytest.raises(ValueError, match="pose_reference"):
+        allocate_priors(cls, db, FPS, pose, {"allocation": {"pose_reference": "mean"}})
 
 
 def test_pose_targets_are_the_given_poses_at_the_reference_frames(jog, db):

@@ -10,8 +10,8 @@ import torch
 from torchtrack.cli import main
 from torchtrack.core import InputError, load_config
 from torchtrack.retrieval.classify import (
-    Hit, classify_features, combine_classifications, compute_mt_cost, contact_lifts, frame_labels, frame_overlap,
-    starting_foot_ok,
+    Hit, classify_features, combine_classifications, compute_mt_cost, contact_lifts, covered_frames, frame_labels,
+    frame_overlap, select_by_coverage, starting_foot_ok,
 )
 from torchtrack.retrieval.database import (
     CLASS_NAMES, find_lifts, generate_clip, load_database, select_units, two_step_units,
@@ -279,6 +279,33 @@ def test_hybrid_keeps_all_feature_hits_and_fills_in_with_reduced_ones(rig, db, c
     other = classify_features(db.templates, spoiled[:, : T // 2], 60.0, 0.07)
     with pytest.raises(ValueError, match="same sequence"):
         combine_classifications(other, reduced, 0.5)
+
+
+def test_coverage_selection_keeps_the_full_matching_only_where_the_legs_allow(rig, db, clips):
+    F = features(rig, clips["walk"])
+    legs = [15, 16, 20, 21, 25, 26, 40, 41]
+    T = F.shape[1]
+    rows = [f - 1 for f in legs]
+    clean_full = classify_features(db.templates, F, 60.0, 0.07)
+    clean_reduced = classify_features(db.templates, F, 60.0, 0.07, ignore=legs)
+    a, b = covered_frames(clean_full.hits, T), covered_frames(clean_reduced.hits, T)
+    assert a > 0.8 * b > 0                                    # good legs: the full matching finds the motion
+    assert select_by_coverage(clean_full, clean_reduced, 0.5) is clean_full
+    spoiled = F.clone()
+    spoiled[rows, T // 4:] = ~spoiled[rows, T // 4:]          # the legs of three quarters tracked wrong
+    full = classify_features(db.templates, spoiled, 60.0, 0.07)
+    reduced = classify_features(db.templates, spoiled, 60.0, 0.07, ignore=legs)
+    a, b = covered_frames(full.hits, T), covered_frames(reduced.hits, T)
+    assert a < 0.5 * b                                        # ... bad legs hide most of it
+    assert select_by_coverage(full, reduced, 0.5) is reduced
+    assert select_by_coverage(full, reduced, a / b) is full   # the bound is inclusive
+    assert select_by_coverage(full, reduced, 0.0) is full
+    assert covered_frames([], T) == 0 and covered_frames(reduced.hits, T) == int((reduced.labels >= 0).sum())
+    with pytest.raises(ValueError, match="min_coverage"):
+        select_by_coverage(full, reduced, -0.1)
+    other = classify_features(db.templates, spoiled[:, : T // 2], 60.0, 0.07)
+    with pytest.raises(ValueError, match="same sequence"):
+        select_by_coverage(other, reduced, 0.5)
 
 
 def test_frame_labels_prefer_the_lowest_cost_hit():

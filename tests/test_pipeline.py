@@ -251,11 +251,15 @@ def test_initial_upto_reuses_earlier_iterations_only_when_they_match(tiny, runs,
     for key in ("pose", "prior_count", "earlier_kept"):
         np.testing.assert_array_equal(mine[key], theirs[key])
     assert (tmp_path / "c/iter2/poses.npz").is_file() and "earlier_pose_kept_frames" in doc["timing"]["iterations"][2]
+    same = run_pipeline(root / "data", tmp_path / "d", iterations=2, track_cfg=track, retrieval_cfg=retrieval,
+                        prior_cfg=priors2, progress=False, tensorboard=False, initial=tmp_path / "c", initial_upto=2)
+    assert [r["mean_mm"] for r in same["iterations"]] == [r["mean_mm"] for r in doc["iterations"]]   # nothing tracked
+    assert (tmp_path / "d/final/classification.json").is_file()
     bad_track = apply_overrides(track, ["tracker.correspondence_iters=1"])
     with pytest.raises(ValueError, match="config.track"):
         run_pipeline(root / "data", tmp_path / "bad", iterations=2, track_cfg=bad_track, retrieval_cfg=retrieval,
                      prior_cfg=priors2, progress=False, tensorboard=False, initial=a, initial_upto=1)
-    other = apply_overrides(load_config(None, "priors.toml"), ["allocation.trim_frames=5"])
+    other = apply_overrides(load_config(None, "priors.toml"), ["modalities.pose.weight=50"])
     with pytest.raises(ValueError, match="priors"):
         run_pipeline(root / "data", tmp_path / "bad2", iterations=2, track_cfg=track, retrieval_cfg=retrieval,
                      prior_cfg=other, progress=False, tensorboard=False, initial=a, initial_upto=1)
@@ -269,7 +273,7 @@ def test_initial_upto_reuses_earlier_iterations_only_when_they_match(tiny, runs,
     for specs in ([moved], [spec, spec], []):
         with pytest.raises(ValueError, match="cannot be reused"):
             check_same_priors(specs, tmp_path / "p.json", 1)
-    for n, its in ((1, 1), (2, 2)):
+    for n, its in ((2, 1), (2, 2)):
         with pytest.raises(ValueError, match="initial-upto"):
             run_pipeline(root / "data", tmp_path / "bad3", iterations=its, track_cfg=track,
                          retrieval_cfg=retrieval, prior_cfg=priors2, progress=False, tensorboard=False,
@@ -315,19 +319,63 @@ def test_tracked_hybrid_is_validated_and_recorded(tiny, runs, tmp_path):
     assert recorded["hybrid_max_overlap"] == expect
     assert all("ignored_features" in h for h in recorded["hits"])
     # the hybrid classification (of the true poses: the tiny track's legs are too poor for any hit)
-    from torchtrack.pipeline import classify_poses, tracked_ignore_features
+    from torchtrack.pipeline import TrackedMatching, classify_poses, tracked_ignore_features
     from torchtrack.retrieval.database import load_database
     from torchtrack.rig import Rig
     rig, db = Rig.load(), load_database()
     with np.load(root / "data" / "groundtruth.npz") as z:
         pose, fps = torch.as_tensor(z["pose"]), float(z["fps"])
-    ignore = tracked_ignore_features(load_config(None, "retrieval.toml"))
+    ignore = tuple(tracked_ignore_features(load_config(None, "retrieval.toml")))
     full = classify_poses(rig, pose, fps, db, 0.07)
-    reduced = classify_poses(rig, pose, fps, db, 0.07, ignore)
-    both = classify_poses(rig, pose, fps, db, 0.07, ignore, 0.5)
+    reduced = classify_poses(rig, pose, fps, db, 0.07, TrackedMatching(ignore))
+    both = classify_poses(rig, pose, fps, db, 0.07, TrackedMatching(ignore, hybrid_overlap=0.5))
     key = lambda h: (h.class_name, h.start, h.end, h.ignored)      # noqa: E731
     assert {key(h) for h in full.hits} <= {key(h) for h in both.hits} <= {key(h) for h in full.hits + reduced.hits}
     assert len(both.hits) >= max(len(full.hits), 1)
+
+
+def test_coverage_selection_is_validated_recorded_and_applied(tiny, runs, tmp_path):
+    """[classify] tracked_full_min_coverage: the all-41-feature matching of the true poses (good legs) is chosen
+    at any bound it meets, the reduced one above it; bad values and the hybrid together are named errors."""
+    from torchtrack.pipeline import TrackedMatching, classify_poses, tracked_matching
+    from torchtrack.retrieval.classify import covered_frames
+    from torchtrack.retrieval.database import load_database
+    from torchtrack.rig import Rig
+
+    root, track = tiny
+    (_, a), _ = runs
+    ignore = tuple(tracked_ignore_features_default())
+    assert tracked_matching({"classify": {}}) == TrackedMatching()
+    m = tracked_matching({"classify": {"tracked_ignore_features": list(ignore), "tracked_full_min_coverage": 0.5}})
+    assert m == TrackedMatching(ignore, None, 0.5)
+    assert tracked_matching({"classify": {"tracked_full_min_coverage": -1}}).full_min_coverage is None
+    recorded = json.loads((a / "iter1/classification.json").read_text())
+    assert recorded["full_min_coverage"] == tracked_matching(load_config(None, "retrieval.toml")).full_min_coverage
+    for bad in (["classify.tracked_full_min_coverage=1.5"], ["classify.tracked_full_min_coverage=true"],
+                ["classify.tracked_full_min_coverage=0.5", "classify.tracked_hybrid=true"]):
+        cfg = apply_overrides(load_config(None, "retrieval.toml"), bad)
+        with pytest.raises(ValueError, match="tracked_full_min_coverage"):
+            run_pipeline(root / "data", tmp_path / "bad", iterations=1, track_cfg=track, retrieval_cfg=cfg,
+                         prior_cfg=load_config(None, "priors.toml"), progress=False, tensorboard=False, initial=a)
+        assert not (tmp_path / "bad" / "iter1").exists()
+    rig, db = Rig.load(), load_database()
+    with np.load(root / "data" / "groundtruth.npz") as z:
+        pose, fps = torch.as_tensor(z["pose"]), float(z["fps"])
+    full = classify_poses(rig, pose, fps, db, 0.07)
+    reduced = classify_poses(rig, pose, fps, db, 0.07, TrackedMatching(ignore))
+    T = pose.shape[0]
+    ratio = covered_frames(full.hits, T) / max(covered_frames(reduced.hits, T), 1)
+    assert full.hits and ratio > 0
+    key = lambda c: [(h.class_name, h.start, h.end, h.ignored) for h in c.hits]      # noqa: E731
+    assert key(classify_poses(rig, pose, fps, db, 0.07, TrackedMatching(ignore, None, ratio))) == key(full)
+    if ratio < 1:
+        above = classify_poses(rig, pose, fps, db, 0.07, TrackedMatching(ignore, None, min(1.0, ratio + 1e-3)))
+        assert key(above) == key(reduced)
+
+
+def tracked_ignore_features_default():
+    from torchtrack.pipeline import tracked_ignore_features
+    return tracked_ignore_features(load_config(None, "retrieval.toml"))
 
 
 def test_oracle_floor_script(tiny, tmp_path):

@@ -37,7 +37,8 @@ from tqdm import tqdm
 from torchtrack.core import atomic_save_npz
 from torchtrack.priors import active_specs, allocate_priors, save_priors
 from torchtrack.report.metrics import per_frame_error_mm
-from torchtrack.retrieval.classify import Classification, classify_features, combine_classifications
+from torchtrack.retrieval.classify import (Classification, classify_features, combine_classifications,
+                                           select_by_coverage)
 from torchtrack.retrieval.features import compute_features_from_poses
 from torchtrack.retrieval.io import write_classification
 from torchtrack.retrieval.priors import transfer_all_priors
@@ -167,20 +168,56 @@ def specs_signature(specs, earlier: Optional[torch.Tensor] = None, earlier_at_pr
     return h.hexdigest()
 
 
-def classify_poses(rig, pose: torch.Tensor, fps: float, database, tau: float, ignore: Sequence[int] = (),
-                   hybrid_overlap: Optional[float] = None) -> Classification:
-    """MT classification (retrieval.md §5) of tracked poses (T, P) through the nominal rig's points, leaving the
-    1-based features ``ignore`` out of the MT cost (``[classify] tracked_ignore_features``). With
-    ``hybrid_overlap`` (``[classify] tracked_hybrid``), the poses are matched both on all 41 features and without
-    ``ignore``, and the hits combined (``combine_classifications``: all-feature hits, plus reduced ones overlapping
-    them on at most that fraction of their frames)."""
+@dataclass(frozen=True)
+class TrackedMatching:
+    """How a *tracked* pass is matched to the MTs (configs/retrieval.toml ``[classify]``, ``tracked_matching``):
+    ignore: 1-based features left out of the MT cost (``tracked_ignore_features``); hybrid_overlap: with ignore,
+    also match on all 41 features and combine (``tracked_hybrid``, ``combine_classifications``); full_min_coverage:
+    with ignore, also match on all 41 features and use that where its hits cover at least this fraction of the
+    reduced matching's frames (``tracked_full_min_coverage``, ``select_by_coverage``). None = off."""
+    ignore: tuple[int, ...] = ()
+    hybrid_overlap: Optional[float] = None
+    full_min_coverage: Optional[float] = None
+
+    def to_dict(self) -> dict:
+        """The settings as classification.json records them."""
+        return {"ignored_features": list(self.ignore), "hybrid_max_overlap": self.hybrid_overlap,
+                "full_min_coverage": self.full_min_coverage}
+
+
+def classify_poses(rig, pose: torch.Tensor, fps: float, database, tau: float,
+                   matching: TrackedMatching = TrackedMatching()) -> Classification:
+    """MT classification (retrieval.md §5) of tracked poses (T, P) through the nominal rig's points, matched as
+    ``matching`` says: without its ``ignore`` features, or (hybrid) both ways with the hits combined, or
+    (coverage selection) on all 41 features where those hits cover enough of what the reduced matching covers.
+    Each hit records the features it was matched without (``Hit.ignored``)."""
     with intra_op_threads(1):
         features = compute_features_from_poses(rig, pose.double()[None], fps)[0]
-    reduced = classify_features(database.templates, features, fps, tau, ignore)
-    if hybrid_overlap is None or not ignore:
+    reduced = classify_features(database.templates, features, fps, tau, matching.ignore)
+    if not matching.ignore or (matching.hybrid_overlap is None and matching.full_min_coverage is None):
         return reduced
     full = classify_features(database.templates, features, fps, tau)
-    return combine_classifications(full, reduced, hybrid_overlap)
+    if matching.hybrid_overlap is not None:
+        return combine_classifications(full, reduced, matching.hybrid_overlap)
+    return select_by_coverage(full, reduced, matching.full_min_coverage)
+
+
+def tracked_matching(retrieval_cfg: dict) -> TrackedMatching:
+    """The ``TrackedMatching`` of configs/retrieval.toml's ``[classify]``, validated (missing keys = off)."""
+    from torchtrack.core import InputError
+
+    c = retrieval_cfg.get("classify", {})
+    ignore = tuple(tracked_ignore_features(retrieval_cfg))
+    hybrid = tracked_hybrid_overlap(retrieval_cfg)
+    v = c.get("tracked_full_min_coverage", -1.0)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or float(v) > 1.0 or v != v:
+        raise InputError("configs/retrieval.toml", "classify.tracked_full_min_coverage",
+                         f"expected a fraction in [0, 1] or a negative number (off), got {v!r}")
+    coverage = float(v) if v >= 0 else None
+    if hybrid is not None and coverage is not None:
+        raise InputError("configs/retrieval.toml", "classify.tracked_full_min_coverage",
+                         "cannot be used together with classify.tracked_hybrid = true (set one of them off)")
+    return TrackedMatching(ignore, hybrid, coverage)
 
 
 def tracked_ignore_features(retrieval_cfg: dict) -> list[int]:
@@ -261,7 +298,8 @@ def load_pass(it_dir: Path, rig, gt_markers: Optional[torch.Tensor] = None, stop
 def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iteration: int) -> None:
     """Raise an InputError unless the run whose metrics.json is ``path`` tracked its iterations 1..``iteration``
     with this tracker configuration and these priors/loop settings (``[loop] earlier_passes`` may differ where it
-    offers the same passes up to that iteration: min(iteration, N) equal)."""
+    offers the same passes up to that iteration: min(iteration, N) equal). ``[allocation]`` and ``[confidence]``
+    may differ: they act only through the priors, which ``check_same_priors`` compares."""
     import json
 
     from torchtrack.core import InputError
@@ -274,7 +312,8 @@ def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iterati
         return min(iteration, int(c.get("loop", {}).get("earlier_passes", 1)))
 
     def rest(c):
-        return {**c, "loop": {k: v for k, v in c.get("loop", {}).items() if k != "earlier_passes"}}
+        return {**{k: v for k, v in c.items() if k not in ("allocation", "confidence")},
+                "loop": {k: v for k, v in c.get("loop", {}).items() if k != "earlier_passes"}}
 
     if cfg.get("track") != track_cfg:
         raise InputError(str(path), "config.track", "differs from this run's: its passes cannot be reused")
@@ -299,18 +338,17 @@ def check_same_priors(specs, path: Path, iteration: int) -> None:
 
 
 def allocate_for_iteration(it_dir: Path, rig, previous: torch.Tensor, fps: float, database, tau: float,
-                           prior_cfg: dict, iteration: int, ignore: Sequence[int] = (),
-                           hybrid_overlap: Optional[float] = None) -> tuple[list, Classification, dict]:
-    """Classify the previous pass (``classify_poses`` with ``ignore`` and ``hybrid_overlap``) and allocate its
+                           prior_cfg: dict, iteration: int,
+                           matching: TrackedMatching = TrackedMatching()) -> tuple[list, Classification, dict]:
+    """Classify the previous pass (``classify_poses`` as ``matching`` says) and allocate its
     priors; writes classification.json/.npz and priors.json. Returns (specs, classification, timing in ms)."""
     t0 = time.perf_counter()
-    cls = classify_poses(rig, previous, fps, database, tau, ignore, hybrid_overlap)
+    cls = classify_poses(rig, previous, fps, database, tau, matching)
     t1 = time.perf_counter()
     specs = allocate_priors(cls, database, fps, previous, prior_cfg, param_names=rig.param_names)
     t2 = time.perf_counter()
     write_classification(it_dir / "classification", cls, {"iteration": iteration, "source": "previous pass",
-                                                          "ignored_features": list(ignore),
-                                                          "hybrid_max_overlap": hybrid_overlap},
+                                                          **matching.to_dict()},
                          transfer_all_priors(cls.hits, database.templates))
     save_priors(it_dir / "priors.json", specs, {"fps": fps, "tau": tau, "iteration": iteration})
     return specs, cls, {"classify_ms": 1000 * (t1 - t0), "allocate_ms": 1000 * (t2 - t1)}
@@ -327,8 +365,9 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     ``frames[1]``; ``frames[0]`` only limits what is scored. ``initial``: a run folder whose iteration 0 is
     reused instead of tracking it again (ablations of the priors share one initial step); ``initial_upto`` = n
     also reuses its iterations 1..n (a variant that changes only later iterations), after checking that the
-    priors this run allocates for each of them equal the ones that run tracked with. Returns the metrics
-    document.
+    priors this run allocates for each of them equal the ones that run tracked with (n = ``iterations`` tracks
+    nothing: it checks that another classification or allocation setting gives that run's priors). Returns the
+    metrics document.
     """
     from torchtrack.core import InputError, atomic_write_json
     from torchtrack.data import GROUNDTRUTH_FILE, load_dataset, load_groundtruth
@@ -340,9 +379,9 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
 
     if iterations < 0:
         raise InputError("--iterations", str(iterations), "must be 0 or more")
-    if initial_upto and (initial is None or not 0 <= initial_upto < iterations):
+    if initial_upto and (initial is None or not 0 <= initial_upto <= iterations):
         raise InputError("--initial-upto", str(initial_upto),
-                         f"needs --initial and 0 <= N < --iterations ({iterations})")
+                         f"needs --initial and 0 <= N <= --iterations ({iterations})")
     try:
         configs = config_from_dict(track_cfg)
     except (ValueError, TypeError) as e:
@@ -361,8 +400,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     view = _FirstFrames(ds, stop)
     database = load_database(templates) if iterations else None
     tau = float(retrieval_cfg["classify"]["tau"])
-    ignore = tracked_ignore_features(retrieval_cfg)
-    hybrid = tracked_hybrid_overlap(retrieval_cfg)
+    matching = tracked_matching(retrieval_cfg)
     doc = {"dataset": str(Path(dataset_dir).resolve()), "iterations": [],
            "timing": {"threads": threads, "iterations": []},
            "config": {"track": track_cfg, "retrieval": retrieval_cfg, "priors": prior_cfg}}
@@ -380,7 +418,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
             specs = None
             if k > 0:
                 specs, cls, tm = allocate_for_iteration(it_dir, rig, previous.pose, ds.fps, database, tau,
-                                                        prior_cfg, k, ignore, hybrid)
+                                                        prior_cfg, k, matching)
                 timing.update(tm, hits=len(cls.hits), priors=len(specs))
             t0 = time.perf_counter()
             earlier = None
@@ -440,10 +478,10 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
             # the classification *after* the last iteration (the paper's check that the hits cover walking and
             # jogging and none lie in the balancing): RUN/final/classification.json (+ .npz)
             t0 = time.perf_counter()
-            cls = classify_poses(rig, previous.pose, ds.fps, database, tau, ignore, hybrid)
+            cls = classify_poses(rig, previous.pose, ds.fps, database, tau, matching)
             write_classification(out / "final" / "classification", cls,
                                  {"iteration": iterations, "source": f"poses of iteration {iterations}",
-                                  "ignored_features": list(ignore), "hybrid_max_overlap": hybrid},
+                                  **matching.to_dict()},
                                  transfer_all_priors(cls.hits, database.templates))
             doc["timing"]["final_classify_ms"] = 1000 * (time.perf_counter() - t0)
             doc["final_hits"] = [h.to_dict() for h in cls.hits]

@@ -14,6 +14,12 @@ Two kinds of priors come out of one classification of a tracked run:
   the reference hit r of the class (lowest cost) is at frame t_r = u_r⁻¹(u_h(t)). The tracked joint angles
   Θ(t_r) (linearly interpolated between frames) become the target of frame t, for every hit of the class
   with a higher cost than r. The root is never a target.
+- **Consensus pose priors** (ours, ``[allocation] pose_reference = "consensus"``): in a class with at least
+  three hits, every hit h (the lowest-cost one included) gets as target of frame t the element-wise median over
+  the class's *other* hits k of Θ(u_k⁻¹(u_h(t))). A low MT cost says the motion's relational features match, not
+  that every joint was tracked right (the tracked legs least of all), and one reference repetition passes its
+  own tracking errors on; the median of several repetitions rejects a repetition's outlying joints. A class
+  with two hits keeps the paper's rule.
 
 Confidence (beyond the paper, ``[confidence]`` in configs/priors.toml; 1 when switched off):
 
@@ -23,7 +29,8 @@ Confidence (beyond the paper, ``[confidence]`` in configs/priors.toml; 1 when sw
   a_h = exp(−½ (d_h/scale)²). A hit whose motion looks unlike the other repetitions of its class (a likely
   misclassification) is down-weighted; a class with one hit gets ``lone_agreement``.
 - tracking prior of hit h: c = c_τ(h)·a_h; pose prior of target h from reference r: c = c_τ(r)·a_r·c_τ(h)
-  (the reference must be credible; the target's own disagreement is what the prior corrects).
+  (the reference must be credible; the target's own disagreement is what the prior corrects); a consensus
+  target takes the mean of c_τ·a over its source hits in place of c_τ(r)·a_r.
 
 The specs never depend on ground truth: only the classification of the tracked poses and those poses. This
 module may import retrieval; ``torchtrack.tracking`` never imports it — the pipeline hands a spec's
@@ -50,7 +57,7 @@ KINDS = TRACKING_KINDS + ("pose",)
 SIDES = ("left", "right", "both")
 
 DEFAULT_CONFIG = {
-    "allocation": {"kinds": list(KINDS), "trim_frames": 0, "pose_min_cost_ratio": 1.0},
+    "allocation": {"kinds": list(KINDS), "trim_frames": 0, "pose_min_cost_ratio": 1.0, "pose_reference": "lowest"},
     "confidence": {"tau_margin": False, "agreement": False, "gamma": 1.0, "agreement_scale_deg": 10.0,
                    "lone_agreement": 0.5},
 }
@@ -243,6 +250,9 @@ def merged_config(cfg: Optional[dict]) -> dict:
         if unknown:
             raise ValueError(f"[{sec}]: unknown keys {unknown}; expected some of {sorted(out[sec])}")
         out[sec].update(given)
+    if out["allocation"]["pose_reference"] not in ("lowest", "consensus"):
+        raise ValueError(f"[allocation] pose_reference: expected \"lowest\" or \"consensus\", "
+                         f"got {out['allocation']['pose_reference']!r}")
     bad = sorted(set(out["allocation"]["kinds"]) - set(KINDS))
     if bad:
         raise ValueError(f"[allocation] kinds: unknown {bad}; expected some of {list(KINDS)}")
@@ -297,27 +307,36 @@ def allocate_priors(classification: Classification, database, fps: float, poses,
 
     if "pose" in kinds:
         ratio = float(alloc["pose_min_cost_ratio"])
+        consensus = alloc["pose_reference"] == "consensus"
+        joint_names = tuple(names[i] for i in joints)
         for cls in dict.fromkeys(h.class_name for h in hits):
-            members = [k for k, h in enumerate(hits) if h.class_name == cls]
+            members = sorted((k for k, h in enumerate(hits) if h.class_name == cls),
+                             key=lambda k: (hits[k].cost, hits[k].start))
             if len(members) < 2:
                 continue
-            r = min(members, key=lambda k: (hits[k].cost, hits[k].start))
-            ref = hits[r]
             for k in members:
                 h = hits[k]
-                if k == r or not h.cost > ratio * ref.cost:
+                if consensus and len(members) >= 3:
+                    sources = [j for j in members if j != k]
+                elif k == members[0] or not h.cost > ratio * hits[members[0]].cost:
                     continue
-                t = hit_frames(h)
-                src = corresponding_frames(h, ref, t.astype(np.float64))
-                cr, ch = conf[r], conf[k]
+                else:
+                    sources = [members[0]]
+                t = hit_frames(h).astype(np.float64)
+                src = [corresponding_frames(h, hits[j], t) for j in sources]
+                targets = np.median(np.stack([interpolate_rows(angles, f) for f in src]), axis=0)
+                c_ref = float(np.mean([conf[j]["tau_margin"] * conf[j]["agreement"] for j in sources]))
+                if len(sources) == 1:
+                    details = {"reference_tau_margin": conf[sources[0]]["tau_margin"],
+                               "reference_agreement": conf[sources[0]]["agreement"]}
+                else:
+                    details = {"consensus_of": sources, "reference_confidence": c_ref}
+                details["tau_margin"] = conf[k]["tau_margin"]
                 specs.append(PriorSpec(
-                    "pose", "both", h.start + first_frame, h.end + first_frame,
-                    cr["tau_margin"] * cr["agreement"] * ch["tau_margin"], HitRef.of(r, ref, first_frame),
-                    target_hit=HitRef.of(k, h, first_frame),
-                    details={"reference_tau_margin": cr["tau_margin"], "reference_agreement": cr["agreement"],
-                             "tau_margin": ch["tau_margin"]},
-                    targets=interpolate_rows(angles, src), reference_frames=src + first_frame,
-                    joint_names=tuple(names[i] for i in joints)))
+                    "pose", "both", h.start + first_frame, h.end + first_frame, c_ref * conf[k]["tau_margin"],
+                    HitRef.of(sources[0], hits[sources[0]], first_frame), target_hit=HitRef.of(k, h, first_frame),
+                    details=details, targets=targets, reference_frames=src[0] + first_frame,
+                    joint_names=joint_names))
     return specs
 
 

@@ -6,8 +6,8 @@ INPUT is a ``groundtruth.npz`` (or its data-set folder) or a tracking run's ``po
 per-frame labels, the MT priors transferred along each hit), STEM.npz (Δ_p, Δ^min, Δ^arg), STEM_fig9.png
 (Δ^min with the hits, like the paper's Fig. 9) and STEM_fig4.png (a quantized MT with its priors, Fig. 4).
 ``--tracked`` classifies as the loop of ``torchtrack track --iterations`` classifies a tracked pass
-(``[classify] tracked_ignore_features`` left out of the cost, and ``tracked_hybrid``); the default matches on
-all 41 features, as for mocap."""
+(``[classify] tracked_ignore_features`` left out of the cost, and ``tracked_hybrid`` or
+``tracked_full_min_coverage``); the default matches on all 41 features, as for mocap."""
 
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value")
     p.add_argument("--tracked", action="store_true",
                    help="classify as the loop does a tracked pass: without [classify] tracked_ignore_features "
-                        "(and with tracked_hybrid when on)")
+                        "(and with tracked_hybrid or tracked_full_min_coverage when on)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNGs")
 
 
@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from torchtrack.core import InputError
-    from torchtrack.pipeline import classify_poses, tracked_hybrid_overlap, tracked_ignore_features
+    from torchtrack.pipeline import TrackedMatching, classify_poses, tracked_matching
     from torchtrack.retrieval.database import load_database
     from torchtrack.retrieval.io import plot_fig4, plot_fig9, read_pose_file, write_classification
     from torchtrack.retrieval.priors import transfer_all_priors
@@ -57,17 +57,17 @@ def run(args: argparse.Namespace) -> int:
     source = Path(args.input).resolve()
     if any(o.resolve() == source for o in outputs):
         raise InputError("--out", args.out, f"would overwrite the input {args.input}")
-    ignore, hybrid = (tracked_ignore_features(cfg), tracked_hybrid_overlap(cfg)) if args.tracked else ([], None)
+    matching = tracked_matching(cfg) if args.tracked else TrackedMatching()
     db = load_database(tpath)
     rig = Rig.load(dtype=torch.float64)
     data = read_pose_file(args.input, tuple(rig.param_names))
     t0 = time.perf_counter()
-    result = classify_poses(rig, data["pose"], data["fps"], db, tau, ignore, hybrid)
+    result = classify_poses(rig, data["pose"], data["fps"], db, tau, matching)
     dt = time.perf_counter() - t0
     priors = transfer_all_priors(result.hits, db.templates)
 
     written = write_classification(stem, result, {"input": data["source"], "templates": str(tpath or "default"),
-                                                  "ignored_features": ignore, "hybrid_max_overlap": hybrid},
+                                                  **matching.to_dict()},
                                    priors, data["first_frame"])
     if not args.no_figures:
         written.append(plot_fig9(stem.with_name(stem.name + "_fig9.png"), result, data.get("labels"),

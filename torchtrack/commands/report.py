@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     if args.no_figures:
         return 0
     from torchtrack.data import load_dataset, load_groundtruth
-    from torchtrack.pipeline import classify_poses, tracked_hybrid_overlap, tracked_ignore_features
+    from torchtrack.pipeline import classify_poses, tracked_matching
     from torchtrack.report.sheet import contact_sheet
     from torchtrack.retrieval.database import load_database
     from torchtrack.retrieval.io import plot_fig9
@@ -66,13 +66,12 @@ def run(args: argparse.Namespace) -> int:
         its = sorted(r["iteration"] for r in doc["iterations"])
         run_retrieval = doc.get("config", {}).get("retrieval", {})
         tau = args.tau or run_retrieval.get("classify", {}).get("tau", 0.07)
-        ignore = tracked_ignore_features(run_retrieval)          # as the run's loop did
-        hybrid = tracked_hybrid_overlap(run_retrieval)
+        matching = tracked_matching(run_retrieval)               # as the run's loop did
         poses = {}
         for k in dict.fromkeys([its[0], its[-1]]):
             pz = np.load(run_dir / f"iter{k}" / "poses.npz")
             poses[k] = torch.as_tensor(pz["pose"])
-            cls = classify_poses(rig, poses[k], float(pz["fps"]), db, float(tau), ignore, hybrid)
+            cls = classify_poses(rig, poses[k], float(pz["fps"]), db, float(tau), matching)
             print(f"{name}: Fig. 9 of iteration {k}'s poses: {len(cls.hits)} hits")
             written.append(plot_fig9(out / f"fig9_iter{k}.png", cls, np.asarray(labels) if labels else None,
                                      title=f"{name}: Δ^min of iteration {k}'s poses ({len(cls.hits)} hits, τ={tau})"))

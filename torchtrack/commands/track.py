@@ -28,7 +28,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(ablations of the priors sharing one initial step)")
     p.add_argument("--initial-upto", type=int, default=0, metavar="N",
                    help="with --initial: also reuse RUN0's iterations 1..N (a variant that changes only later "
-                        "iterations); the priors allocated for each must equal the ones RUN0 used")
+                        "iterations; N = --iterations tracks nothing); the priors allocated for each must equal the "
+                        "ones RUN0 used")
     p.add_argument("--config", default=None, help="TOML config (default: configs/track.toml)")
     p.add_argument("--frames", default=None, metavar="A:B",
                    help="track frames 0..B-1 (tracking always starts at frame 0, whose pose is the given one) and "
