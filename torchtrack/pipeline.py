@@ -13,7 +13,9 @@ unconstrained tracker is sensitive to its state, and a re-aligned prior could dr
 images reject (a 60° root-yaw error at 84 % less image energy, S4-synth frames 127–129). The classification of
 a tracked pass leaves the leg rows out of the MT cost (``[classify] tracked_ignore_features`` in
 configs/retrieval.toml): the tracked legs are the least reliable part of a track, and matching on them hid the
-gait that the arms and trunk still showed (one hit on the noisy S4-synth's initial step instead of 12). Nothing here
+gait that the arms and trunk still showed (one hit on the noisy S4-synth's initial step instead of 12); where the
+legs are good enough for the all-41-feature matching to find at least half as much (``tracked_full_min_coverage``),
+that matching is used, whose leg rows sharpen the alignments (``TrackedMatching``). Nothing here
 reads ground truth except to *score* a pass
 (``gt_markers``), which never reaches the tracker, the classification or the priors.
 
