@@ -255,6 +255,10 @@ def test_initial_upto_reuses_earlier_iterations_only_when_they_match(tiny, runs,
                         prior_cfg=priors2, progress=False, tensorboard=False, initial=tmp_path / "c", initial_upto=2)
     assert [r["mean_mm"] for r in same["iterations"]] == [r["mean_mm"] for r in doc["iterations"]]   # nothing tracked
     assert (tmp_path / "d/final/classification.json").is_file()
+    from torchtrack.pipeline import check_same_pass_config
+    check_same_pass_config(a / "metrics.json", track, priors2, 1, threads=1)
+    with pytest.raises(ValueError, match="timing.threads"):      # another thread count: other float sums
+        check_same_pass_config(a / "metrics.json", track, priors2, 1, threads=2)
     bad_track = apply_overrides(track, ["tracker.correspondence_iters=1"])
     with pytest.raises(ValueError, match="config.track"):
         run_pipeline(root / "data", tmp_path / "bad", iterations=2, track_cfg=bad_track, retrieval_cfg=retrieval,

@@ -297,18 +297,25 @@ def load_pass(it_dir: Path, rig, gt_markers: Optional[torch.Tensor] = None, stop
                       taken=[] if kept is None else kept[1:].tolist())
 
 
-def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iteration: int) -> None:
+def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iteration: int, threads: int = 1) -> None:
     """Raise an InputError unless the run whose metrics.json is ``path`` tracked its iterations 1..``iteration``
-    with this tracker configuration and these priors/loop settings (``[loop] earlier_passes`` may differ where it
-    offers the same passes up to that iteration: min(iteration, N) equal). ``[allocation]`` and ``[confidence]``
-    may differ: they act only through the priors, which ``check_same_priors`` compares."""
+    with this tracker configuration, these priors/loop settings (``[loop] earlier_passes`` may differ where it
+    offers the same passes up to that iteration: min(iteration, N) equal) and as many torch threads (another
+    count changes the order of floating-point sums, and a re-track amplifies that: demo-sized seed 7 at sigma 40,
+    iteration 3 39.4 mm with one thread, 56.8 with two). ``[allocation]`` and ``[confidence]`` may differ: they
+    act only through the priors, which ``check_same_priors`` compares."""
     import json
 
     from torchtrack.core import InputError
 
     if not path.is_file():
         raise InputError(str(path), None, "not found (the run whose iterations are reused)")
-    cfg = json.loads(path.read_text()).get("config", {})
+    doc = json.loads(path.read_text())
+    cfg = doc.get("config", {})
+    theirs_threads = doc.get("timing", {}).get("threads")
+    if theirs_threads != threads:
+        raise InputError(str(path), "timing.threads", f"that run tracked with {theirs_threads} threads, this one "
+                                                      f"with {threads}: its passes would not be this run's")
 
     def passes(c):
         return min(iteration, int(c.get("loop", {}).get("earlier_passes", 1)))
@@ -408,7 +415,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
            "config": {"track": track_cfg, "retrieval": retrieval_cfg, "priors": prior_cfg}}
     keep_earlier, earlier_at_priors, earlier_margin, earlier_passes = _loop_options(prior_cfg)
     if initial_upto:
-        check_same_pass_config(Path(initial) / "metrics.json", track_cfg, prior_cfg, initial_upto)
+        check_same_pass_config(Path(initial) / "metrics.json", track_cfg, prior_cfg, initial_upto, threads)
     previous, history = None, []          # history: the poses of every pass so far, oldest first
     passes: dict = {}                     # specs signature -> (iteration, PassResult) of the passes tracked so far
     t_all = time.perf_counter()
