@@ -192,13 +192,21 @@ def test_classify_command_outputs(tmp_path, rig, clips):
     for fig in ("cls_fig9.png", "cls_fig4.png"):
         assert (tmp_path / "out" / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert doc["ignored_features"] == [] and doc["hybrid_max_overlap"] is None
-    # --tracked: as the loop classifies a tracked pass (the config's ignored rows; hybrid when switched on)
-    ignore = load_config(None, "retrieval.toml")["classify"]["tracked_ignore_features"]
-    for extra, hybrid in (([], None), (["--set", "classify.tracked_hybrid=true"], 0.5)):
+    # --tracked: as the loop classifies a tracked pass (the config's ignored rows; the all-feature matching where
+    # it covers enough, which on mocap it does; hybrid when switched on)
+    cfg = load_config(None, "retrieval.toml")["classify"]
+    ignore, coverage = cfg["tracked_ignore_features"], cfg["tracked_full_min_coverage"]
+    off = ["--set", "classify.tracked_full_min_coverage=-1"]
+    for extra, hybrid, cov, ignored in (([], None, coverage, []), (off, None, None, ignore),
+                                        ([*off, "--set", "classify.tracked_hybrid=true"], 0.5, None, None)):
         assert main(["classify", src, "--out", str(tmp_path / "tr"), "--tracked", "--no-figures", *extra]) == 0
         tr = json.loads((tmp_path / "tr.json").read_text())
         assert tr["ignored_features"] == ignore and tr["hybrid_max_overlap"] == hybrid and tr["hits"]
-        assert all(h["ignored_features"] == ignore for h in tr["hits"]) == (hybrid is None)
+        assert tr["full_min_coverage"] == cov
+        if ignored is not None:
+            assert all(h["ignored_features"] == ignored for h in tr["hits"])
+        else:
+            assert [] in [h["ignored_features"] for h in tr["hits"]]
 
 
 def test_bad_inputs_are_input_errors(tmp_path, rig, capsys):
