@@ -341,14 +341,14 @@ def test_tracked_hybrid_is_validated_and_recorded(tiny, runs, tmp_path):
 def test_coverage_selection_is_validated_recorded_and_applied(tiny, runs, tmp_path):
     """[classify] tracked_full_min_coverage: the all-41-feature matching of the true poses (good legs) is chosen
     at any bound it meets, the reduced one above it; bad values and the hybrid together are named errors."""
-    from torchtrack.pipeline import TrackedMatching, classify_poses, tracked_matching
+    from torchtrack.pipeline import TrackedMatching, classify_poses, tracked_ignore_features, tracked_matching
     from torchtrack.retrieval.classify import covered_frames
     from torchtrack.retrieval.database import load_database
     from torchtrack.rig import Rig
 
     root, track = tiny
     (_, a), _ = runs
-    ignore = tuple(tracked_ignore_features_default())
+    ignore = tuple(tracked_ignore_features(load_config(None, "retrieval.toml")))
     assert tracked_matching({"classify": {}}) == TrackedMatching()
     m = tracked_matching({"classify": {"tracked_ignore_features": list(ignore), "tracked_full_min_coverage": 0.5}})
     assert m == TrackedMatching(ignore, None, 0.5)
@@ -375,11 +375,6 @@ def test_coverage_selection_is_validated_recorded_and_applied(tiny, runs, tmp_pa
     if ratio < 1:
         above = classify_poses(rig, pose, fps, db, 0.07, TrackedMatching(ignore, None, min(1.0, ratio + 1e-3)))
         assert key(above) == key(reduced)
-
-
-def tracked_ignore_features_default():
-    from torchtrack.pipeline import tracked_ignore_features
-    return tracked_ignore_features(load_config(None, "retrieval.toml"))
 
 
 def test_oracle_floor_script(tiny, tmp_path):

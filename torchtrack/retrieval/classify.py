@@ -195,6 +195,12 @@ def frame_overlap(hit: Hit, others: list[Hit]) -> int:
     return int(covered.sum())
 
 
+def _check_same_sequence(a: Classification, b: Classification, where: str) -> None:
+    if a.class_names != b.class_names or a.labels.shape != b.labels.shape or abs(a.fps - b.fps) > 1e-9 \
+            or a.tau != b.tau:
+        raise ValueError(f"{where}: the two classifications must be of the same sequence, templates, fps and tau")
+
+
 def combine_classifications(primary: Classification, secondary: Classification,
                             max_overlap: float) -> Classification:
     """Hybrid classification (ours): every hit of ``primary`` (e.g. matched on all 41 features) and each hit of
@@ -202,10 +208,7 @@ def combine_classifications(primary: Classification, secondary: Classification,
     ``max_overlap`` (0-1) of its length. Where the tracked legs are good enough for the full MT cost to find a
     hit, that hit's alignment (which the leg rows sharpen) gives the priors; elsewhere the reduced matching fills
     in. Hits are ordered by cost, labels recomputed; Δ_p, Δ^min and Δ^arg are secondary's (the broader ones)."""
-    if primary.class_names != secondary.class_names or primary.labels.shape != secondary.labels.shape \
-            or abs(primary.fps - secondary.fps) > 1e-9 or primary.tau != secondary.tau:
-        raise ValueError("combine_classifications: the two classifications must be of the same sequence, "
-                         "templates, fps and tau")
+    _check_same_sequence(primary, secondary, "combine_classifications")
     if not 0.0 <= max_overlap <= 1.0:
         raise ValueError(f"combine_classifications: max_overlap must lie in [0, 1], got {max_overlap}")
     extra = [h for h in secondary.hits
@@ -230,10 +233,7 @@ def select_by_coverage(full: Classification, reduced: Classification, min_covera
     else ``reduced``. Where the tracked legs still let the full MT cost find most of the motion, their rows
     sharpen each alignment (and so the foot priors); where they hide it (noisy legs), the reduced cost sees
     the gait in the arms and trunk. Returns one of the two classifications unchanged."""
-    if full.class_names != reduced.class_names or full.labels.shape != reduced.labels.shape \
-            or abs(full.fps - reduced.fps) > 1e-9 or full.tau != reduced.tau:
-        raise ValueError("select_by_coverage: the two classifications must be of the same sequence, "
-                         "templates, fps and tau")
+    _check_same_sequence(full, reduced, "select_by_coverage")
     if not 0.0 <= min_coverage <= 1.0:
         raise ValueError(f"select_by_coverage: min_coverage must lie in [0, 1], got {min_coverage}")
     T = len(full.labels)
