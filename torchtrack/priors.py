@@ -318,10 +318,10 @@ def allocate_priors(classification: Classification, database, fps: float, poses,
                 h = hits[k]
                 if consensus and len(members) >= 3:
                     sources = [j for j in members if j != k]
-                elif k == members[0] or not h.cost > ratio * hits[members[0]].cost:
-                    continue
-                else:
+                elif k != members[0] and h.cost > ratio * hits[members[0]].cost:
                     sources = [members[0]]
+                else:
+                    continue
                 t = hit_frames(h).astype(np.float64)
                 src = [corresponding_frames(h, hits[j], t) for j in sources]
                 targets = np.median(np.stack([interpolate_rows(angles, f) for f in src]), axis=0)

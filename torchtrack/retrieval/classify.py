@@ -221,10 +221,7 @@ def combine_classifications(primary: Classification, secondary: Classification,
 
 def covered_frames(hits: list[Hit], n_frames: int) -> int:
     """Number of the T capture frames that some hit covers."""
-    covered = np.zeros(n_frames, dtype=bool)
-    for h in hits:
-        covered[h.start: h.end + 1] = True
-    return int(covered.sum())
+    return int((frame_labels(hits, n_frames) >= 0).sum())
 
 
 def select_by_coverage(full: Classification, reduced: Classification, min_coverage: float) -> Classification:
