@@ -153,6 +153,8 @@ def test_specs_signature_is_exact():
     assert specs_signature([foot], earlier, True) != specs_signature([foot], earlier)
     assert specs_signature([foot], earlier, True, 0.1) != specs_signature([foot], earlier, True)
     assert specs_signature([pose, foot]) != specs_signature([foot, pose])
+    assert specs_signature([foot], None, False, None, 0.1) != specs_signature([foot])     # how hypotheses are chosen
+    assert specs_signature([], None, False, None, 0.1) == specs_signature(None)          # ... acts only with priors
 
 
 def test_keep_better_earlier_keeps_the_earlier_pose_only_where_no_prior_acts(tiny):
@@ -228,6 +230,12 @@ def test_loop_options_are_validated(tiny, runs, tmp_path):
                      retrieval_cfg=load_config(None, "retrieval.toml"),
                      prior_cfg=apply_overrides(load_config(None, "priors.toml"), ['loop.image_margin="big"']),
                      progress=False, tensorboard=False, initial=a)
+    with pytest.raises(ValueError, match="hypothesis_margin"):
+        run_pipeline(root / "data", tmp_path / "bad", iterations=1, track_cfg=track,
+                     retrieval_cfg=load_config(None, "retrieval.toml"),
+                     prior_cfg=apply_overrides(load_config(None, "priors.toml"), ["loop.hypothesis_margin=nan"]),
+                     progress=False, tensorboard=False, initial=a)
+    assert not (tmp_path / "bad").exists()
     for bad in ("loop.earlier_passes=0", "loop.earlier_passes=1.5"):
         with pytest.raises(ValueError, match="earlier_passes"):
             run_pipeline(root / "data", tmp_path / "bad", iterations=1, track_cfg=track,

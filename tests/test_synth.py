@@ -78,6 +78,27 @@ def test_balance_lifts_each_foot(s4_motion):
         assert (sel - sel.mean(0)).norm(dim=-1).max() < 0.03
 
 
+def test_ground_contacts_keep_the_planted_foot_on_the_floor():
+    """[path] ground_contacts: a subject with shorter legs than the nominal rig (as make_subject draws them)
+    hovers in S4-synth v1; with the option a foot is on the floor at every walking frame and at the jog's
+    stances, the jog keeps flight phases, nothing goes below the floor, and only root z changes."""
+    from torchtrack.synth.sequence import _lowest_sole
+
+    rig = Rig.load().with_proportions({"left_hip": 0.972, "left_knee": 0.971, "right_hip": 0.99})
+    v1, labels = build_s4_motion(small_cfg(), rig, np.random.default_rng(1))
+    v2, _ = build_s4_motion(small_cfg(**{"path.ground_contacts": "true"}), rig, np.random.default_rng(1))
+    labels = np.array(labels)
+    walk, jog = torch.from_numpy(labels == "walk"), torch.from_numpy(labels == "jog")
+    h1, h2 = _lowest_sole(rig, v1.pose), _lowest_sole(rig, v2.pose)
+    assert h1[walk].max() > 0.015 and (h1[jog] <= 0.005).float().mean() < 0.05, "v1 hovers (the flaw fixed here)"
+    assert h2[walk].max() < 0.005
+    on_floor = float((h2[jog] <= 0.005).float().mean())
+    assert 0.4 < on_floor < 0.85, on_floor                  # stances on the floor, flight phases kept
+    assert h2.min() > -2e-3
+    assert torch.equal(v1.pose[:, 6:], v2.pose[:, 6:]) and torch.equal(v1.pose[:, :2], v2.pose[:, :2])
+    assert torch.equal(v1.pose[:, 3:6], v2.pose[:, 3:6])
+
+
 @pytest.fixture(scope="module")
 def small_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth") / "s4"

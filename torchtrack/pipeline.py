@@ -84,7 +84,8 @@ def prior_modalities(specs, frame: int, rig, tracker: Tracker, prior_cfg: dict, 
 def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[dict] = None,
                gt_markers: Optional[torch.Tensor] = None, board=None, progress: bool = True,
                desc: str = "track", earlier: Optional[torch.Tensor] = None,
-               earlier_at_priors: bool = False, earlier_margin: Optional[float] = None) -> PassResult:
+               earlier_at_priors: bool = False, earlier_margin: Optional[float] = None,
+               hypothesis_margin: Optional[float] = None) -> PassResult:
     """Track every frame of ``dataset`` from its given first-frame pose, with the priors in ``specs`` (a list of
     ``PriorSpec``; none for the initial step) added per frame as modalities.
 
@@ -103,6 +104,9 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
         earlier_margin: at frames where priors act, also keep the earlier pose where it explains the images
             better by more than this fraction of its image energy, whatever the priors say (``[loop]
             image_margin``; None = not).
+        hypothesis_margin: where priors act, a leg hypothesis whose image score lies within this fraction of the
+            tracked pose's is chosen by the priors' cost (``Tracker.try_leg_hypotheses``, ``[loop]
+            hypothesis_margin``; None = by the images alone, as in the initial step).
     """
     tcfg, rcfg, ccfg = configs
     tracker = Tracker(rig, dataset.cameras, tcfg, rcfg, ccfg)
@@ -125,7 +129,8 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                 if earlier is not None and (earlier_at_priors or earlier_margin is not None or not mods):
                     cand = earlier[t][None] if earlier.dim() == 2 else earlier[:, t, None]
                 pose, info = tracker.step(images, candidates=cand, margin=earlier_margin,
-                                          dominance=earlier_at_priors or not mods)
+                                          dominance=earlier_at_priors or not mods,
+                                          hypothesis_margin=hypothesis_margin)
                 if earlier is not None:
                     result.taken.append(info.timing.get("candidate_taken", 0.0))
                 result.ms.append(info.ms)
@@ -150,12 +155,12 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
 
 
 def specs_signature(specs, earlier: Optional[torch.Tensor] = None, earlier_at_priors: bool = False,
-                    earlier_margin: Optional[float] = None) -> str:
+                    earlier_margin: Optional[float] = None, hypothesis_margin: Optional[float] = None) -> str:
     """An exact fingerprint of what a pass depends on besides the data: the list of ``PriorSpec`` (every field,
     arrays by their bytes) and, with ``[loop] keep_better_earlier``, the earlier poses it may keep and where.
     Two iterations with the same signature track with the same modalities and candidates at every frame, and
     tracking is deterministic, so the second can reuse the first one's pass. No priors and no earlier poses =
-    the initial step's signature."""
+    the initial step's signature (``hypothesis_margin`` acts only where priors do)."""
     import hashlib
 
     h = hashlib.sha256()
@@ -167,6 +172,8 @@ def specs_signature(specs, earlier: Optional[torch.Tensor] = None, earlier_at_pr
     if earlier is not None:
         h.update(f"earlier:{bool(earlier_at_priors)}:{earlier_margin!r}".encode())
         h.update(np.ascontiguousarray(earlier.detach().double().numpy()).tobytes())
+    if specs and hypothesis_margin is not None:
+        h.update(f"hypotheses:{hypothesis_margin!r}".encode())
     return h.hexdigest()
 
 
@@ -303,7 +310,8 @@ def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iterati
     offers the same passes up to that iteration: min(iteration, N) equal) and as many torch threads (another
     count changes the order of floating-point sums, and a re-track amplifies that: demo-sized seed 7 at sigma 40,
     iteration 3 39.4 mm with one thread, 56.8 with two). ``[allocation]`` and ``[confidence]`` may differ: they
-    act only through the priors, which ``check_same_priors`` compares."""
+    act only through the priors, which ``check_same_priors`` compares; ``[loop] hypothesis_margin`` off equals a
+    config without it."""
     import json
 
     from torchtrack.core import InputError
@@ -320,9 +328,10 @@ def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iterati
     def passes(c):
         return min(iteration, int(c.get("loop", {}).get("earlier_passes", 1)))
 
-    def rest(c):
-        return {**{k: v for k, v in c.items() if k not in ("allocation", "confidence")},
-                "loop": {k: v for k, v in c.get("loop", {}).items() if k != "earlier_passes"}}
+    def rest(c):                # hypothesis_margin off (negative) = a run from before the key existed
+        loop = {k: v for k, v in c.get("loop", {}).items()
+                if k != "earlier_passes" and not (k == "hypothesis_margin" and not v >= 0)}
+        return {**{k: v for k, v in c.items() if k not in ("allocation", "confidence")}, "loop": loop}
 
     if cfg.get("track") != track_cfg:
         raise InputError(str(path), "config.track", "differs from this run's: its passes cannot be reused")
@@ -413,7 +422,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     doc = {"dataset": str(Path(dataset_dir).resolve()), "iterations": [],
            "timing": {"threads": threads, "iterations": []},
            "config": {"track": track_cfg, "retrieval": retrieval_cfg, "priors": prior_cfg}}
-    keep_earlier, earlier_at_priors, earlier_margin, earlier_passes = _loop_options(prior_cfg)
+    keep_earlier, earlier_at_priors, earlier_margin, earlier_passes, hypothesis_margin = _loop_options(prior_cfg)
     if initial_upto:
         check_same_pass_config(Path(initial) / "metrics.json", track_cfg, prior_cfg, initial_upto, threads)
     previous, history = None, []          # history: the poses of every pass so far, oldest first
@@ -433,7 +442,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
             earlier = None
             if k > 0 and keep_earlier:            # (K, T, P): the last earlier_passes passes, newest first
                 earlier = torch.stack(history[::-1][:earlier_passes])
-            sig = specs_signature(specs, earlier, earlier_at_priors, earlier_margin)
+            sig = specs_signature(specs, earlier, earlier_at_priors, earlier_margin, hypothesis_margin)
             if 0 < k <= initial_upto:
                 src = Path(initial) / f"iter{k}"
                 try:
@@ -457,7 +466,8 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                 try:
                     res = track_pass(view, rig, configs, specs=specs, prior_cfg=prior_cfg, gt_markers=gt_markers,
                                      board=board, progress=progress, desc=f"iter {k}", earlier=earlier,
-                                     earlier_at_priors=earlier_at_priors, earlier_margin=earlier_margin)
+                                     earlier_at_priors=earlier_at_priors, earlier_margin=earlier_margin,
+                                     hypothesis_margin=hypothesis_margin)
                 finally:
                     board.close()
             passes.setdefault(sig, (k, res))
@@ -501,25 +511,27 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     return doc
 
 
-def _loop_options(prior_cfg: dict) -> tuple[bool, bool, Optional[float], int]:
-    """(keep_better_earlier, earlier_at_prior_frames, image_margin or None, earlier_passes) of configs/priors.toml's
-    ``[loop]`` (a missing key is off, a negative image_margin too, earlier_passes defaults to 1; an unknown key is
-    an error)."""
+def _loop_options(prior_cfg: dict) -> tuple[bool, bool, Optional[float], int, Optional[float]]:
+    """(keep_better_earlier, earlier_at_prior_frames, image_margin or None, earlier_passes, hypothesis_margin or
+    None) of configs/priors.toml's ``[loop]`` (a missing key is off, a negative margin too, earlier_passes
+    defaults to 1; an unknown key is an error)."""
     from torchtrack.core import InputError
 
-    keys = ("keep_better_earlier", "earlier_at_prior_frames", "image_margin", "earlier_passes")
+    keys = ("keep_better_earlier", "earlier_at_prior_frames", "image_margin", "earlier_passes", "hypothesis_margin")
     loop = dict(prior_cfg.get("loop", {}))
     unknown = sorted(set(loop) - set(keys))
     if unknown:
         raise InputError("configs/priors.toml", "loop", f"unknown keys {unknown}; expected some of {sorted(keys)}")
-    margin = loop.get("image_margin", -1.0)
-    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or margin != margin:
-        raise InputError("configs/priors.toml", "loop.image_margin", f"expected a number, got {margin!r}")
+    margins = []
+    for key in ("image_margin", "hypothesis_margin"):
+        m = loop.get(key, -1.0)
+        if isinstance(m, bool) or not isinstance(m, (int, float)) or m != m:
+            raise InputError("configs/priors.toml", f"loop.{key}", f"expected a number, got {m!r}")
+        margins.append(float(m) if m >= 0 else None)
     n = loop.get("earlier_passes", 1)
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise InputError("configs/priors.toml", "loop.earlier_passes", f"expected an integer >= 1, got {n!r}")
-    return (bool(loop.get(keys[0], False)), bool(loop.get(keys[1], False)),
-            float(margin) if margin >= 0 else None, n)
+    return bool(loop.get(keys[0], False)), bool(loop.get(keys[1], False)), margins[0], n, margins[1]
 
 
 class _FirstFrames:

@@ -120,6 +120,50 @@ def _above_floor(rig: Rig, pose: torch.Tensor) -> torch.Tensor:
     return pose
 
 
+def ground_contacts(rig: Rig, pose: torch.Tensor, fps: float, max_speed: float = 0.5,
+                    smooth_s: float = 0.03) -> torch.Tensor:
+    """Lower the root so that the rendered subject's planted foot stays on the floor (T, P) -> (T, P).
+
+    Motion capture driven through another body floats: the clips' floor is normalised once per clip with the
+    nominal rig, a subject with 3 % shorter legs then hovers by that much, and the jog's smaller amplitudes
+    lift its stance foot while it is planted (S4-synth v1, seed 0: the lowest sole point 9-30 mm above the floor
+    while walking, 23-91 mm while jogging; benchmark.md's actor walks on the floor, and the foot-on-ground
+    prior, Eq. 8, assumes so). A foot is *planted* at frames where its sole centre moves horizontally at most
+    ``max_speed`` m/s; the root offset is the height of the lowest sole point of the lowest planted foot there,
+    linearly interpolated across frames with no planted foot (a jog's flight keeps its height above the stances
+    on either side), Gaussian-smoothed over ``smooth_s`` and subtracted from root z. Joint angles and the floor
+    path are unchanged; a frame the smoothing would push into the floor is lifted out of it."""
+    pose = pose.clone()
+    T = pose.shape[0]
+    heights, planted = [], []
+    for side in ("left", "right"):
+        li, loc = rig.sole_points(side)
+        X = rig.bound_points(pose.float(), li, loc).double()                        # (T, S, 3)
+        centre = X[..., :2].mean(1)                                                  # (T, 2)
+        v = torch.zeros(T, dtype=torch.float64)
+        if T > 1:
+            d = (centre[1:] - centre[:-1]).norm(dim=-1) * fps                        # (T-1,) m/s
+            v[1:-1] = 0.5 * (d[1:] + d[:-1])
+            v[0], v[-1] = d[0], d[-1]
+        heights.append(X[..., 2].min(-1).values)
+        planted.append(v <= max_speed)
+    h = torch.stack(heights)                                                         # (2, T)
+    h = torch.where(torch.stack(planted), h, torch.full_like(h, float("inf"))).min(0).values
+    valid = torch.isfinite(h)
+    if not bool(valid.any()):
+        return _above_floor(rig, pose)
+    t = np.arange(T, dtype=np.float64)
+    offset = torch.from_numpy(np.interp(t, t[valid.numpy()], h[valid].numpy()))
+    sig = smooth_s * fps
+    if sig > 0:
+        r = max(1, int(math.ceil(3 * sig)))
+        k = torch.exp(-0.5 * (torch.arange(-r, r + 1, dtype=torch.float64) / sig) ** 2)
+        offset = torch.nn.functional.conv1d(torch.nn.functional.pad(offset[None, None], (r, r), mode="replicate"),
+                                            (k / k.sum())[None, None])[0, 0]
+    pose[:, TZ] -= offset.to(pose.dtype)
+    return _above_floor(rig, pose)
+
+
 def _on_ground(rig: Rig, pose: torch.Tensor, side: str | None = None) -> torch.Tensor:
     """Shift root z so the lowest sole point (of ``side``, or of both feet) is at z = 0, per frame (T, P)."""
     pose = pose.clone()
@@ -241,7 +285,10 @@ def build_s4_motion(cfg: dict, rig: Rig, rng: np.random.Generator) -> tuple[Moti
         labels += ["balance"] * stop
     if not pieces:
         raise InputError("--segments", cfg["segments"], "no walking or jogging segment to build on")
-    loco = Motion(pose=_above_floor(rig, torch.cat(pieces)), fps=fps, param_names=names)
+    loco = torch.cat(pieces)
+    if path.get("ground_contacts", False):     # off = S4-synth v1 (the subject hovers; ground_contacts above)
+        loco = ground_contacts(rig, loco, fps, float(path.get("contact_speed", 0.5)))
+    loco = Motion(pose=_above_floor(rig, loco), fps=fps, param_names=names)
     loco = bend_onto_ellipse(loco, float(path["semi_major"]), float(path["semi_minor"]))
     pose = loco.pose
     if n_bal - stop > 0:

@@ -37,6 +37,24 @@ from torchtrack.tracking.solver import evaluate_modalities, levenberg_marquardt,
 LEG_HYPOTHESES = ("uncrossed", "mirror_left", "mirror_right")
 
 
+def choose_hypothesis(score: torch.Tensor, score_alt: torch.Tensor, prior: Optional[torch.Tensor] = None,
+                      prior_alt: Optional[torch.Tensor] = None, margin: Optional[float] = None) -> torch.Tensor:
+    """(B,) bool: True where the alternative hypothesis replaces the current one.
+
+    By the image alone, s_alt > s (``RegionModality.image_score``, higher = better). With the costs (B,) of the
+    other modalities (the priors) at both and a ``margin`` ≥ 0: where the images are ambiguous,
+    |s_alt − s| ≤ margin·max(|s|, |s_alt|), the lower prior cost decides, and a tie (e.g. no prior row active)
+    falls back on the images; beyond the margin the images decide. A prior may decide where the images cannot
+    tell two leg configurations apart (Baak et al. 2009, Sect. 4), not overrule them.
+    """
+    better = score_alt > score
+    if margin is None or prior is None or prior_alt is None:
+        return better
+    ambiguous = (score_alt - score).abs() <= float(margin) * torch.maximum(score.abs(), score_alt.abs())
+    tie = (prior_alt - prior).abs() <= 1e-9 * torch.maximum(prior.abs(), prior_alt.abs()) + 1e-12
+    return torch.where(ambiguous & ~tie, prior_alt < prior, better)
+
+
 @dataclass
 class TrackerConfig:
     """Schedule and solver settings (``[tracker]`` in configs/track.toml).
@@ -174,18 +192,33 @@ class Tracker:
             return uncrossed_legs(self.rig, pose, self.lower, self.upper)
         return mirrored_leg(self.rig, pose, kind.split("_")[1], self.lower, self.upper)
 
-    def try_leg_hypotheses(self, pose: torch.Tensor) -> tuple[torch.Tensor, float]:
+    def try_leg_hypotheses(self, pose: torch.Tensor, prior_margin: Optional[float] = None
+                           ) -> tuple[torch.Tensor, float]:
         """Track each configured leg hypothesis of ``pose`` (B, P) on the current images and keep, per problem,
-        the best by ``RegionModality.image_score``. Returns the pose and the fraction of problems that
-        switched."""
+        the better one, each against the pose the ones before it left (``choose_hypothesis``): by
+        ``RegionModality.image_score``, or, with ``prior_margin`` (≥ 0) and other modalities present (the priors
+        active at this frame), by their summed cost where the two image scores lie within that fraction of each
+        other (``[loop] hypothesis_margin``). Returns the pose and the fraction of problems that switched."""
         best, score = pose, self.region.image_score(pose)
+        others = [m for m in self.modalities if m is not self.region] if prior_margin is not None else []
+        prior = self.modality_cost(others, best) if others else None
         for kind in self.cfg.leg_hypotheses:
             alt, _ = self.solve(self.leg_hypothesis(kind, pose))
             s = self.region.image_score(alt)
-            better = s > score
+            p_alt = self.modality_cost(others, alt) if others else None
+            better = choose_hypothesis(score, s, prior, p_alt, prior_margin)
             best = torch.where(better[:, None], alt, best)
             score = torch.where(better, s, score)
+            if others:
+                prior = torch.where(better, p_alt, prior)
         return best, float((best != pose).any(1).float().mean())
+
+    @staticmethod
+    def modality_cost(modalities, pose: torch.Tensor) -> torch.Tensor:
+        """(B,) float64: Σ over ``modalities`` of their robust cost at ``pose`` (B, P) (what the solver
+        minimises, weights included)."""
+        total, _ = robust_cost(evaluate_modalities(modalities, pose.double(), with_jacobian=False), modalities)
+        return total
 
     def predict(self) -> torch.Tensor:
         """Constant-velocity prediction (B, P) from the last two poses."""
@@ -226,14 +259,16 @@ class Tracker:
         return torch.where(better[:, None], cand, pose), better
 
     def step(self, images: torch.Tensor, candidates: Optional[torch.Tensor] = None,
-             margin: Optional[float] = None, dominance: bool = True) -> tuple[torch.Tensor, FrameInfo]:
+             margin: Optional[float] = None, dominance: bool = True, hypothesis_margin: Optional[float] = None
+             ) -> tuple[torch.Tensor, FrameInfo]:
         """Track the next frame from its images (B, C, H, W, 3) uint8; returns the pose (B, P) and a FrameInfo.
 
         ``candidates`` (B, P) or (K, B, P), optional: poses of this frame from elsewhere (the loop passes the
         earlier iterations' poses, ``pipeline.track_pass``); each replaces the tracked pose where it is better on
         the images and no worse on every other modality (``dominance``), or better on the images by more than
         ``margin`` (``keep_better``; FrameInfo.timing["candidate_taken"]). K candidates are offered in turn, each
-        against the pose the ones before it left."""
+        against the pose the ones before it left. ``hypothesis_margin``: the leg hypotheses' ``prior_margin``
+        (``try_leg_hypotheses``; None = chosen by the images alone)."""
         t0 = time.perf_counter()
         self.region.set_images(images)
         pose = self.predict()
@@ -244,7 +279,7 @@ class Tracker:
         every = self.cfg.leg_hypothesis_every
         th = time.perf_counter()
         if every > 0 and self.frame % every == 0:
-            pose, switched = self.try_leg_hypotheses(pose)
+            pose, switched = self.try_leg_hypotheses(pose, hypothesis_margin)
             self.switches += switched
         info.timing["hypothesis_ms"] = 1000 * (time.perf_counter() - th)
         if candidates is not None:
