@@ -288,3 +288,58 @@ def test_classification_and_allocation_of_1257_frames_under_a_second(rig, db):
     dt = time.perf_counter() - t0
     assert len(cls.hits) > 10 and any(s.kind == "pose" for s in specs)
     assert dt < 1.0, dt
+
+
+def test_prior_truth_script_tells_a_misplaced_prior_from_a_mistimed_one(rig):
+    """scripts/prior_truth.py scores priors against a known motion: a foot-on-ground prior on the stance foot
+    holds, on the held-up foot it is violated (geometry) but not mistimed (the foot is slow), and a pose prior's
+    target error is its offset from the truth."""
+    import importlib.util
+    from pathlib import Path
+
+    from torchtrack.core import apply_overrides, load_config
+    from torchtrack.priors import HitRef
+    from torchtrack.synth.sequence import build_s4_motion
+
+    spec = importlib.util.spec_from_file_location("prior_truth", Path(__file__).parents[1] / "scripts/prior_truth.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    cfg = apply_overrides(load_config(None, "s4_synth.toml"),
+                          ["segments='walk:40,walk2jog:20,jog:40,balance:260'", "path.ground_contacts=true"])
+    motion, labels = build_s4_motion(cfg, rig, np.random.default_rng(1))
+    truth = motion.pose.double()
+    ankles = rig.points(truth.float(), ["lankle", "rankle"])[..., 2]
+    lifted = ankles - ankles[-260:].min(0).values
+    bal = torch.arange(len(labels)) >= len(labels) - 260
+    def longest_run(mask):                              # (first, last) frame of the longest run of True
+        best, start = (0, -1), None
+        for t, m in enumerate(mask.tolist() + [False]):
+            if m and start is None:
+                start = t
+            elif not m and start is not None:
+                best = max(best, (start, t - 1), key=lambda r: r[1] - r[0])
+                start = None
+        return best
+
+    left_up, right_up = longest_run(bal & (lifted[:, 0] > 0.15)), longest_run(bal & (lifted[:, 1] > 0.15))
+    assert left_up[1] - left_up[0] > 10 and right_up[1] - right_up[0] > 10
+    src = HitRef(0, "walk2StepsL", 0, 10, 0.01)
+    stance = PriorSpec("foot_on_ground", "left", right_up[0] + 2, right_up[1] - 2, 1.0, src)
+    held_up = PriorSpec("foot_on_ground", "left", left_up[0] + 2, left_up[1] - 2, 1.0, src)
+    names = [n for n in rig.param_names if not n.startswith("root_")]
+    joints = np.array([not n.startswith("root_") for n in rig.param_names])
+    a, b = 50, 69
+    pose = PriorSpec("pose", "both", a, b, 1.0, src, target_hit=src, joint_names=tuple(names),
+                     targets=truth[a:b + 1].numpy()[:, joints] + 0.1, reference_frames=np.arange(a, b + 1.0))
+    features = compute_features_from_poses(rig, truth[None].float(), FPS)[0]
+    out = mod.score_iteration(rig, truth, truth.numpy(), [stance, held_up, pose],
+                              load_config(None, "priors.toml")["modalities"], FPS, list(labels), features)
+    fog = out["kinds"]["foot_on_ground"]
+    assert fog["frames"] == (stance.end - stance.start + 1) + (held_up.end - held_up.start + 1)
+    share = (held_up.end - held_up.start + 1) / fog["frames"]
+    # beyond one sigma exactly on the held-up frames (the swaying stance foot tilts a few mm off the floor)
+    assert fog["strongly_violated_fraction"] == pytest.approx(share, abs=0.01)
+    assert fog["violated_fraction"] == pytest.approx(share, abs=0.01)
+    assert fog["mistimed_fraction"] < 0.5 * share                                # ... mostly slow, so not mistimed
+    assert out["kinds"]["pose"]["target_rms_deg"] == pytest.approx(np.degrees(0.1), abs=0.1)
+    assert out["kinds"]["pose"]["replaced_rms_deg"] == 0.0
