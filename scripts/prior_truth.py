@@ -55,11 +55,6 @@ def score_iteration(rig, truth: torch.Tensor, tracked: np.ndarray, specs, modali
         act = active_specs(specs, t)
         sides = {}
         for sp in act:
-            opts = {k: v for k, v in modality_cfg[sp.kind].items()}
-            mod = build_prior_modality(rig, **sp.modality_args(t), previous_pose=truth[t - 1:t], dt=1.0 / fps,
-                                       options=opts)
-            if hasattr(mod, "update_correspondences"):
-                mod.update_correspondences(truth[t:t + 1])
             k = kinds.setdefault(sp.kind, {"frames": 0, "violated": 0, "strong": 0, "mistimed": 0,
                                            "target_sq": 0.0, "tracked_sq": 0.0})
             k["frames"] += 1
@@ -68,6 +63,9 @@ def score_iteration(rig, truth: torch.Tensor, tracked: np.ndarray, specs, modali
                 k["target_sq"] += float(np.mean((target - truth[t].numpy()[joints]) ** 2))
                 k["tracked_sq"] += float(np.mean((tracked[t][joints] - truth[t].numpy()[joints]) ** 2))
                 continue
+            mod = build_prior_modality(rig, **sp.modality_args(t), previous_pose=truth[t - 1:t], dt=1.0 / fps,
+                                       options=modality_cfg[sp.kind])
+            mod.update_correspondences(truth[t:t + 1])
             r = mod.residuals(truth[t:t + 1], with_jacobian=False).r.abs().max().item()
             bad, strong = r > VIOLATED, r > STRONG
             k["violated"] += int(bad)

@@ -132,7 +132,8 @@ def ground_contacts(rig: Rig, pose: torch.Tensor, fps: float, max_speed: float =
     ``max_speed`` m/s; the root offset is the height of the lowest sole point of the lowest planted foot there,
     linearly interpolated across frames with no planted foot (a jog's flight keeps its height above the stances
     on either side), Gaussian-smoothed over ``smooth_s`` and subtracted from root z. Joint angles and the floor
-    path are unchanged; a frame the smoothing would push into the floor is lifted out of it."""
+    path are unchanged. The smoothing can push a frame a little into the floor: ``build_s4_motion`` lifts it
+    out (``_above_floor``), as it does for every locomotion frame."""
     pose = pose.clone()
     T = pose.shape[0]
     heights, planted = [], []
@@ -151,7 +152,7 @@ def ground_contacts(rig: Rig, pose: torch.Tensor, fps: float, max_speed: float =
     h = torch.where(torch.stack(planted), h, torch.full_like(h, float("inf"))).min(0).values
     valid = torch.isfinite(h)
     if not bool(valid.any()):
-        return _above_floor(rig, pose)
+        return pose
     t = np.arange(T, dtype=np.float64)
     offset = torch.from_numpy(np.interp(t, t[valid.numpy()], h[valid].numpy()))
     sig = smooth_s * fps
@@ -161,7 +162,7 @@ def ground_contacts(rig: Rig, pose: torch.Tensor, fps: float, max_speed: float =
         offset = torch.nn.functional.conv1d(torch.nn.functional.pad(offset[None, None], (r, r), mode="replicate"),
                                             (k / k.sum())[None, None])[0, 0]
     pose[:, TZ] -= offset.to(pose.dtype)
-    return _above_floor(rig, pose)
+    return pose
 
 
 def _on_ground(rig: Rig, pose: torch.Tensor, side: str | None = None) -> torch.Tensor:
