@@ -105,14 +105,25 @@ def score_iteration(rig, truth: torch.Tensor, tracked: np.ndarray, specs, modali
     return {"kinds": out, "foot_conflict_frames": dict(conflicts), "worst_specs": examples}
 
 
+def _overlay(base: dict, top: dict) -> dict:
+    """``base`` with ``top``'s values put over it, table by table."""
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _overlay(base[k], v) if isinstance(v, dict) and isinstance(base.get(k), dict) else v
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("dataset")
     ap.add_argument("runs", nargs="+")
     ap.add_argument("--out", required=True, help="JSON file to write")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override the runs' priors config, e.g. modalities.foot_on_ground.contact_band=0.02 "
+                         "(score the same priors as another modality would enforce them)")
     args = ap.parse_args(argv)
 
-    from torchtrack.core import InputError, atomic_write_json, load_config
+    from torchtrack.core import InputError, apply_overrides, atomic_write_json, load_config
     from torchtrack.data import load_groundtruth
     from torchtrack.priors import load_priors
     from torchtrack.retrieval.features import compute_features_from_poses
@@ -130,11 +141,13 @@ def main(argv=None) -> int:
     fps = float(gt.fps)
     features = compute_features_from_poses(rig, truth[None].float(), fps)[0]          # (41, T) the truth's own
     result = {"dataset": str(Path(args.dataset).resolve()), "violated_above": VIOLATED, "strong_above": STRONG,
-              "runs": {}}
+              "overrides": args.set, "runs": {}}
     for run in args.runs:
         run = Path(run)
         metrics = json.loads((run / "metrics.json").read_text())
-        cfg = metrics.get("config", {}).get("priors") or load_config(None, "priors.toml")
+        # the run's config over today's defaults (a key newer than the run is at its default, i.e. off)
+        cfg = apply_overrides(_overlay(load_config(None, "priors.toml"), metrics.get("config", {}).get("priors", {})),
+                              args.set)
         rows = {}
         k = 1
         while (run / f"iter{k}" / "priors.json").is_file():

@@ -343,3 +343,9 @@ def test_prior_truth_script_tells_a_misplaced_prior_from_a_mistimed_one(rig):
     assert fog["mistimed_fraction"] < 0.5 * share                                # ... mostly slow, so not mistimed
     assert out["kinds"]["pose"]["target_rms_deg"] == pytest.approx(np.degrees(0.1), abs=0.1)
     assert out["kinds"]["pose"]["replaced_rms_deg"] == 0.0
+    # the contact model (only the lowest sole point pushed down) still finds the held-up foot, and only it
+    band = apply_overrides(load_config(None, "priors.toml"), ["modalities.foot_on_ground.contact_band=0.0"])
+    fog = mod.score_iteration(rig, truth, truth.numpy(), [stance, held_up], band["modalities"], FPS, list(labels),
+                              features)["kinds"]["foot_on_ground"]
+    assert fog["strongly_violated_fraction"] == pytest.approx(share, abs=0.01)
+    assert fog["violated_fraction"] == pytest.approx(share, abs=0.01)

@@ -92,6 +92,48 @@ def test_foot_on_ground_is_exactly_zero_within_tolerance(rig):
         FootOnGroundModality(rig, "right").residuals(pose)
 
 
+def heel_off(rig, lift=0.0):
+    """Right foot rolled over its toe (ankle -0.3 rad): toe row at z = lift, middle row 2.3 cm and heel row
+    4.6 cm above it."""
+    return pose_with(rig, root_tz=0.8814 + 0.0343 + lift, right_ankle_z=-0.3)
+
+
+def test_foot_on_ground_contact_band_leaves_a_rolling_foot_alone(rig):
+    pose = heel_off(rig)
+    paper = FootOnGroundModality(rig, "right", pose=pose)
+    band = FootOnGroundModality(rig, "right", contact_band=0.02, pose=pose)
+    assert band.contact[0].tolist() == [False, False, False, False, True, True]
+    blk = band.residuals(pose)                  # zero; only the toe row's x, y rows resist sliding
+    assert torch.count_nonzero(blk.r) == 0 and torch.count_nonzero(blk.J[:, 2::3]) == 0
+    assert torch.count_nonzero(blk.J[:, :12]) == 0
+    assert torch.count_nonzero(paper.residuals(pose).r) == 4       # Eq. 8 pushes the heel and middle rows down
+    flat, _ = solve_alternating(pose, [paper], correspondence_iters=4, update_iters=10, tikhonov=1e-4)
+    assert paper.sole_positions(flat)[..., 2].max() < 0.006         # ... and flattens the foot
+    kept, _ = solve_alternating(pose, [band], correspondence_iters=4, update_iters=10, tikhonov=1e-4)
+    torch.testing.assert_close(kept, pose)
+
+
+def test_foot_on_ground_contact_band_puts_a_hovering_toe_down_and_keeps_the_roll(rig):
+    pose0 = heel_off(rig, lift=0.03)
+    mod = FootOnGroundModality(rig, "right", contact_band=0.02, tolerance=0.0, pose=pose0)
+    check_jacobian(mod, pose0)
+    pose, _ = solve_alternating(pose0, [mod], correspondence_iters=4, update_iters=10, tikhonov=1e-4)
+    z = mod.sole_positions(pose)[0, :, 2]
+    assert z[4:].abs().max() < 2e-3, z                               # toe row on the floor
+    assert (z[:2] > 0.04).all() and (z[2:4] > 0.018).all(), z       # heel still up: the foot still rolls
+
+
+def test_foot_on_ground_contact_band_lifts_other_points_only_out_of_the_floor(rig):
+    pose = heel_off(rig, lift=-0.05)                  # toe 5 cm, middle row 2.7 cm, heel 0.4 cm below the floor
+    mod = FootOnGroundModality(rig, "right", contact_band=0.01, pose=pose)
+    blk = check_jacobian(mod, pose)
+    r = blk.r.reshape(6, 3)
+    assert (r[2:4, :2] == 0).all() and (r[2:4, 2] < 0).all()        # middle row: z hinge only, no x, y rows
+    assert (r[:2, 2] == 0).all() and (r[4:, 2] < r[2:4, 2]).all()   # heel within tolerance; toe pushed most
+    with pytest.raises(ValueError, match="contact_band"):
+        FootOnGroundModality(rig, "right", contact_band=float("nan"))
+
+
 # ---------------------------------------------------------------------------------------------------------
 # hand / foot moves to front
 

@@ -311,7 +311,7 @@ def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iterati
     count changes the order of floating-point sums, and a re-track amplifies that: demo-sized seed 7 at sigma 40,
     iteration 3 39.4 mm with one thread, 56.8 with two). ``[allocation]`` and ``[confidence]`` may differ: they
     act only through the priors, which ``check_same_priors`` compares; ``[loop] hypothesis_margin`` off equals a
-    config without it."""
+    config without it, and so does ``[modalities.foot_on_ground] contact_band``."""
     import json
 
     from torchtrack.core import InputError
@@ -328,10 +328,13 @@ def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iterati
     def passes(c):
         return min(iteration, int(c.get("loop", {}).get("earlier_passes", 1)))
 
-    def rest(c):                # hypothesis_margin off (negative) = a run from before the key existed
+    def rest(c):                # a key at its "off" value (negative) = a run from before the key existed
         loop = {k: v for k, v in c.get("loop", {}).items()
                 if k != "earlier_passes" and not (k == "hypothesis_margin" and not v >= 0)}
-        return {**{k: v for k, v in c.items() if k not in ("allocation", "confidence")}, "loop": loop}
+        mods = {kind: {k: v for k, v in o.items() if not (k == "contact_band" and not v >= 0)}
+                for kind, o in c.get("modalities", {}).items()}
+        return {**{k: v for k, v in c.items() if k not in ("allocation", "confidence")}, "loop": loop,
+                "modalities": mods}
 
     if cfg.get("track") != track_cfg:
         raise InputError(str(path), "config.track", "differs from this run's: its passes cannot be reused")

@@ -13,7 +13,8 @@ are zero there too), so a satisfied prior does not pull at all.
   r_s = (y_s(χ) − z_s)/σ, 3 rows per point (group 3). z_s = (x_s, y_s, g) is taken at the linearisation point
   in ``update_correspondences`` and held fixed during one solver run (so the x, y rows are zero there and only
   resist sliding). A sole point within ``tolerance`` of the ground counts as on it: the z row is the dead-zone
-  residual sign(h)·max(0, |h| − tol) of its height h above the ground plane.
+  residual sign(h)·max(0, |h| − tol) of its height h above the ground plane. With ``contact_band`` ≥ 0 (ours)
+  only the sole points near the foot's lowest one are pushed down; the rest may only not sink below the ground.
 - ``MovesToFrontModality`` (F1/2, F40/41 as soft constraints): the displacement, since the previous frame, of a
   limb point q (wrist or ankle) relative to the torso point p = lhip along the torso's forward normal n,
   d(χ) = ⟨n, (q(χ) − p(χ)) − (q⁻ − p⁻)⟩, with n = unit((neck⁻ − lhip⁻) × (rhip⁻ − lhip⁻)) and q⁻, p⁻, neck⁻, ...
@@ -63,6 +64,11 @@ class FootOnGroundModality(Modality):
         side: "left" | "right".
         sigma: tolerance in metres that one unit of residual stands for.
         tolerance: dead zone in metres: a sole point at height |h| ≤ tolerance is on the ground.
+        contact_band: negative (default) = every sole point is pushed onto the ground, as in Eq. 8. ≥ 0 (ours,
+            a contact model): only the sole points within this height (m) of the foot's lowest one at the
+            linearisation point are (the *contact* points: all of a flat foot, the toe row at heel-off, the heel
+            row at toe-on); the others only may not go below the ground (hinge min(0, h + tolerance)) and have no
+            x, y rows, so a foot rolling over its toe or heel is not flattened.
         ground: height of the ground plane (world z up).
         pose: optional (B, P) linearisation point at which to take the projections z_s right away.
         (name, weight, loss, loss_scale): see ``Modality``.
@@ -71,15 +77,18 @@ class FootOnGroundModality(Modality):
     """
 
     def __init__(self, rig, side: str, *, sigma: float = 0.02, tolerance: float = 0.005, ground: float = 0.0,
-                 pose: Optional[torch.Tensor] = None, name: str = "", weight: float | torch.Tensor = 1.0,
-                 loss: str = "l2", loss_scale: float = 1.0):
+                 contact_band: float = -1.0, pose: Optional[torch.Tensor] = None, name: str = "",
+                 weight: float | torch.Tensor = 1.0, loss: str = "l2", loss_scale: float = 1.0):
         super().__init__(name or f"foot_on_ground_{side}", weight, loss, loss_scale)
         self.rig, self.side = rig, _check_side(side, "FootOnGroundModality")
-        if not sigma > 0 or tolerance < 0:
-            raise ValueError(f"{self.name}: need sigma > 0 and tolerance >= 0, got {sigma}, {tolerance}")
+        if not sigma > 0 or not tolerance >= 0 or not math.isfinite(float(contact_band)):
+            raise ValueError(f"{self.name}: need sigma > 0, tolerance >= 0 and a finite contact_band, got "
+                             f"{sigma}, {tolerance}, {contact_band}")
         self.sigma, self.tolerance, self.ground = float(sigma), float(tolerance), float(ground)
+        self.contact_band = float(contact_band)
         self.link_idx, self.local = rig.sole_points(side)            # (S,), (S, 3)
         self.projection: Optional[torch.Tensor] = None               # z_s (B, S, 3)
+        self.contact: Optional[torch.Tensor] = None                  # (B, S) bool: pushed onto the ground
         if pose is not None:
             self.update_correspondences(pose)
 
@@ -88,8 +97,13 @@ class FootOnGroundModality(Modality):
         return self.rig.bound_points(pose, self.link_idx, self.local.to(pose.dtype))
 
     def update_correspondences(self, pose: torch.Tensor) -> None:
-        """z_s = ground projection of y_s at ``pose`` (B, P), fixed until the next call."""
+        """z_s = ground projection of y_s at ``pose`` (B, P), and the contact points, fixed until the next call."""
         z = self.sole_positions(pose).detach().clone()
+        h = z[..., 2] - self.ground                                  # (B, S)
+        if self.contact_band < 0:
+            self.contact = torch.ones_like(h, dtype=torch.bool)
+        else:
+            self.contact = h <= h.min(dim=-1, keepdim=True).values + self.contact_band
         z[..., 2] = self.ground
         self.projection = z
 
@@ -101,13 +115,17 @@ class FootOnGroundModality(Modality):
             X, J = self.rig.jacobian(pose, self.link_idx, self.local.to(pose.dtype))  # (B,S,3), (B,S,3,P)
         else:
             X, J = self.sole_positions(pose), None
+        contact = self.contact.expand(B, -1)                                         # (B, S)
         r = X - self.projection.to(pose.dtype).expand(B, -1, -1)                   # (B, S, 3)
         h = r[..., 2]
-        inside = h.abs() <= self.tolerance
-        r = torch.cat([r[..., :2], (h - self.tolerance * h.sign()).masked_fill(inside, 0.0)[..., None]], -1)
+        # contact points: dead zone |h| <= tol; the others: only below the ground, h < -tol
+        idle = (h.abs() <= self.tolerance) | (~contact & (h >= -self.tolerance))
+        r = torch.cat([r[..., :2].masked_fill(~contact[..., None], 0.0),
+                       (h - self.tolerance * h.sign()).masked_fill(idle, 0.0)[..., None]], -1)
         if J is not None:
             J = J.clone()
-            J[..., 2, :] = J[..., 2, :].masked_fill(inside[..., None], 0.0)
+            J[..., :2, :] = J[..., :2, :].masked_fill(~contact[..., None, None], 0.0)
+            J[..., 2, :] = J[..., 2, :].masked_fill(idle[..., None], 0.0)
             J = J.reshape(B, -1, J.shape[-1]) / self.sigma
         return Residuals(r=r.reshape(B, -1) / self.sigma, J=J, name=self.name, group=3)
 
