@@ -85,7 +85,7 @@ def test_ground_contacts_keep_the_planted_foot_on_the_floor():
     from torchtrack.synth.sequence import _lowest_sole
 
     rig = Rig.load().with_proportions({"left_hip": 0.972, "left_knee": 0.971, "right_hip": 0.99})
-    v1, labels = build_s4_motion(small_cfg(), rig, np.random.default_rng(1))
+    v1, labels = build_s4_motion(small_cfg(**{"path.ground_contacts": "false"}), rig, np.random.default_rng(1))
     v2, _ = build_s4_motion(small_cfg(**{"path.ground_contacts": "true"}), rig, np.random.default_rng(1))
     labels = np.array(labels)
     walk, jog = torch.from_numpy(labels == "walk"), torch.from_numpy(labels == "jog")
