@@ -416,12 +416,14 @@ def test_pass_config_keys_at_their_off_value_equal_a_config_without_them(tmp_pat
     """A run from before ``[loop] hypothesis_margin`` / ``[modalities.foot_on_ground] contact_band`` existed
     tracked as these keys do when off (negative), so its passes may be reused; on, they may not."""
     from torchtrack.pipeline import check_same_pass_config
-    track, priors = load_config(None, "track.toml"), load_config(None, "priors.toml")
+    track = load_config(None, "track.toml")
+    priors = apply_overrides(load_config(None, "priors.toml"),
+                             ["modalities.foot_on_ground.contact_band=-1.0", "loop.hypothesis_margin=-1.0"])
     old = json.loads(json.dumps(priors))
     del old["loop"]["hypothesis_margin"], old["modalities"]["foot_on_ground"]["contact_band"]
     path = tmp_path / "metrics.json"
     path.write_text(json.dumps({"config": {"track": track, "priors": old}, "timing": {"threads": 1}}))
     check_same_pass_config(path, track, priors, 3, threads=1)
-    for on in ("modalities.foot_on_ground.contact_band=0.02", "loop.hypothesis_margin=0.1"):
+    for on in ("modalities.foot_on_ground.contact_band=0.0", "loop.hypothesis_margin=0.1"):
         with pytest.raises(ValueError, match="config.priors"):
             check_same_pass_config(path, track, apply_overrides(priors, [on]), 3, threads=1)
