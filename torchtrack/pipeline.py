@@ -304,14 +304,19 @@ def load_pass(it_dir: Path, rig, gt_markers: Optional[torch.Tensor] = None, stop
                       taken=[] if kept is None else kept[1:].tolist())
 
 
+# configs/priors.toml keys added after runs that may still be reused, each off when negative (as those runs tracked)
+OFF_WHEN_NEGATIVE = (("loop", "hypothesis_margin"), ("modalities", "foot_on_ground", "contact_band"))
+
+
 def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iteration: int, threads: int = 1) -> None:
     """Raise an InputError unless the run whose metrics.json is ``path`` tracked its iterations 1..``iteration``
     with this tracker configuration, these priors/loop settings (``[loop] earlier_passes`` may differ where it
     offers the same passes up to that iteration: min(iteration, N) equal) and as many torch threads (another
     count changes the order of floating-point sums, and a re-track amplifies that: demo-sized seed 7 at sigma 40,
     iteration 3 39.4 mm with one thread, 56.8 with two). ``[allocation]`` and ``[confidence]`` may differ: they
-    act only through the priors, which ``check_same_priors`` compares; ``[loop] hypothesis_margin`` off equals a
-    config without it, and so does ``[modalities.foot_on_ground] contact_band``."""
+    act only through the priors, which ``check_same_priors`` compares; a key of ``OFF_WHEN_NEGATIVE`` that is off
+    (negative) equals a config from before the key existed."""
+    import copy
     import json
 
     from torchtrack.core import InputError
@@ -328,13 +333,16 @@ def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iterati
     def passes(c):
         return min(iteration, int(c.get("loop", {}).get("earlier_passes", 1)))
 
-    def rest(c):                # a key at its "off" value (negative) = a run from before the key existed
-        loop = {k: v for k, v in c.get("loop", {}).items()
-                if k != "earlier_passes" and not (k == "hypothesis_margin" and not v >= 0)}
-        mods = {kind: {k: v for k, v in o.items() if not (k == "contact_band" and not v >= 0)}
-                for kind, o in c.get("modalities", {}).items()}
-        return {**{k: v for k, v in c.items() if k not in ("allocation", "confidence")}, "loop": loop,
-                "modalities": mods}
+    def rest(c):                # without [allocation], [confidence], earlier_passes and the keys that are off
+        c = copy.deepcopy({k: v for k, v in c.items() if k not in ("allocation", "confidence")})
+        c.get("loop", {}).pop("earlier_passes", None)
+        for *sections, key in OFF_WHEN_NEGATIVE:
+            node = c
+            for sec in sections:
+                node = node.get(sec, {})
+            if key in node and not node[key] >= 0:
+                del node[key]
+        return c
 
     if cfg.get("track") != track_cfg:
         raise InputError(str(path), "config.track", "differs from this run's: its passes cannot be reused")
