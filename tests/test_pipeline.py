@@ -427,3 +427,20 @@ def test_pass_config_keys_at_their_off_value_equal_a_config_without_them(tmp_pat
     for on in ("modalities.foot_on_ground.contact_band=0.0", "loop.hypothesis_margin=0.1"):
         with pytest.raises(ValueError, match="config.priors"):
             check_same_pass_config(path, track, apply_overrides(priors, [on]), 3, threads=1)
+
+
+def test_tracker_floor_keys_off_equal_a_config_without_them(tmp_path):
+    """A run from before the floor modality's [tracker] keys existed tracked as floor_weight = 0 does; with the
+    floor on, its passes may not be reused."""
+    from torchtrack.pipeline import check_same_pass_config
+    track = apply_overrides(load_config(None, "track.toml"), ["tracker.floor_weight=0.0"])
+    priors = load_config(None, "priors.toml")
+    old = json.loads(json.dumps(track))
+    for key in ("floor_weight", "floor_sigma", "floor_max_height", "floor_tolerance", "floor_height"):
+        del old["tracker"][key]
+    path = tmp_path / "metrics.json"
+    path.write_text(json.dumps({"config": {"track": old, "priors": priors}, "timing": {"threads": 1}}))
+    check_same_pass_config(path, track, priors, 3, threads=1)
+    for on in ("tracker.floor_weight=5.0", "tracker.leg_hypothesis_every=3"):
+        with pytest.raises(ValueError, match="config.track"):
+            check_same_pass_config(path, apply_overrides(track, [on]), priors, 3, threads=1)

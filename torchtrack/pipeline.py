@@ -306,6 +306,22 @@ def load_pass(it_dir: Path, rig, gt_markers: Optional[torch.Tensor] = None, stop
 
 # configs/priors.toml keys added after runs that may still be reused, each off when negative (as those runs tracked)
 OFF_WHEN_NEGATIVE = (("loop", "hypothesis_margin"), ("modalities", "foot_on_ground", "contact_band"))
+# configs/track.toml [tracker] keys added after such runs: off when the first is 0 (then none of them is used)
+TRACKER_OFF_WHEN_ZERO = (("floor_weight", "floor_sigma", "floor_max_height", "floor_tolerance", "floor_height"),)
+
+
+def tracker_config_key(track_cfg: dict) -> dict:
+    """``track_cfg`` without the [tracker] keys of ``TRACKER_OFF_WHEN_ZERO`` that are off: the configuration a
+    run from before those keys existed tracked with."""
+    import copy
+
+    c = copy.deepcopy(track_cfg)
+    tracker = c.get("tracker", {})
+    for first, *rest in TRACKER_OFF_WHEN_ZERO:
+        if not tracker.get(first, 0):
+            for key in (first, *rest):
+                tracker.pop(key, None)
+    return c
 
 
 def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iteration: int, threads: int = 1) -> None:
@@ -315,7 +331,7 @@ def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iterati
     count changes the order of floating-point sums, and a re-track amplifies that: demo-sized seed 7 at sigma 40,
     iteration 3 39.4 mm with one thread, 56.8 with two). ``[allocation]`` and ``[confidence]`` may differ: they
     act only through the priors, which ``check_same_priors`` compares; a key of ``OFF_WHEN_NEGATIVE`` that is off
-    (negative) equals a config from before the key existed."""
+    (negative) equals a config from before the key existed, and so does one of ``TRACKER_OFF_WHEN_ZERO``."""
     import copy
     import json
 
@@ -344,7 +360,7 @@ def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iterati
                 del node[key]
         return c
 
-    if cfg.get("track") != track_cfg:
+    if tracker_config_key(cfg.get("track", {})) != tracker_config_key(track_cfg):
         raise InputError(str(path), "config.track", "differs from this run's: its passes cannot be reused")
     theirs = cfg.get("priors", {})
     if rest(theirs) != rest(prior_cfg) or passes(theirs) != passes(prior_cfg):

@@ -13,6 +13,8 @@ Per frame t, for B independent problems at once:
    prediction of step 1 with σ degrees per joint angle: the dynamic model of a Kalman-style tracker, which
    holds a limb whose contours carry no information instead of letting it slide onto background edges.
    ``neutral_joints`` get a weak term toward 0 (twists, hip adduction: silhouettes hardly observe them).
+   With ``floor_weight`` > 0 the floor modality (``modalities/floor.py``) keeps the lowest sole point near the
+   ground plane and every sole point out of it.
 3. The colour models are updated from the tracked pose (temporal learning rate; ``colour.py``).
 
 The tracker never sees ground truth; the first frame's pose is given (HumanEva's protocol allows it).
@@ -28,6 +30,7 @@ import torch
 
 from torchtrack.tracking.colour import ColourConfig
 from torchtrack.tracking.hypotheses import mirrored_leg, uncrossed_legs
+from torchtrack.tracking.modalities.floor import FloorModality
 from torchtrack.tracking.modalities.region import RegionConfig, RegionModality
 from torchtrack.tracking.modalities.temporal import neutral_modality, temporal_modality
 from torchtrack.tracking.modality import Modality
@@ -71,6 +74,9 @@ class TrackerConfig:
         temporal_sigma_m: its σ on the root translation, metres (0 = translation free).
         neutral_joints, neutral_sigma_deg: joint angles pulled toward 0 with σ degrees (weak anatomical term on
             what silhouettes hardly observe; ``modalities/temporal.py``); 0 or empty = none.
+        floor_weight: weight of the floor modality (``modalities/floor.py``; 0 = none): the lowest sole point of
+            both feet at most ``floor_max_height`` above the plane z = ``floor_height``, no sole point more
+            than ``floor_tolerance`` below it, σ = ``floor_sigma`` metres per residual unit.
         leg_hypothesis_every: every this many frames also track the leg hypotheses and keep the one with the
             best region energy (``hypotheses.py``); 0 = never.
         leg_hypotheses: which: "uncrossed" (knees and ankles swapped), "mirror_left" / "mirror_right" (that leg
@@ -89,6 +95,11 @@ class TrackerConfig:
     temporal_sigma_m: float = 0.0
     neutral_joints: Sequence[str] = ()
     neutral_sigma_deg: float = 0.0
+    floor_weight: float = 0.0
+    floor_sigma: float = 0.02
+    floor_max_height: float = 0.1
+    floor_tolerance: float = 0.03
+    floor_height: float = 0.0
     leg_hypothesis_every: int = 0
     leg_hypotheses: Sequence[str] = ("uncrossed",)
 
@@ -159,7 +170,12 @@ class Tracker:
         if self.cfg.neutral_sigma_deg > 0 and self.cfg.neutral_joints:
             self.neutral = neutral_modality(rig.param_names, {n: self.cfg.neutral_sigma_deg
                                                               for n in self.cfg.neutral_joints})
-        own = [m for m in (self.temporal, self.neutral) if m is not None]
+        self.floor = None
+        if self.cfg.floor_weight > 0:
+            self.floor = FloorModality(rig, sigma=self.cfg.floor_sigma, max_height=self.cfg.floor_max_height,
+                                       tolerance=self.cfg.floor_tolerance, height=self.cfg.floor_height,
+                                       weight=self.cfg.floor_weight)
+        own = [m for m in (self.temporal, self.neutral, self.floor) if m is not None]
         self.modalities: list[Modality] = [self.region, *own, *modalities]
         self.callback = callback
         self.free_mask = free_mask
