@@ -387,17 +387,12 @@ def test_coverage_selection_is_validated_recorded_and_applied(tiny, runs, tmp_pa
 
 def test_oracle_floor_script(tiny, tmp_path):
     """scripts/oracle_floor.py: the true pose through the nominal rig and solved from there, as JSON."""
-    import importlib.util
-    from pathlib import Path
-
     from torchtrack.data import load_groundtruth
     from torchtrack.report.metrics import per_frame_error_mm
     from torchtrack.rig import Rig
 
     root, _ = tiny
-    spec = importlib.util.spec_from_file_location("oracle_floor", Path(__file__).parents[1] / "scripts/oracle_floor.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = _script("oracle_floor")
     out = tmp_path / "floor.json"
     assert mod.main([str(root / "data"), "--out", str(out), "--every", "50", "--batch", "2"]) == 0
     doc = json.loads(out.read_text())
@@ -444,3 +439,40 @@ def test_tracker_floor_keys_off_equal_a_config_without_them(tmp_path):
     for on in ("tracker.floor_weight=5.0", "tracker.leg_hypothesis_every=3"):
         with pytest.raises(ValueError, match="config.track"):
             check_same_pass_config(path, apply_overrides(track, [on]), priors, 3, threads=1)
+
+
+def _script(name):
+    import importlib.util
+    from pathlib import Path
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / f"scripts/{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_spread_script_pieces(tiny, tmp_path):
+    """scripts/spread.py: a perturbed copy links every file but init_pose.json, whose pose moves by at most the
+    jitter (and does move); the statistics over samples; a folder that is not a data set is refused."""
+    from torchtrack.data.dataset import load_init_pose
+    mod = _script("spread")
+    root, _ = tiny
+    data = root / "data"
+    dest = mod.perturbed_copy(data, tmp_path / "copy", np.random.default_rng(0), np.radians(0.01), 1e-4)
+    for entry in data.iterdir():
+        if entry.name != "init_pose.json":
+            assert (dest / entry.name).is_symlink() and (dest / entry.name).resolve() == entry.resolve()
+    p0, names = load_init_pose(data / "init_pose.json")
+    p1, names1 = load_init_pose(dest / "init_pose.json")
+    assert names1 == names
+    d = (p1.double() - p0.double()).abs().numpy()
+    trans = np.array([n.startswith("root_t") for n in names])
+    assert d[trans].max() <= 1e-4 + 1e-6 and d[~trans].max() <= np.radians(0.01) + 1e-6
+    assert (d > 0).sum() >= len(names) // 2
+    samples = {"0": {"iterations": [{"mean_mm": 40.0}, {"mean_mm": 24.0}], "ratio_last_to_initial": 0.6},
+               "1": {"iterations": [{"mean_mm": 50.0}, {"mean_mm": 35.0}], "ratio_last_to_initial": 0.7},
+               "2": {"error": "track failed"}}
+    st = mod.statistics(samples)
+    assert st["iteration_0_mean_mm"]["mean"] == 45.0 and st["iteration_0_mean_mm"]["n"] == 2
+    assert st["ratio_last_to_initial"]["min"] == 0.6 and st["ratio_last_to_initial"]["max"] == 0.7
+    assert st["iteration_1_mean_mm"]["sd"] == pytest.approx(np.std([24.0, 35.0], ddof=1))
+    assert mod.main([str(tmp_path), "--out", str(tmp_path / "o")]) == 2
