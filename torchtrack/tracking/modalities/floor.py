@@ -19,6 +19,11 @@ Unlike the foot-on-ground prior (Eq. 8, ``modalities/priors.py``) it says nothin
 the weight nor when, and it never pulls a foot that is already near the floor: it only removes the poses no
 person on a floor can take. Both rows are fixed functions of the pose (no correspondences), so one LM run sees one
 cost.
+
+Off by default (``[tracker] floor_weight = 0``): with weight 5, the full S4-synth v2 initial step went 36.4 -> 50.0
+mm without noise and 99.0 -> 103.6 at σ = 40 (session 10, one run each, so within the tracker's chaotic spread;
+at σ = 40 the balancing's last 250 frames improved from 40-170 to 40-64 mm per 50 frames, while frames 800-1000
+lost the subject altogether, 170-400 mm, the feet 270 mm up in spite of the floor rows).
 """
 
 from __future__ import annotations
