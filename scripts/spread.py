@@ -16,7 +16,7 @@ at a time; sample i's perturbation depends only on (--seed, i), so ``--start S``
 an earlier set, e.g. ``--start 1`` when sample 0 is a run one already has. OUT/spread.json holds every sample's
 mean / σ / max mm per iteration and its ratio of the last iteration's mean to the initial step's, and over the
 samples the mean, standard deviation, minimum and maximum of each iteration's mean error and of the ratio; it is
-rewritten after each finished sample.
+rewritten after each finished sample. OUT/spread.png plots each sample's mean error per iteration.
 """
 
 from __future__ import annotations
@@ -80,6 +80,33 @@ def statistics(samples: dict) -> dict:
     if ratios:
         out["ratio_last_to_initial"] = stats(ratios)
     return out
+
+
+def plot_spread(doc: dict, path: Path, title: str = "") -> Path:
+    """Each finished sample's mean error (mm) per iteration, one line per sample, written atomically to ``path``."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    for i, s in sorted(doc["samples"].items(), key=lambda kv: int(kv[0])):
+        if "iterations" in s:
+            its = s["iterations"]
+            ax.plot([it["iteration"] for it in its], [it["mean_mm"] for it in its], "o-",
+                    label=f"sample {i}" + (f" ({s['ratio_last_to_initial']:.2f}x)" if "ratio_last_to_initial" in s else ""))
+    ax.set_xticks(sorted({it["iteration"] for s in doc["samples"].values() for it in s.get("iterations", [])}))
+    ax.set_xlabel("iteration (0 = initial step)")
+    ax.set_ylabel("mean error (mm)")
+    ax.set_title(title or f"{Path(doc['data']).name}: first frame moved <= {doc['jitter_deg']} deg / "
+                          f"{doc['jitter_mm']} mm", fontsize=8)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+    return path
 
 
 def main(argv=None) -> int:
@@ -155,7 +182,9 @@ def main(argv=None) -> int:
     for key, st in doc["statistics"].items():
         sd = "-" if st["sd"] is None else f"{st['sd']:.3f}"
         print(f"{key}: mean {st['mean']:.3f}, sd {sd}, min {st['min']:.3f}, max {st['max']:.3f} (n = {st['n']})")
-    print(f"wrote {out / 'spread.json'}")
+    if doc["statistics"]:
+        plot_spread(doc, out / "spread.png")
+    print(f"wrote {out / 'spread.json'}" + (f" and {out / 'spread.png'}" if doc["statistics"] else ""))
     return 0 if all("iterations" in s for s in doc["samples"].values()) else 1
 
 

@@ -476,3 +476,8 @@ def test_spread_script_pieces(tiny, tmp_path):
     assert st["ratio_last_to_initial"]["min"] == 0.6 and st["ratio_last_to_initial"]["max"] == 0.7
     assert st["iteration_1_mean_mm"]["sd"] == pytest.approx(np.std([24.0, 35.0], ddof=1))
     assert mod.main([str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    samples["0"]["iterations"] = [{"iteration": k, **it} for k, it in enumerate(samples["0"]["iterations"])]
+    samples["1"]["iterations"] = [{"iteration": k, **it} for k, it in enumerate(samples["1"]["iterations"])]
+    png = mod.plot_spread({"data": str(data), "jitter_deg": 0.01, "jitter_mm": 0.1, "samples": samples},
+                          tmp_path / "spread.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and not list(tmp_path.glob("*.tmp.png"))
