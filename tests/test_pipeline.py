@@ -110,7 +110,26 @@ def test_report_prints_table1_and_writes_the_figures(runs, capsys):
     # Fig. 9 classifies iteration 0's poses as the loop did (the run's ignored features): the hits of iter1
     n_hits = len(json.loads((run / "iter1/classification.json").read_text())["hits"])
     assert f"tiny: Fig. 9 of iteration 0's poses: {n_hits} hits" in out
+    cov = json.loads((rep / "final_coverage.json").read_text())             # the classification after iteration 1
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert cov["hits"] == len(metrics["final_hits"]) and set(cov["coverage"]) <= {"walk", "balance"}
+    assert f"tiny: classification after the last iteration: {cov['hits']} hits" in out
     assert main(["report", str(run), str(run), str(run)]) == 2                  # at most two runs
+
+
+def test_hit_coverage_counts_label_frames_inside_hits():
+    from torchtrack.report.table import format_coverage, hit_coverage
+
+    labels = ["walk"] * 10 + ["jog"] * 10 + ["balance"] * 5
+    hits = [{"class": "walk2StepsL", "start": 0, "end": 4}, {"class": "jog2StepsR", "start": 12, "end": 21},
+            {"class": "walk2StepsR", "start": 3, "end": 6}]
+    cov = hit_coverage(hits, labels)
+    assert cov["hits"] == 3
+    assert cov["coverage"] == {"walk": 0.7, "jog": 0.8, "balance": 0.4}
+    assert cov["reaching"]["balance"] == [["jog2StepsR", 12, 21, 2]]
+    assert cov["reaching"]["walk"] == [["walk2StepsL", 0, 4, 5], ["walk2StepsR", 3, 6, 4]]
+    assert format_coverage(cov) == "3 hits; walk 70 %, jog 80 %, balance 40 %"
+    assert hit_coverage([], labels)["coverage"] == {"walk": 0.0, "jog": 0.0, "balance": 0.0}
 
 
 def test_prior_effect_splits_the_error_change_by_prior_kind(tmp_path):

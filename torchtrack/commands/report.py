@@ -22,12 +22,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                                         "(RUN/tb/report)")
 
 
+def _labels(doc: dict):
+    """The ground-truth segment labels of the run's data set, or None (no data set, or one without truth)."""
+    from torchtrack.data import GROUNDTRUTH_FILE, load_groundtruth
+
+    data_dir = doc.get("dataset")
+    if not data_dir or not (Path(data_dir) / GROUNDTRUTH_FILE).is_file():
+        return None
+    return list(load_groundtruth(data_dir).labels)
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
 
     from torchtrack.core import InputError, atomic_write_json
-    from torchtrack.report.table import format_prior_effect, load_metrics, plot_errors, plot_priors, prior_effect, table1
+    from torchtrack.report.table import (format_coverage, format_prior_effect, hit_coverage, load_metrics, plot_errors,
+                                         plot_priors, prior_effect, table1)
 
     if len(args.runs) > 2:
         raise InputError("RUN", " ".join(args.runs), "give one or two runs")
@@ -43,6 +54,15 @@ def run(args: argparse.Namespace) -> int:
             print(format_prior_effect(rows))
             out = Path(args.out) / name if args.out else Path(run_dir) / "report"
             atomic_write_json(out / "prior_effect.json", {"rows": rows})
+        labels = _labels(doc)
+        if doc.get("final_hits") is not None and labels is not None:   # the classification after the last iteration
+            cov = hit_coverage(doc["final_hits"], labels)
+            print(f"\n{name}: classification after the last iteration: {format_coverage(cov)}")
+            for label, hs in cov["reaching"].items():
+                if label.startswith("balance"):
+                    print(f"  hits reaching into '{label}': " + ", ".join(f"{c} {a}-{b} ({n} frames)" for c, a, b, n in hs))
+            out = Path(args.out) / name if args.out else Path(run_dir) / "report"
+            atomic_write_json(out / "final_coverage.json", cov)
     if args.no_figures:
         return 0
     from torchtrack.data import load_dataset, load_groundtruth

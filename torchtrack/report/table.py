@@ -47,6 +47,28 @@ def table1(runs: Sequence[tuple[str, dict]]) -> str:
     return "\n".join(lines)
 
 
+def hit_coverage(hits: Sequence[dict], labels: Sequence[str]) -> dict:
+    """How a classification's hits (dicts with inclusive frames ``start``, ``end`` and ``class``) lie on the
+    ground-truth segment labels (T,): ``{"hits": n, "coverage": {label: share of its frames inside some hit},
+    "reaching": {label: [[class, start, end, frames of that label], ...]}}`` (the issue's check: hits cover walking
+    and jogging, none lies in the balancing). Reads labels only to report."""
+    lab = np.asarray(list(labels))
+    covered = np.zeros(lab.shape[0], dtype=bool)
+    reaching: dict = {}
+    for h in hits:
+        a, b = int(h["start"]), int(h["end"]) + 1
+        covered[a:b] = True
+        for name, n in zip(*np.unique(lab[a:b], return_counts=True)):
+            reaching.setdefault(str(name), []).append([h.get("class"), a, b - 1, int(n)])
+    return {"hits": len(hits), "coverage": {str(k): float(covered[lab == k].mean()) for k in dict.fromkeys(lab)},
+            "reaching": reaching}
+
+
+def format_coverage(cov: dict) -> str:
+    """One line: the hit count and each label's covered share."""
+    return f"{cov['hits']} hits; " + ", ".join(f"{k} {100 * v:.0f} %" for k, v in cov["coverage"].items())
+
+
 def prior_effect(doc: dict, run: str | Path) -> list[dict]:
     """Where the priors helped: for every iteration k ≥ 1 and prior kind, the frames that kind acted on
     (RUN/iter<k>/priors.json) and the mean change of the per-frame error there against the initial step and
