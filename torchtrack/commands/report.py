@@ -22,14 +22,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                                         "(RUN/tb/report)")
 
 
-def _labels(doc: dict):
-    """The ground-truth segment labels of the run's data set, or None (no data set, or one without truth)."""
+def _groundtruth(doc: dict):
+    """The ground truth of the run's data set (read only to report), or None (no data set, or one without it)."""
     from torchtrack.data import GROUNDTRUTH_FILE, load_groundtruth
 
     data_dir = doc.get("dataset")
     if not data_dir or not (Path(data_dir) / GROUNDTRUTH_FILE).is_file():
         return None
-    return list(load_groundtruth(data_dir).labels)
+    return load_groundtruth(data_dir)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -47,25 +47,25 @@ def run(args: argparse.Namespace) -> int:
     if len(names) != len(docs):
         raise InputError("--names", args.names, f"expected {len(docs)} names")
     print(table1(list(zip(names, docs))))
-    for run_dir, doc, name in zip(args.runs, docs, names):
+    truths = [_groundtruth(doc) for doc in docs]
+    for run_dir, doc, name, gt in zip(args.runs, docs, names, truths):
+        out = Path(args.out) / name if args.out else Path(run_dir) / "report"
         rows = prior_effect(doc, run_dir)
         if rows:   # where the priors acted and where not, against the initial step and the previous iteration
             print(f"\n{name}: error change where each prior kind acted (negative = better)")
             print(format_prior_effect(rows))
-            out = Path(args.out) / name if args.out else Path(run_dir) / "report"
             atomic_write_json(out / "prior_effect.json", {"rows": rows})
-        labels = _labels(doc)
-        if doc.get("final_hits") is not None and labels is not None:   # the classification after the last iteration
-            cov = hit_coverage(doc["final_hits"], labels)
+        if doc.get("final_hits") is not None and gt is not None:   # the classification after the last iteration
+            cov = hit_coverage(doc["final_hits"], gt.labels)
             print(f"\n{name}: classification after the last iteration: {format_coverage(cov)}")
             for label, hs in cov["reaching"].items():
                 if label.startswith("balance"):
-                    print(f"  hits reaching into '{label}': " + ", ".join(f"{c} {a}-{b} ({n} frames)" for c, a, b, n in hs))
-            out = Path(args.out) / name if args.out else Path(run_dir) / "report"
+                    print(f"  hits reaching into '{label}': "
+                          + ", ".join(f"{c} {a}-{b} ({n} frames)" for c, a, b, n in hs))
             atomic_write_json(out / "final_coverage.json", cov)
     if args.no_figures:
         return 0
-    from torchtrack.data import load_dataset, load_groundtruth
+    from torchtrack.data import load_dataset
     from torchtrack.pipeline import classify_poses, tracked_matching
     from torchtrack.report.sheet import contact_sheet
     from torchtrack.retrieval.database import load_database
@@ -74,14 +74,10 @@ def run(args: argparse.Namespace) -> int:
 
     rig = Rig.load()
     db = load_database(args.templates)
-    for run_dir, doc, name in zip(args.runs, docs, names):
+    for run_dir, doc, name, gt in zip(args.runs, docs, names, truths):
         run_dir = Path(run_dir)
         out = Path(args.out) / name if args.out else run_dir / "report"
-        data_dir = doc.get("dataset")
-        labels = None
-        if data_dir and Path(data_dir).is_dir():
-            gt = load_groundtruth(data_dir)
-            labels = list(gt.labels)
+        labels = list(gt.labels) if gt is not None else None
         written = [plot_errors(doc, out / "fig11_error_per_frame.png", labels, title=f"{name}: error per frame")]
         its = sorted(r["iteration"] for r in doc["iterations"])
         run_retrieval = doc.get("config", {}).get("retrieval", {})
@@ -103,8 +99,8 @@ def run(args: argparse.Namespace) -> int:
             if k == its[-1] and k > 0 and used.is_file():     # the last iteration: the priors it tracked with
                 written.append(plot_priors(used, out / f"priors_used_by_iter{k}.png", poses[k].shape[0], labels,
                                            title=f"{name}: priors used by iteration {k} (from iteration {k - 1})"))
-        if data_dir and Path(data_dir).is_dir():
-            ds = load_dataset(data_dir)
+        if gt is not None:
+            ds = load_dataset(doc["dataset"])
             first = doc["iterations"][0]
             frames = ([int(f) for f in args.frames.split(",")] if args.frames
                       else _worst_frames(first["per_frame_mm"], labels, first.get("frames", [0])[0]))
