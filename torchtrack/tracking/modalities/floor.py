@@ -52,8 +52,8 @@ class FloorModality(Modality):
     """
 
     def __init__(self, rig, *, sigma: float = 0.02, max_height: float = 0.1, tolerance: float = 0.03,
-                 height: float = 0.0, softness: float = 0.01, name: str = "floor", weight: float | torch.Tensor = 1.0, loss: str = "l2",
-                 loss_scale: float = 1.0):
+                 height: float = 0.0, softness: float = 0.01, name: str = "floor",
+                 weight: float | torch.Tensor = 1.0, loss: str = "l2", loss_scale: float = 1.0):
         super().__init__(name, weight, loss, loss_scale)
         vals = (sigma, max_height, tolerance, height, softness)
         if not all(math.isfinite(float(v)) for v in vals) or not sigma > 0 or not max_height >= 0 \
@@ -71,7 +71,11 @@ class FloorModality(Modality):
 
     def support_height(self, pose: torch.Tensor) -> torch.Tensor:
         """m (B,): the soft minimum of the sole heights at ``pose`` (B, P)."""
-        return -self.softness * torch.logsumexp(-self.heights(pose) / self.softness, dim=1)
+        return self._soft_min(self.heights(pose))
+
+    def _soft_min(self, h: torch.Tensor) -> torch.Tensor:
+        """m = −τ log Σ_s exp(−h_s/τ) over the last axis of ``h`` (B, N) → (B,)."""
+        return -self.softness * torch.logsumexp(-h / self.softness, dim=1)
 
     def residuals(self, pose: torch.Tensor, with_jacobian: bool = True) -> Residuals:
         B, P = pose.shape
@@ -82,7 +86,7 @@ class FloorModality(Modality):
         else:
             X, Jz = self.rig.bound_points(pose, self.link_idx, local), None
         h = X[..., 2] - self.height                                          # (B, N)
-        low = -self.softness * torch.logsumexp(-h / self.softness, dim=1)    # (B,) soft minimum m
+        low = self._soft_min(h)                                              # (B,) soft minimum m
         support = (low - self.max_height).clamp_min(0.0)
         contact = (h + self.tolerance).clamp_max(0.0)
         r = torch.cat([support[:, None], contact], 1) / self.sigma
