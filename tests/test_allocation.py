@@ -144,6 +144,43 @@ def test_consensus_pose_priors_are_the_median_of_the_other_repetitions(jog, db):
         allocate_priors(cls, db, FPS, pose, {"allocation": {"pose_reference": "mean"}})
 
 
+def test_database_pose_priors_are_the_mt_pose_table_along_each_hit(jog, db):
+    """[allocation] pose_reference = "database": every hit (the lowest-cost one too) gets the pose table of its
+    class's MT at its template columns; the targets do not depend on the tracked poses (a badly tracked run gets
+    the same), they follow the motion (the jog clip is the database's run cycle: the targets lie near its angles,
+    and a shift by a third of a cycle is far off), and the confidence is the hit's τ margin."""
+    pose, cls = jog
+    cfg = {"allocation": {"pose_reference": "database"}, "confidence": {"tau_margin": True}}
+    specs = [s for s in allocate_priors(cls, db, FPS, pose, cfg) if s.kind == "pose"]
+    assert sorted(s.target_hit.index for s in specs) == list(range(len(cls.hits)))
+    angles = pose[:, 6:].numpy()
+    bad = pose.clone()
+    bad[:, 6:] += 0.5
+    again = [s for s in allocate_priors(cls, db, FPS, bad, cfg) if s.kind == "pose"]
+    for s, b in zip(specs, again):
+        h = cls.hits[s.target_hit.index]
+        assert s.source == s.target_hit and s.details["reference"] == "database"
+        assert s.confidence == pytest.approx(1 - h.cost / TAU)
+        np.testing.assert_array_equal(s.targets, b.targets)
+        mt = db[h.class_name]
+        u = s.reference_frames
+        assert (np.diff(u) >= 0).all() and 0 <= u[0] and u[-1] <= mt.expanded()[0].shape[1] - 1
+        whole = u == np.round(u)                            # at whole template columns: the table's rows
+        assert whole.any()
+        rows = mt.poses.numpy()[mt.expanded()[2].numpy()[u[whole].astype(int)], 6:]
+        np.testing.assert_allclose(s.targets[whole], rows, atol=1e-12)
+        t = np.arange(s.start, s.end + 1)
+        err = np.degrees(np.sqrt(((s.targets - angles[t]) ** 2).mean(1))).mean()
+        shifted = np.degrees(np.sqrt(((np.roll(s.targets, 8, 0) - angles[t]) ** 2).mean(1))).mean()
+        assert err < 8.0 and shifted > 2 * err, (h.class_name, err, shifted)
+    # a database without pose tables is refused by name
+    from torchtrack.retrieval.database import TemplateDatabase
+    from torchtrack.retrieval.templates import MotionTemplate
+    plain = TemplateDatabase([MotionTemplate(t.name, t.values, t.weights, t.delta, t.priors) for t in db.templates])
+    with pytest.raises(ValueError, match="pose table"):
+        allocate_priors(cls, plain, FPS, pose, cfg)
+
+
 def test_pose_targets_are_the_given_poses_at_the_reference_frames(jog, db):
     pose, cls = jog
     moved = pose.clone()

@@ -6,7 +6,8 @@ import torch
 from torchtrack.retrieval.features import MIRROR_PERMUTATION, feature_number
 from torchtrack.retrieval.templates import (
     STAR, MotionTemplate, contract_weighted_sequence, expand_weighted_sequence, learn_class_template,
-    learn_motion_template, mark_mt_priors, quantize_template, rebalance_weighted_sequence, warp_onto_reference,
+    learn_motion_template, learn_pose_table, mark_mt_priors, quantize_template, rebalance_weighted_sequence,
+    warp_onto_reference,
 )
 
 
@@ -23,10 +24,15 @@ def motion(seed=0, n=33, f=41):
     return X
 
 
+def warp_columns(n_src, n, power=1.0):
+    """(n,) long: the source column of each of n columns along a (possibly non-linear) monotone warp."""
+    u = torch.linspace(0, 1, n) ** power
+    return torch.round(u * (n_src - 1)).long()
+
+
 def time_warp(X, n, power=1.0):
     """Resample the columns of X to n columns along a (possibly non-linear) monotone warp."""
-    u = torch.linspace(0, 1, n) ** power
-    return X[:, torch.round(u * (X.shape[1] - 1)).long()]
+    return X[:, warp_columns(X.shape[1], n, power)]
 
 
 def test_template_of_identical_copies_is_that_motion():
@@ -109,6 +115,47 @@ def test_mirroring_twice_is_identity():
     assert len(MIRROR_PERMUTATION) == 41
 
 
+def phase_poses(n, P=34):
+    """(n, P) poses, a smooth distinct function of the motion's phase per parameter (radians)."""
+    phase = torch.arange(n, dtype=torch.float64)[:, None] / n
+    return torch.sin(2 * torch.pi * phase + torch.arange(P, dtype=torch.float64)[None] * 0.3)
+
+
+def test_pose_table_carries_each_units_poses_onto_the_template_columns():
+    """Time-warped copies of one motion, each with the poses of its own columns: the table at template column i is
+    the motion's pose there (the units agree once aligned); one unit's poses off by 1 rad move the median by
+    nothing; and the table is what learn_class_template stores, mirrored with the template, serialised with it."""
+    X = motion(6)
+    P0 = phase_poses(33)
+    warps = [warp_columns(33, n, p) for n, p in [(33, 1.0), (28, 1.0), (38, 1.0), (33, 1.2), (36, 0.9)]]
+    units, poses = [X[:, w] for w in warps], [P0[w] for w in warps]
+    q = quantize_template(X.double())
+    table = learn_pose_table(q, units, poses)
+    assert table.shape == (33, 34)
+    step = float((P0[1:] - P0[:-1]).abs().max())
+    assert float((table - P0).abs().max()) <= step + 1e-9           # at most a column's change off
+    assert float((table - P0).abs().mean()) < 0.25 * step
+    bad = [p.clone() for p in poses]
+    bad[1] += 1.0
+    assert torch.allclose(learn_pose_table(q, units, bad), table)
+    shifted = learn_pose_table(q, units, [torch.roll(p, 8, 0) for p in poses])
+    assert float((shifted - P0).abs().mean()) > 5 * float((table - P0).abs().mean()) + 0.1
+    with pytest.raises(ValueError, match="length"):
+        learn_pose_table(q, units, [p[:-1] for p in poses])
+    mt = learn_class_template("walk2StepsL", units, poses=poses)
+    assert mt.poses.shape == (mt.n_columns, 34)
+    from torchtrack.motion.motion import mirror_pose
+    assert torch.equal(mt.mirrored().poses, mirror_pose(mt.poses))
+    assert torch.equal(mt.mirrored().mirrored().poses, mt.poses)
+    back = MotionTemplate.from_dict(mt.to_dict())
+    assert torch.allclose(back.poses, mt.poses, atol=1e-6)
+    d = mt.to_dict()
+    d["poses"] = d["poses"][:-1]
+    with pytest.raises(ValueError, match="poses"):
+        MotionTemplate.from_dict(d)
+    assert _template().poses is None and "poses" not in _template().to_dict()
+
+
 def test_priors_are_maximal_runs_of_the_consistent_value():
     q = torch.full((41, 12), STAR, dtype=torch.float64)
     r = feature_number("footRHighVel") - 1
@@ -146,3 +193,9 @@ def test_small_database_build_is_deterministic_and_complete(tmp_path):
     assert back.class_names == db.class_names and back.info["units"] == units
     assert all(torch.equal(a.quantized, b.quantized) and a.priors == b.priors
                for a, b in zip(back.templates, db.templates))
+    # every template has a pose table of joint angles (root columns 0) within the rig's joint limits
+    from torchtrack.rig import Rig
+    rig = Rig.load(dtype=torch.float64)
+    for t in back.templates:
+        assert t.poses.shape == (t.n_columns, rig.n_params) and float(t.poses[:, :6].abs().max()) == 0.0
+        assert bool(((t.poses >= rig.lower - 1e-6) & (t.poses <= rig.upper + 1e-6)).all()), t.name

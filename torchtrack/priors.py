@@ -14,6 +14,12 @@ Two kinds of priors come out of one classification of a tracked run:
   the reference hit r of the class (lowest cost) is at frame t_r = u_r⁻¹(u_h(t)). The tracked joint angles
   Θ(t_r) (linearly interpolated between frames) become the target of frame t, for every hit of the class
   with a higher cost than r. The root is never a target.
+- **Database pose priors** (ours, ``pose_reference = "database"``): the motions of the template database lend
+  their joint angles instead of another tracked repetition. Each MT carries a pose table (the median over its
+  training units of their joint angles at each template column, ``retrieval.templates.learn_pose_table``), and
+  every hit h (the lowest-cost one and a class's only hit included) gets as target of frame t the table at
+  u_h(t). A tracked repetition passes on its own tracking errors (the legs worst of all); the database's motion
+  has none, only the difference in style between the training actor and the tracked one.
 - **Consensus pose priors** (ours, ``[allocation] pose_reference = "consensus"``): in a class with at least
   three hits, every hit h (the lowest-cost one included) gets as target of frame t the element-wise median over
   the class's *other* hits k of Θ(u_k⁻¹(u_h(t))). A low MT cost says the motion's relational features match, not
@@ -30,7 +36,7 @@ Confidence (beyond the paper, ``[confidence]`` in configs/priors.toml; 1 when sw
   misclassification) is down-weighted; a class with one hit gets ``lone_agreement``.
 - tracking prior of hit h: c = c_τ(h)·a_h; pose prior of target h from reference r: c = c_τ(r)·a_r·c_τ(h)
   (the reference must be credible; the target's own disagreement is what the prior corrects); a consensus
-  target takes the mean of c_τ·a over its source hits in place of c_τ(r)·a_r.
+  target takes the mean of c_τ·a over its source hits in place of c_τ(r)·a_r; a database target c = c_τ(h).
 
 The specs never depend on ground truth: only the classification of the tracked poses and those poses. This
 module may import retrieval; ``torchtrack.tracking`` never imports it — the pipeline hands a spec's
@@ -56,6 +62,7 @@ TRACKING_KINDS = ("foot_on_ground", "foot_to_front", "hand_to_front", "elbow_ben
 KINDS = TRACKING_KINDS + ("pose",)
 SIDES = ("left", "right", "both")
 
+POSE_REFERENCES = ("lowest", "consensus", "database")
 DEFAULT_CONFIG = {
     "allocation": {"kinds": list(KINDS), "trim_frames": 0, "pose_min_cost_ratio": 1.0, "pose_reference": "lowest"},
     "confidence": {"tau_margin": False, "agreement": False, "gamma": 1.0, "agreement_scale_deg": 10.0,
@@ -250,8 +257,8 @@ def merged_config(cfg: Optional[dict]) -> dict:
         if unknown:
             raise ValueError(f"[{sec}]: unknown keys {unknown}; expected some of {sorted(out[sec])}")
         out[sec].update(given)
-    if out["allocation"]["pose_reference"] not in ("lowest", "consensus"):
-        raise ValueError(f"[allocation] pose_reference: expected \"lowest\" or \"consensus\", "
+    if out["allocation"]["pose_reference"] not in POSE_REFERENCES:
+        raise ValueError(f"[allocation] pose_reference: expected one of {POSE_REFERENCES}, "
                          f"got {out['allocation']['pose_reference']!r}")
     bad = sorted(set(out["allocation"]["kinds"]) - set(KINDS))
     if bad:
@@ -305,7 +312,9 @@ def allocate_priors(classification: Classification, database, fps: float, poses,
                                    c["tau_margin"] * c["agreement"], HitRef.of(k, h, first_frame),
                                    details=_details(c)))
 
-    if "pose" in kinds:
+    if "pose" in kinds and alloc["pose_reference"] == "database":
+        specs += database_pose_priors(hits, templates, names, joints, conf, first_frame)
+    elif "pose" in kinds:
         ratio = float(alloc["pose_min_cost_ratio"])
         consensus = alloc["pose_reference"] == "consensus"
         joint_names = tuple(names[i] for i in joints)
@@ -338,6 +347,41 @@ def allocate_priors(classification: Classification, database, fps: float, poses,
                     details=details, targets=targets, reference_frames=src[0] + first_frame,
                     joint_names=joint_names))
     return specs
+
+
+def template_columns(hit: Hit, frames: np.ndarray) -> np.ndarray:
+    """Fractional expanded template columns u_h(t) (n,) of capture ``frames`` (n,) of ``hit`` (clamped to the
+    path's span)."""
+    f_h, u_h = template_positions(hit)
+    return np.interp(frames, f_h, u_h)
+
+
+def database_pose_priors(hits: Sequence[Hit], templates: dict, names: Sequence[str], joints: Sequence[int],
+                         conf: list[dict], first_frame: int = 0) -> list[PriorSpec]:
+    """Pose priors from the MTs' pose tables (``pose_reference = "database"``): for every hit, Θ*(t) = the
+    table of its class's MT at u_h(t), the table's columns repeated as the MT is expanded for matching
+    (``MotionTemplate.expanded``) and interpolated linearly between them. ``reference_frames`` holds u_h(t)
+    (template columns, not capture frames). Confidence c_τ(h)."""
+    from torchtrack.rig import PARAM_NAMES
+
+    if list(names) != list(PARAM_NAMES):
+        raise ValueError("allocate_priors: database pose priors need the rig's parameters (torchtrack.rig."
+                         "PARAM_NAMES), the pose tables' columns")
+    joint_names = tuple(names[i] for i in joints)
+    out = []
+    for k, h in enumerate(hits):
+        mt = templates[h.class_name]
+        if mt.poses is None:
+            raise ValueError(f"[allocation] pose_reference = \"database\": template {mt.name} has no pose table "
+                             f"(rebuild the database: torchtrack templates build)")
+        origin = mt.expanded()[2]
+        table = mt.poses.numpy()[origin.numpy()][:, list(joints)]                 # (n', J)
+        u = template_columns(h, hit_frames(h).astype(np.float64))
+        ref = HitRef.of(k, h, first_frame)
+        out.append(PriorSpec("pose", "both", ref.start, ref.end, conf[k]["tau_margin"], ref, target_hit=ref,
+                             details={"reference": "database", "tau_margin": conf[k]["tau_margin"]},
+                             targets=interpolate_rows(table, u), reference_frames=u, joint_names=joint_names))
+    return out
 
 
 def _details(c: dict) -> dict:

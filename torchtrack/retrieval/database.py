@@ -198,9 +198,10 @@ def with_cadence_and_stride(motion, cadence: float, stride: float):
     return Motion(p, m.fps, m.param_names, m.name, dict(m.meta))
 
 
-def generate_clip(kind: str, rig, base: dict, rng: np.random.Generator, cfg: dict) -> tuple[torch.Tensor, dict]:
+def generate_clip(kind: str, rig, base: dict, rng: np.random.Generator, cfg: dict, with_pose: bool = False):
     """One varied training clip of ``kind`` in {"walk", "jog", "walk2jog"} -> (features (41, T30) bool at 30 Hz,
-    provenance dict; for walk2jog it includes the blend's 30 Hz columns)."""
+    provenance dict; for walk2jog it includes the blend's 30 Hz columns); with ``with_pose`` also its joint angles
+    at the same 30 Hz columns, (T30, P) with the root columns 0 (the MT pose table's input)."""
     from torchtrack.motion.motion import mean_speed, tile_cycles
 
     fps = cfg["fps"]
@@ -237,7 +238,12 @@ def generate_clip(kind: str, rig, base: dict, rng: np.random.Generator, cfg: dic
     with intra_op_threads(1):
         pts = _rig_with(rig, props).points(motion.pose)
     F = compute_relational_features(pts[None], fps)[0]
-    return F[:, subsample_indices(F.shape[-1], fps)], info
+    kept = subsample_indices(F.shape[-1], fps)
+    if not with_pose:
+        return F[:, kept], info
+    pose = motion.pose[kept].clone()
+    pose[:, [i for i, n in enumerate(motion.param_names) if n.startswith("root_")]] = 0.0
+    return F[:, kept], info, pose
 
 
 def select_units(kind: str, features30: torch.Tensor, info: dict, cfg: dict) -> dict[str, list[tuple[int, int]]]:
@@ -257,15 +263,18 @@ def select_units(kind: str, features30: torch.Tensor, info: dict, cfg: dict) -> 
     return out
 
 
-def collect_training_units(rig, cfg: dict, log=None) -> tuple[dict[str, list[torch.Tensor]], list[dict]]:
-    """Generate clips until every class has ``units_per_class`` units. Returns the units per class and the
-    provenance records (clip seed, variation, unit columns, class)."""
+def collect_training_units(rig, cfg: dict, log=None) -> tuple[dict[str, list[torch.Tensor]], list[dict],
+                                                               dict[str, list[torch.Tensor]]]:
+    """Generate clips until every class has ``units_per_class`` units. Returns the units per class, the
+    provenance records (clip seed, variation, unit columns, class) and the units' poses per class ((m, P) each,
+    root columns 0; ``generate_clip``)."""
     from torchtrack.motion.motion import load_deepmimic
 
     fps = cfg["fps"]
     base = {"walk": load_deepmimic(cfg["walk_clip"], fps=fps), "jog": load_deepmimic(cfg["run_clip"], fps=fps)}
     n = cfg["units_per_class"]
     units: dict[str, list[torch.Tensor]] = {c: [] for c in CLASS_NAMES}
+    poses: dict[str, list[torch.Tensor]] = {c: [] for c in CLASS_NAMES}
     records: list[dict] = []
     class_of = {"walk": "walk2Steps", "jog": "jog2Steps", "walk2jog": "walk2jog"}
     for k_idx, kind in enumerate(("walk", "jog", "walk2jog")):
@@ -276,17 +285,18 @@ def collect_training_units(rig, cfg: dict, log=None) -> tuple[dict[str, list[tor
                 raise RuntimeError(f"database: only {[len(units[c]) for c in names]} {kind} units after "
                                    f"{clip} clips")
             seed = [int(cfg["seed"]), k_idx, clip]
-            F, info = generate_clip(kind, rig, base, np.random.default_rng(seed), cfg)
+            F, info, pose = generate_clip(kind, rig, base, np.random.default_rng(seed), cfg, with_pose=True)
             for side, us in select_units(kind, F, info, cfg).items():
                 c = class_of[kind] + side
                 for a, b in us:
                     if len(units[c]) < n:
                         units[c].append(F[:, a:b])
+                        poses[c].append(pose[a:b])
                         records.append({"class": c, "seed": seed, "columns": [a, b], **info})
             clip += 1
         if log:
             log(f"{kind}: {clip} clips -> " + ", ".join(f"{c} {len(units[c])}" for c in names))
-    return units, records
+    return units, records, poses
 
 
 @single_threaded
@@ -296,11 +306,12 @@ def build_database(cfg: dict, rig=None, log=None) -> TemplateDatabase:
     if rig is None:
         from torchtrack.rig import Rig
         rig = Rig.load(dtype=torch.float64)
-    units, records = collect_training_units(rig, cfg, log)
+    units, records, poses = collect_training_units(rig, cfg, log)
     templates = []
     for c in CLASS_NAMES:
         mt = learn_class_template(c, units[c], delta=cfg["delta"], max_iterations=cfg["max_iterations"],
-                                  tolerance=cfg["tolerance"], prior_min_columns=cfg["prior_min_columns"])
+                                  tolerance=cfg["tolerance"], prior_min_columns=cfg["prior_min_columns"],
+                                  poses=poses[c])
         templates.append(mt)
         if log:
             log(f"{c}: {len(units[c])} units, {mt.n_columns} columns, {mt.info['iterations']} iterations, "

@@ -1,6 +1,7 @@
 """Motion templates (Müller & Röder, SCA 2006; retrieval.md §4): learning by iterated DTW warping and weighted
 averaging with length re-balancing, quantization into {0, 1, *}, left/right mirroring, expansion for matching,
-the automatic marking of MT priors (§6), and (de)serialisation of a template database.
+the automatic marking of MT priors (§6), the MT's pose table (ours: the training units' joint angles carried onto
+the template columns, ``learn_pose_table``), and (de)serialisation of a template database.
 
 Feature matrices are (f, n) float tensors (rows = features, columns = 30 Hz frames) with values in [0, 1];
 column weights are (n,) float tensors.
@@ -232,16 +233,65 @@ def mirror_class_name(name: str) -> str:
     return name
 
 
+# ----------------------------------------------------------------------------------------------------------
+# The pose table (ours): what the training motions' joints do at each template column
+
+def template_unit_costs(quantized: torch.Tensor, units: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor,
+                                                                                    torch.Tensor]:
+    """C_k(i, j) = mean over the MT's non-'*' rows f of |MT(f, i) − X_k(f, j)|: the local cost of matching
+    template column i to column j of unit k (§5's cost, unexpanded and unweighted). quantized (f, n), units K of
+    (f, m_k) -> padded costs (K, n, M), sizes n (K,), m (K,)."""
+    mask = (quantized != STAR).to(torch.float64)                                   # (f, n)
+    count = mask.sum(0).clamp_min(1.0)                                             # (n,)
+    lengths = torch.tensor([u.shape[1] for u in units])
+    M = int(lengths.max())
+    C = torch.zeros(len(units), quantized.shape[1], M, dtype=torch.float64)
+    q = quantized.to(torch.float64)
+    for k, u in enumerate(units):
+        x = u.to(torch.float64)
+        C[k, :, : x.shape[1]] = (mask[:, :, None] * (q[:, :, None] - x[:, None, :]).abs()).sum(0) / count[:, None]
+    return C, torch.full((len(units),), quantized.shape[1]), lengths
+
+
+@single_threaded
+def learn_pose_table(quantized: torch.Tensor, units: list[torch.Tensor], unit_poses: list[torch.Tensor]
+                     ) -> torch.Tensor:
+    """The MT's pose table (ours): every training unit k (features (f, m_k), poses (m_k, P)) is aligned to the
+    quantized MT (f, n) by global DTW on ``template_unit_costs``; template column i takes the mean pose of the
+    unit columns matched to it, and the table is the element-wise median over the units, (n, P).
+
+    The MT says *what* the class's motion does column by column (relational features); the table says with which
+    joint angles the training motions did it there, so a hit's DTW path can carry concrete joint-angle targets
+    onto capture frames (``priors.allocate_priors`` with ``pose_reference = "database"``)."""
+    if len(units) != len(unit_poses) or not units:
+        raise ValueError(f"learn_pose_table: {len(units)} feature units and {len(unit_poses)} pose units")
+    bad = [k for k, (u, p) in enumerate(zip(units, unit_poses)) if p.dim() != 2 or p.shape[0] != u.shape[1]]
+    if bad:
+        raise ValueError(f"learn_pose_table: units {bad} have poses of another length than their features")
+    n = quantized.shape[1]
+    C, nn, mm = template_unit_costs(quantized, units)
+    _, paths = global_dtw_batched(C, nn, mm)
+    tables = []
+    for path, pose in zip(paths, unit_poses):
+        i, j = path[:, 0], path[:, 1]
+        p = pose.to(torch.float64)
+        total = torch.zeros(n, p.shape[1], dtype=torch.float64).index_add_(0, i, p[j])
+        tables.append(total / torch.bincount(i, minlength=n).to(torch.float64)[:, None])
+    return torch.stack(tables).median(dim=0).values
+
+
 @dataclass
 class MotionTemplate:
     """A learned MT: averaged feature values (f, n) in [0, 1], column weights (n,), its quantization and
-    marked priors."""
+    marked priors; optionally its pose table ``poses`` (n, P) in radians (``learn_pose_table``; the rig's
+    parameters ``torchtrack.rig.PARAM_NAMES``, root columns 0: the root is never a target)."""
     name: str
     values: torch.Tensor
     weights: torch.Tensor
     delta: float = 0.1
     priors: list[MTPrior] = field(default_factory=list)
     info: dict = field(default_factory=dict)
+    poses: torch.Tensor | None = None
 
     @property
     def quantized(self) -> torch.Tensor:
@@ -261,13 +311,20 @@ class MotionTemplate:
         swap = {"right": "left", "left": "right"}
         priors = [MTPrior(p.kind, swap[p.side], MIRROR_PERMUTATION[p.feature - 1], p.start, p.end)
                   for p in self.priors]
+        poses = None
+        if self.poses is not None:
+            from torchtrack.motion.motion import mirror_pose
+            poses = mirror_pose(self.poses)
         return MotionTemplate(mirror_class_name(self.name), mirror_feature_rows(self.values, dim=0),
-                              self.weights.clone(), self.delta, priors, dict(self.info))
+                              self.weights.clone(), self.delta, priors, dict(self.info), poses)
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "delta": self.delta, "weights": [round(float(w), 6) for w in self.weights],
-                "values": [[round(float(v), 6) for v in row] for row in self.values],
-                "priors": [p.to_dict() for p in self.priors], "info": self.info}
+        d = {"name": self.name, "delta": self.delta, "weights": [round(float(w), 6) for w in self.weights],
+             "values": [[round(float(v), 6) for v in row] for row in self.values],
+             "priors": [p.to_dict() for p in self.priors], "info": self.info}
+        if self.poses is not None:
+            d["poses"] = [[round(float(v), 6) for v in row] for row in self.poses]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "MotionTemplate":
@@ -278,17 +335,28 @@ class MotionTemplate:
                              f"{tuple(values.shape)} and {tuple(weights.shape)}")
         priors = [MTPrior(p["kind"], p["side"], int(p["feature"]), int(p["start"]), int(p["end"]))
                   for p in d.get("priors", [])]
-        return cls(d["name"], values, weights, float(d.get("delta", 0.1)), priors, dict(d.get("info", {})))
+        poses = None
+        if "poses" in d:
+            from torchtrack.rig import PARAM_NAMES
+            poses = torch.tensor(d["poses"], dtype=torch.float64)
+            if poses.shape != (values.shape[1], len(PARAM_NAMES)):
+                raise ValueError(f"template {d.get('name')!r}: expected poses ({values.shape[1]}, "
+                                 f"{len(PARAM_NAMES)}), got {tuple(poses.shape)}")
+        return cls(d["name"], values, weights, float(d.get("delta", 0.1)), priors, dict(d.get("info", {})), poses)
 
 
 def learn_class_template(name: str, features: list[torch.Tensor], delta: float = 0.1, max_iterations: int = 10,
-                         tolerance: float = 0.005, prior_min_columns: int = 3) -> MotionTemplate:
-    """Learn one class's MT (§4) and mark its priors (§6) on the quantization."""
+                         tolerance: float = 0.005, prior_min_columns: int = 3,
+                         poses: list[torch.Tensor] | None = None) -> MotionTemplate:
+    """Learn one class's MT (§4) and mark its priors (§6) on the quantization; with the units' ``poses``
+    (K of (m_k, P)), also its pose table (``learn_pose_table``)."""
     res = learn_motion_template([f.to(torch.float64) for f in features], max_iterations=max_iterations,
                                 tolerance=tolerance)
     mt = MotionTemplate(name, res.values, res.weights, delta, info={
         "n_training": len(features), "iterations": res.n_iterations, "errors": [round(e, 6) for e in res.errors],
         "training_lengths": [int(f.shape[1]) for f in features]})
     mt.priors = mark_mt_priors(mt.quantized, prior_min_columns)
+    if poses is not None:
+        mt.poses = learn_pose_table(mt.quantized, features, poses)
     return mt
 
