@@ -22,6 +22,7 @@ from torchtrack.retrieval.threads import intra_op_threads
 
 FPS = 60.0
 TAU = 0.07
+PAPER = {"allocation": {"pose_reference": "lowest"}}     # the paper's pose priors (the default is "database")
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +81,7 @@ def test_tracking_priors_are_the_mt_priors_carried_along_each_hit(jog, db):
 
 def test_pose_priors_come_from_the_lowest_cost_hit_of_the_class(jog, db):
     pose, cls = jog
-    specs = [s for s in allocate_priors(cls, db, FPS, pose) if s.kind == "pose"]
+    specs = [s for s in allocate_priors(cls, db, FPS, pose, PAPER) if s.kind == "pose"]
     assert specs
     angles = pose[:, 6:].numpy()
     for name, members in by_class(cls).items():
@@ -127,7 +128,7 @@ def test_consensus_pose_priors_are_the_median_of_the_other_repetitions(jog, db):
     bad = pose.clone()
     r = cls.hits[ref]
     bad[r.start: r.end + 1, 6:] += 0.5                     # the reference repetition tracked badly
-    paper = [s for s in allocate_priors(cls, db, FPS, bad) if s.kind == "pose"]
+    paper = [s for s in allocate_priors(cls, db, FPS, bad, PAPER) if s.kind == "pose"]
     cons = {s.target_hit.index: s for s in allocate_priors(cls, db, FPS, bad, cfg) if s.kind == "pose"}
     clean = {s.target_hit.index: s for s in specs}
     assert paper and all(np.abs(s.targets - angles[s.start: s.end + 1]).mean() > 0.4 for s in paper)
@@ -138,7 +139,7 @@ def test_consensus_pose_priors_are_the_median_of_the_other_repetitions(jog, db):
     two = type(cls)(cls.class_names, cls.deltas, cls.starts, cls.delta_min, cls.delta_arg,
                     [cls.hits[members[0]], cls.hits[members[-1]]], cls.labels, cls.tau, cls.fps, cls.frames30)
     a = [s.to_dict() for s in allocate_priors(two, db, FPS, pose, cfg) if s.kind == "pose"]
-    b = [s.to_dict() for s in allocate_priors(two, db, FPS, pose) if s.kind == "pose"]
+    b = [s.to_dict() for s in allocate_priors(two, db, FPS, pose, PAPER) if s.kind == "pose"]
     assert a == b and len(a) == 1
     with pytest.raises(ValueError, match="pose_reference"):
         allocate_priors(cls, db, FPS, pose, {"allocation": {"pose_reference": "mean"}})
@@ -186,8 +187,8 @@ def test_pose_targets_are_the_given_poses_at_the_reference_frames(jog, db):
     moved = pose.clone()
     moved[:, 6:] += 0.1                                    # the "tracked" angles, not the motion's own
     moved[:, :6] += 5.0                                    # the root is never a target
-    a = [s for s in allocate_priors(cls, db, FPS, pose) if s.kind == "pose"]
-    b = [s for s in allocate_priors(cls, db, FPS, moved) if s.kind == "pose"]
+    a = [s for s in allocate_priors(cls, db, FPS, pose, PAPER) if s.kind == "pose"]
+    b = [s for s in allocate_priors(cls, db, FPS, moved, PAPER) if s.kind == "pose"]
     assert len(a) == len(b) > 0
     for sa, sb in zip(a, b):
         np.testing.assert_allclose(sb.targets - sa.targets, 0.1, atol=1e-12)
@@ -198,7 +199,7 @@ def test_pose_targets_are_the_given_poses_at_the_reference_frames(jog, db):
 
 def test_confidence_from_tau_margin_and_agreement(jog, db):
     pose, cls = jog
-    cfg = {"confidence": {"tau_margin": True, "agreement": False}}
+    cfg = {**PAPER, "confidence": {"tau_margin": True, "agreement": False}}
     for s in allocate_priors(cls, db, FPS, pose, cfg):
         if s.kind != "pose":
             assert s.confidence == pytest.approx(1 - s.source.cost / TAU)

@@ -64,7 +64,8 @@ SIDES = ("left", "right", "both")
 
 POSE_REFERENCES = ("lowest", "consensus", "database")
 DEFAULT_CONFIG = {
-    "allocation": {"kinds": list(KINDS), "trim_frames": 0, "pose_min_cost_ratio": 1.0, "pose_reference": "lowest"},
+    "allocation": {"kinds": list(KINDS), "trim_frames": 0, "pose_min_cost_ratio": 1.0,
+                   "pose_reference": "database"},
     "confidence": {"tau_margin": False, "agreement": False, "gamma": 1.0, "agreement_scale_deg": 10.0,
                    "lone_agreement": 0.5},
 }
