@@ -2,7 +2,8 @@
 
 ``templates build --out FILE`` generates varied training clips from the DeepMimic training cycles only
 (humanoid3d_walk, humanoid3d_run slowed to jogging), cuts two-step units at the foot lifts, learns one MT per
-class (walk2StepsL/R, jog2StepsL/R, walk2jogL/R), marks its MT priors and writes a JSON database; deterministic
+class (walk2StepsL/R, jog2StepsL/R, walk2jogL/R), marks its MT priors, learns its pose table (the units' joint
+angles per template column, the database pose priors' targets) and writes a JSON database; deterministic
 for a config and seed. The shipped default is assets/templates.json, made with the defaults of
 configs/retrieval.toml: ``torchtrack templates build --out assets/templates.json``.
 ``templates show [FILE]`` prints a database's classes, lengths and priors."""
@@ -39,8 +40,9 @@ def run(args: argparse.Namespace) -> int:
         db = load_database(args.file)
         for t in db.templates:
             pri = ", ".join(f"{p.kind}/{p.side} {p.start}-{p.end}" for p in t.priors)
+            table = "pose table" if t.poses is not None else "no pose table"
             print(f"{t.name:12s} {t.n_columns:3d} columns (weight {float(t.weights.sum()):.1f}), "
-                  f"{t.info.get('n_training', '?')} units; priors: {pri}")
+                  f"{t.info.get('n_training', '?')} units, {table}; priors: {pri}")
         return 0
     cfg = apply_overrides(load_config(args.config, "retrieval.toml"), args.set)
     if args.seed is not None:
