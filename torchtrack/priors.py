@@ -193,15 +193,21 @@ def template_positions(hit: Hit) -> tuple[np.ndarray, np.ndarray]:
     return frames, u
 
 
+def template_columns(hit: Hit, frames: np.ndarray) -> np.ndarray:
+    """Fractional expanded template columns u_h(t) (n,) of capture ``frames`` (n,) of ``hit`` (clamped to the
+    path's span)."""
+    f_h, u_h = template_positions(hit)
+    return np.interp(frames, f_h, u_h)
+
+
 def corresponding_frames(hit: Hit, reference: Hit, frames: np.ndarray) -> np.ndarray:
     """Fractional capture frames of ``reference`` corresponding, through their shared MT, to ``frames`` (n,) of
     ``hit`` (both of the same class). Outside a path's span the map is clamped to its ends."""
     if hit.class_name != reference.class_name:
         raise ValueError(f"corresponding_frames: hits of different classes {hit.class_name}, "
                          f"{reference.class_name}")
-    f_h, u_h = template_positions(hit)
     f_r, u_r = template_positions(reference)
-    return np.interp(np.interp(frames, f_h, u_h), u_r, f_r)
+    return np.interp(template_columns(hit, frames), u_r, f_r)
 
 
 def interpolate_rows(x: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -348,13 +354,6 @@ def allocate_priors(classification: Classification, database, fps: float, poses,
                     details=details, targets=targets, reference_frames=src[0] + first_frame,
                     joint_names=joint_names))
     return specs
-
-
-def template_columns(hit: Hit, frames: np.ndarray) -> np.ndarray:
-    """Fractional expanded template columns u_h(t) (n,) of capture ``frames`` (n,) of ``hit`` (clamped to the
-    path's span)."""
-    f_h, u_h = template_positions(hit)
-    return np.interp(frames, f_h, u_h)
 
 
 def database_pose_priors(hits: Sequence[Hit], templates: dict, names: Sequence[str], joints: Sequence[int],

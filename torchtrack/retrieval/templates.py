@@ -236,29 +236,13 @@ def mirror_class_name(name: str) -> str:
 # ----------------------------------------------------------------------------------------------------------
 # The pose table (ours): what the training motions' joints do at each template column
 
-def template_unit_costs(quantized: torch.Tensor, units: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor,
-                                                                                    torch.Tensor]:
-    """C_k(i, j) = mean over the MT's non-'*' rows f of |MT(f, i) − X_k(f, j)|: the local cost of matching
-    template column i to column j of unit k (§5's cost, unexpanded and unweighted). quantized (f, n), units K of
-    (f, m_k) -> padded costs (K, n, M), sizes n (K,), m (K,)."""
-    mask = (quantized != STAR).to(torch.float64)                                   # (f, n)
-    count = mask.sum(0).clamp_min(1.0)                                             # (n,)
-    lengths = torch.tensor([u.shape[1] for u in units])
-    M = int(lengths.max())
-    C = torch.zeros(len(units), quantized.shape[1], M, dtype=torch.float64)
-    q = quantized.to(torch.float64)
-    for k, u in enumerate(units):
-        x = u.to(torch.float64)
-        C[k, :, : x.shape[1]] = (mask[:, :, None] * (q[:, :, None] - x[:, None, :]).abs()).sum(0) / count[:, None]
-    return C, torch.full((len(units),), quantized.shape[1]), lengths
-
-
 @single_threaded
 def learn_pose_table(quantized: torch.Tensor, units: list[torch.Tensor], unit_poses: list[torch.Tensor]
                      ) -> torch.Tensor:
     """The MT's pose table (ours): every training unit k (features (f, m_k), poses (m_k, P)) is aligned to the
-    quantized MT (f, n) by global DTW on ``template_unit_costs``; template column i takes the mean pose of the
-    unit columns matched to it, and the table is the element-wise median over the units, (n, P).
+    quantized MT (f, n) by global DTW on §5's local cost (``classify.compute_mt_cost`` with unit column weights);
+    template column i takes the mean pose of the unit columns matched to it, and the table is the element-wise
+    median over the units, (n, P).
 
     The MT says *what* the class's motion does column by column (relational features); the table says with which
     joint angles the training motions did it there, so a hit's DTW path can carry concrete joint-angle targets
@@ -268,9 +252,15 @@ def learn_pose_table(quantized: torch.Tensor, units: list[torch.Tensor], unit_po
     bad = [k for k, (u, p) in enumerate(zip(units, unit_poses)) if p.dim() != 2 or p.shape[0] != u.shape[1]]
     if bad:
         raise ValueError(f"learn_pose_table: units {bad} have poses of another length than their features")
+    from torchtrack.retrieval.classify import compute_mt_cost     # classify imports this module
+
     n = quantized.shape[1]
-    C, nn, mm = template_unit_costs(quantized, units)
-    _, paths = global_dtw_batched(C, nn, mm)
+    lengths = torch.tensor([u.shape[1] for u in units])
+    padded = torch.zeros(len(units), quantized.shape[0], int(lengths.max()), dtype=torch.float64)
+    for k, u in enumerate(units):
+        padded[k, :, : u.shape[1]] = u
+    C = compute_mt_cost(quantized, torch.ones(n, dtype=torch.float64), padded)  # (K, n, M); padding ignored below
+    _, paths = global_dtw_batched(C, torch.full((len(units),), n), lengths)
     tables = []
     for path, pose in zip(paths, unit_poses):
         i, j = path[:, 0], path[:, 1]
