@@ -27,14 +27,11 @@ import numpy as np
 
 from torchtrack.cli import main as cli
 from torchtrack.core import atomic_write_json
+from torchtrack.report.table import iteration_summary
 
 
 def summarize_run(run: Path, data: Path) -> dict:
-    m = json.loads((run / "metrics.json").read_text())
-    its = [{k: it[k] for k in ("iteration", "mean_mm", "std_mm", "max_mm")} for it in m["iterations"]]
-    out = {"iterations": its, "total_s": m["timing"].get("total_s")}
-    if len(its) > 1:
-        out["ratio_last_to_initial"] = its[-1]["mean_mm"] / its[0]["mean_mm"]
+    out = iteration_summary(run)
     last = max(int(p.name[4:]) for p in run.glob("iter*") if (p / "classification.json").is_file()) \
         if list(run.glob("iter*/classification.json")) else None
     if last is not None:

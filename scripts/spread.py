@@ -35,6 +35,7 @@ from tqdm import tqdm
 from torchtrack.core import InputError, atomic_write_json
 from torchtrack.data.dataset import load_init_pose
 from torchtrack.data.writing import save_init_pose
+from torchtrack.report.table import iteration_summary
 
 
 def perturbed_copy(data: Path, dest: Path, rng: np.random.Generator, jitter_rad: float, jitter_m: float) -> Path:
@@ -52,15 +53,6 @@ def perturbed_copy(data: Path, dest: Path, rng: np.random.Generator, jitter_rad:
         link.symlink_to(entry.resolve())
     save_init_pose(dest / "init_pose.json", new, names)
     return dest
-
-
-def summarize(run: Path) -> dict:
-    m = json.loads((run / "metrics.json").read_text())
-    its = [{k: it[k] for k in ("iteration", "mean_mm", "std_mm", "max_mm")} for it in m["iterations"]]
-    out = {"iterations": its, "total_s": m["timing"].get("total_s")}
-    if len(its) > 1:
-        out["ratio_last_to_initial"] = its[-1]["mean_mm"] / its[0]["mean_mm"]
-    return out
 
 
 def statistics(samples: dict) -> dict:
@@ -168,7 +160,7 @@ def main(argv=None) -> int:
                 if proc.poll() is None:
                     continue
                 running.remove(entry)
-                s = summarize(out / f"run_{i}") if proc.returncode == 0 else \
+                s = iteration_summary(out / f"run_{i}") if proc.returncode == 0 else \
                     {"error": f"track failed (exit {proc.returncode}); see {out / f'run_{i}.log'}"}
                 s["wall_s"] = time.perf_counter() - t0
                 doc["samples"][str(i)] = s

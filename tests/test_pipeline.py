@@ -117,6 +117,22 @@ def test_report_prints_table1_and_writes_the_figures(runs, capsys):
     assert main(["report", str(run), str(run), str(run)]) == 2                  # at most two runs
 
 
+def test_iteration_summary_reads_each_iteration_and_the_ratio(runs, tmp_path):
+    from torchtrack.core import InputError
+    from torchtrack.report.table import iteration_summary
+
+    (doc, run), (_, blind) = runs
+    s = iteration_summary(run)
+    assert [r["iteration"] for r in s["iterations"]] == [0, 1]
+    assert s["iterations"][1]["mean_mm"] == doc["iterations"][1]["mean_mm"]
+    assert s["ratio_last_to_initial"] == pytest.approx(doc["iterations"][1]["mean_mm"] / doc["iterations"][0]["mean_mm"])
+    assert s["total_s"] == doc["timing"]["total_s"]
+    with pytest.raises(InputError, match="iterations"):
+        iteration_summary(blind)                                   # nothing scored without ground truth
+    with pytest.raises(InputError, match="metrics.json"):
+        iteration_summary(tmp_path)
+
+
 def test_hit_coverage_counts_label_frames_inside_hits():
     from torchtrack.report.table import format_coverage, hit_coverage
 

@@ -368,14 +368,16 @@ def database_pose_priors(hits: Sequence[Hit], templates: dict, names: Sequence[s
         raise ValueError("allocate_priors: database pose priors need the rig's parameters (torchtrack.rig."
                          "PARAM_NAMES), the pose tables' columns")
     joint_names = tuple(names[i] for i in joints)
+    tables: dict[str, np.ndarray] = {}      # class -> (n', J): the pose table at the expanded MT's columns
     out = []
     for k, h in enumerate(hits):
-        mt = templates[h.class_name]
-        if mt.poses is None:
-            raise ValueError(f"[allocation] pose_reference = \"database\": template {mt.name} has no pose table "
-                             f"(rebuild the database: torchtrack templates build)")
-        origin = mt.expanded()[2]
-        table = mt.poses.numpy()[origin.numpy()][:, list(joints)]                 # (n', J)
+        if h.class_name not in tables:
+            mt = templates[h.class_name]
+            if mt.poses is None:
+                raise ValueError(f"[allocation] pose_reference = \"database\": template {mt.name} has no pose "
+                                 f"table (rebuild the database: torchtrack templates build)")
+            tables[h.class_name] = mt.poses.numpy()[mt.expanded()[2].numpy()][:, list(joints)]
+        table = tables[h.class_name]
         u = template_columns(h, hit_frames(h).astype(np.float64))
         ref = HitRef.of(k, h, first_frame)
         out.append(PriorSpec("pose", "both", ref.start, ref.end, conf[k]["tau_margin"], ref, target_hit=ref,

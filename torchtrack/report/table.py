@@ -26,6 +26,18 @@ def load_metrics(run: str | Path) -> dict:
     return doc
 
 
+def iteration_summary(run: str | Path) -> dict:
+    """A run's iterations as the seed and spread scripts record them: ``{"iterations": [{iteration, mean_mm,
+    std_mm, max_mm}, ...], "total_s": ..., "ratio_last_to_initial": last mean / initial mean}`` (the ratio only
+    with more than one iteration)."""
+    doc = load_metrics(run)
+    its = [{k: it[k] for k in ("iteration", "mean_mm", "std_mm", "max_mm")} for it in doc["iterations"]]
+    out = {"iterations": its, "total_s": doc.get("timing", {}).get("total_s")}
+    if len(its) > 1:
+        out["ratio_last_to_initial"] = its[-1]["mean_mm"] / its[0]["mean_mm"]
+    return out
+
+
 def table1(runs: Sequence[tuple[str, dict]]) -> str:
     """The paper's Table 1 layout: rows initial step / iteration 1 / last iteration, mean / σ / max mm, one
     column block per run (e.g. without and with noise)."""
