@@ -192,13 +192,22 @@ def test_classify_command_outputs(tmp_path, rig, clips):
     for fig in ("cls_fig9.png", "cls_fig4.png"):
         assert (tmp_path / "out" / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert doc["ignored_features"] == [] and doc["hybrid_max_overlap"] is None
-    # --tracked: as the loop classifies a tracked pass (the config's ignored rows; the all-feature matching where
-    # it covers enough, which on mocap it does; hybrid when switched on)
+    # --tracked: as the loop classifies a tracked pass (the config's ignored rows; by default the hybrid, which on
+    # mocap keeps the all-feature hits; the coverage selection, which on mocap picks the all-feature matching; or
+    # the reduced matching alone)
     cfg = load_config(None, "retrieval.toml")["classify"]
-    ignore, coverage = cfg["tracked_ignore_features"], cfg["tracked_full_min_coverage"]
-    off = ["--set", "classify.tracked_full_min_coverage=-1"]
-    for extra, hybrid, cov, ignored in (([], None, coverage, []), (off, None, None, ignore),
-                                        ([*off, "--set", "classify.tracked_hybrid=true"], 0.5, None, None)):
+    ignore = cfg["tracked_ignore_features"]
+    default_hybrid = cfg["hybrid_max_overlap"] if cfg["tracked_hybrid"] else None
+    default_cov = cfg["tracked_full_min_coverage"] if cfg["tracked_full_min_coverage"] >= 0 else None
+
+    def opts(hybrid, cov):
+        return ["--set", f"classify.tracked_hybrid={str(hybrid).lower()}",
+                "--set", f"classify.tracked_full_min_coverage={cov}"]
+
+    for extra, hybrid, cov, ignored in (([], default_hybrid, default_cov, None if default_hybrid else []),
+                                        (opts(False, 0.5), None, 0.5, []),
+                                        (opts(False, -1), None, None, ignore),
+                                        (opts(True, -1), 0.5, None, None)):
         assert main(["classify", src, "--out", str(tmp_path / "tr"), "--tracked", "--no-figures", *extra]) == 0
         tr = json.loads((tmp_path / "tr.json").read_text())
         assert tr["ignored_features"] == ignore and tr["hybrid_max_overlap"] == hybrid and tr["hits"]
