@@ -22,7 +22,6 @@ rewritten after each finished sample. OUT/spread.png plots each sample's mean er
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys

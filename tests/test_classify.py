@@ -204,7 +204,9 @@ def test_classify_command_outputs(tmp_path, rig, clips):
         return ["--set", f"classify.tracked_hybrid={str(hybrid).lower()}",
                 "--set", f"classify.tracked_full_min_coverage={cov}"]
 
-    for extra, hybrid, cov, ignored in (([], default_hybrid, default_cov, None if default_hybrid else []),
+    # the default's hits: mixed (hybrid), all-feature (coverage selection on mocap) or reduced only
+    default_ignored = None if default_hybrid is not None else [] if default_cov is not None else ignore
+    for extra, hybrid, cov, ignored in (([], default_hybrid, default_cov, default_ignored),
                                         (opts(False, 0.5), None, 0.5, []),
                                         (opts(False, -1), None, None, ignore),
                                         (opts(True, -1), 0.5, None, None)):
