@@ -13,7 +13,8 @@ from torchtrack.core.checks import InputError
 # name -> one-line help. Order is the order shown by --help.
 SUBCOMMANDS = {
     "synth": "generate the S4-synth benchmark data set (images, calibration, ground truth)",
-    "track": "track a data set (initial step and, with --iterations, the prior-stabilised iterations)",
+    "init": "fit the first pose and the subject's body of a recording to the first frames' 2D keypoints",
+    "track": "track a data set or a recording (initial step and, with --iterations, the prior-stabilised iterations)",
     "evaluate": "score a tracking run against a data set's ground truth (HumanEva protocol, mm)",
     "templates": "build or inspect the motion-template database",
     "classify": "classify a motion (ground truth or tracked poses) with the motion templates",

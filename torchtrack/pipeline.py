@@ -27,6 +27,7 @@ its poses in ``RUN/final/classification.json`` (+ .npz).
 from __future__ import annotations
 
 import shutil
+import copy
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -262,9 +263,28 @@ def tracked_hybrid_overlap(retrieval_cfg: dict) -> Optional[float]:
     return float(v)
 
 
-def save_pass(it_dir: Path, rig, res: PassResult, fps: float) -> None:
+def open_input(path: str | Path, recording_cfg: Optional[dict] = None, log=print):
+    """(dataset, rig) of a data set folder (``cameras.json``) or a user's recording (``data.recording``). The
+    rig is the subject's body where the folder has a ``body.json`` (``torchtrack init``), else the bundled one."""
+    from torchtrack.core import load_config
+    from torchtrack.data import load_dataset
+    from torchtrack.data.recording import is_recording, load_recording
+    from torchtrack.rig import Rig
+
+    body = Path(path) / "body.json"
+    rig = Rig.load(body) if body.is_file() else Rig.load()
+    if is_recording(path):
+        cfg = recording_cfg if recording_cfg is not None else load_config(None, "recording.toml")
+        return load_recording(path, cfg.get("recording", {}), rig.param_names, rig=rig, log=log), rig
+    return load_dataset(path, param_names=rig.param_names), rig
+
+
+def save_pass(it_dir: Path, rig, res: PassResult, fps: float, world_from_internal: Optional[np.ndarray] = None
+              ) -> None:
     """poses.npz (pose (T, P), param_names, fps, frames, prior_count (T,) priors active per frame and, with
-    ``[loop] keep_better_earlier``, earlier_kept (T,) bool) and markers.npz of one pass, written atomically."""
+    ``[loop] keep_better_earlier``, earlier_kept (T,) bool) and markers.npz of one pass, written atomically.
+    The markers are in the calibration's world frame (``world_from_internal`` (3, 3) applied, where the
+    calibration is not z-up); the poses in the tracker's z-up frame (poses.npz holds the matrix too)."""
     T = res.pose.shape[0]
     frames = np.arange(T)
     extra = {}
@@ -272,10 +292,11 @@ def save_pass(it_dir: Path, rig, res: PassResult, fps: float) -> None:
         extra["prior_count"] = np.asarray(res.prior_count)
     if res.taken:                          # frame 0 is given
         extra["earlier_kept"] = np.concatenate([[False], np.asarray(res.taken) > 0.5])
+    Q = np.eye(3) if world_from_internal is None else np.asarray(world_from_internal, dtype=np.float64)
     atomic_save_npz(it_dir / "poses.npz", pose=res.pose.numpy(), param_names=np.array(rig.param_names),
-                    fps=np.float64(fps), frames=frames, **extra)
-    atomic_save_npz(it_dir / "markers.npz", markers=res.markers.numpy(), marker_names=np.array(rig.marker_names),
-                    frames=frames)
+                    fps=np.float64(fps), frames=frames, world_from_internal=Q, **extra)
+    atomic_save_npz(it_dir / "markers.npz", markers=res.markers.numpy() @ Q.T,
+                    marker_names=np.array(rig.marker_names), frames=frames)
 
 
 def load_pass(it_dir: Path, rig, gt_markers: Optional[torch.Tensor] = None, stop: Optional[int] = None
@@ -402,7 +423,8 @@ def allocate_for_iteration(it_dir: Path, rig, previous: torch.Tensor, fps: float
 def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, track_cfg: dict,
                  retrieval_cfg: dict, prior_cfg: dict, frames: Optional[tuple[int, int]] = None,
                  progress: bool = True, tensorboard: bool = True, threads: int = 1, templates=None,
-                 initial: Optional[str | Path] = None, initial_upto: int = 0) -> dict:
+                 initial: Optional[str | Path] = None, initial_upto: int = 0,
+                 recording_cfg: Optional[dict] = None) -> dict:
     """Iteration 0 (the initial step) and ``iterations`` prior-stabilised iterations on a data set.
 
     Writes ``RUN/iter<k>/`` for every pass and rewrites ``RUN/metrics.json`` after each pass (atomically), so a
@@ -415,11 +437,10 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     metrics document.
     """
     from torchtrack.core import InputError, atomic_write_json
-    from torchtrack.data import GROUNDTRUTH_FILE, load_dataset, load_groundtruth
+    from torchtrack.data import GROUNDTRUTH_FILE, load_groundtruth
     from torchtrack.report.metrics import error_by_segment, summarize
     from torchtrack.report.tb import TrackingBoard
     from torchtrack.retrieval.database import load_database
-    from torchtrack.rig import Rig
     from torchtrack.tracking.tracker import config_from_dict
 
     if iterations < 0:
@@ -433,8 +454,10 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
         raise InputError("configs/track.toml", None, str(e)) from None
     torch.set_num_threads(threads)
     out = Path(out)
-    rig = Rig.load()
-    ds = load_dataset(dataset_dir, param_names=rig.param_names)
+    ds, rig = open_input(dataset_dir, recording_cfg)
+    if getattr(ds, "floor_height", None) is not None:       # the floor of a user's recording, not z = 0
+        prior_cfg = copy.deepcopy(prior_cfg)
+        prior_cfg["modalities"]["foot_on_ground"]["ground"] = float(ds.floor_height)
     first, stop = frames if frames is not None else (0, ds.n_frames)
     gt_markers, labels = None, None
     if (Path(dataset_dir) / GROUNDTRUTH_FILE).is_file():  # for scoring only: never reaches the tracker
@@ -504,7 +527,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
             if earlier is not None:
                 timing["earlier_pose_kept_frames"] = int(round(sum(res.taken)))
             timing["lm_iterations_per_frame"] = float(np.mean(res.lm_iterations)) if res.lm_iterations else None
-            save_pass(it_dir, rig, res, ds.fps)
+            save_pass(it_dir, rig, res, ds.fps, getattr(ds, "world_from_internal", None))
             if res.error_mm is not None:
                 row = {"iteration": k, **summarize(res.error_mm[first:stop]), "frames": [first, stop],
                        "by_segment": error_by_segment(res.error_mm[first:stop], labels[first:stop])}

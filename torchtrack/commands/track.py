@@ -15,7 +15,9 @@ import argparse
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("dataset", metavar="DIR", help="data-set folder (cameras.json, images/, init_pose.json)")
+    p.add_argument("dataset", metavar="DIR",
+                   help="data-set folder (cameras.json, images/, init_pose.json) or recording folder "
+                        "(calibration/, videos/ or images/, pose/ keypoints of the first frames)")
     p.add_argument("--out", required=True, metavar="RUN", help="run folder (created; outputs are replaced)")
     p.add_argument("--iterations", type=int, default=0,
                    help="prior-stabilised iterations after the initial step: classify -> allocate priors -> "
@@ -31,6 +33,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "iterations; N = --iterations tracks nothing); the priors allocated for each must equal the "
                         "ones RUN0 used")
     p.add_argument("--config", default=None, help="TOML config (default: configs/track.toml)")
+    p.add_argument("--recording-config", default=None,
+                   help="TOML for a recording folder (default: configs/recording.toml; --set recording.KEY=V / "
+                        "init.KEY=V)")
     p.add_argument("--frames", default=None, metavar="A:B",
                    help="track frames 0..B-1 (tracking always starts at frame 0, whose pose is the given one) and "
                         "score frames A..B-1")
@@ -66,7 +71,11 @@ def run(args: argparse.Namespace) -> int:
     ``torchtrack.pipeline.run_pipeline``. ``--set`` keys are routed by their first part: ``track.``,
     ``retrieval.`` or ``priors.`` pick the config (no prefix: the tracker's, e.g. ``region.scales=[4,2]``)."""
     from torchtrack.core import InputError, apply_overrides, load_config
+    from pathlib import Path
+
     from torchtrack.data import load_dataset
+    from torchtrack.data.recording import is_recording, open_source
+    from torchtrack.initialise import initialise
     from torchtrack.pipeline import run_pipeline
 
     if args.iterations < 0:
@@ -75,20 +84,32 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--threads", str(args.threads), "must be at least 1")
     if args.initial is not None and args.iterations == 0:
         raise InputError("--initial", args.initial, "only with --iterations 1 or more (it replaces iteration 0)")
-    sets = {"track": [], "retrieval": [], "priors": []}
+    sets = {"track": [], "retrieval": [], "priors": [], "recording": []}
     for item in args.set:
         head, _, rest = item.partition(".")
-        if head in sets and rest:
+        if head in ("recording", "init") and rest:
+            sets["recording"].append(item)
+        elif head in sets and rest:
             sets[head].append(rest)
         else:
             sets["track"].append(item)
     track_cfg = apply_overrides(load_config(args.config, "track.toml"), sets["track"])
     retrieval_cfg = apply_overrides(load_config(args.retrieval_config, "retrieval.toml"), sets["retrieval"])
     prior_cfg = apply_overrides(load_config(args.priors_config, "priors.toml"), sets["priors"])
-    with load_dataset(args.dataset) as ds:          # only its frame count, to check --frames before tracking
-        frames = parse_frames(args.frames, ds.n_frames)
+    recording_cfg = None
+    if is_recording(args.dataset):
+        recording_cfg = apply_overrides(load_config(args.recording_config, "recording.toml"), sets["recording"])
+        if not (Path(args.dataset) / "init_pose.json").is_file():
+            print(f"{args.dataset} has no init_pose.json: fitting the first pose and the body (torchtrack init)")
+            initialise(args.dataset, recording_cfg)
+        with open_source(args.dataset, recording_cfg["recording"].get("up_axis", "z"),
+                         recording_cfg["recording"].get("fps") or None, log=lambda *a: None) as src:
+            frames = parse_frames(args.frames, src.n_frames)
+    else:
+        with load_dataset(args.dataset) as ds:      # only its frame count, to check --frames before tracking
+            frames = parse_frames(args.frames, ds.n_frames)
     run_pipeline(args.dataset, args.out, iterations=args.iterations, track_cfg=track_cfg,
                  retrieval_cfg=retrieval_cfg, prior_cfg=prior_cfg, frames=frames, progress=not args.no_progress,
                  tensorboard=not args.no_tb, threads=args.threads, templates=args.templates, initial=args.initial,
-                 initial_upto=args.initial_upto)
+                 initial_upto=args.initial_upto, recording_cfg=recording_cfg)
     return 0

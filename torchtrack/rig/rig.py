@@ -80,10 +80,14 @@ class Rig:
     """
 
     def __init__(self, urdf_text: str, table: dict, *, urdf_path: Path, table_path: Path,
-                 dtype: torch.dtype = torch.float32, scales: dict[str, float] | None = None):
+                 dtype: torch.dtype = torch.float32, scales: dict[str, float] | None = None,
+                 body=None, nominal: tuple[str, dict] | None = None):
         self.urdf_path, self.table_path = Path(urdf_path), Path(table_path)
         self.dtype = dtype
         self._urdf_text, self._table = urdf_text, table
+        # the rig as loaded, before ``with_body``: a body always applies to it, never on top of another body
+        self.nominal_urdf_text, self._nominal_table = nominal if nominal is not None else (urdf_text, table)
+        self.body = body
         self._scales = dict(scales or {})
         src = str(self.urdf_path)
 
@@ -142,8 +146,12 @@ class Rig:
     def load(cls, path: str | Path | None = None, dtype: torch.dtype = torch.float32,
              table: str | Path | None = None) -> "Rig":
         """Load a rig URDF (default: the bundled ``assets/humanoid.urdf``) and its point/shape table
-        (default: ``<stem>.rig.json`` beside it). Any missing file, link, joint or point is an InputError
-        naming the file and the field."""
+        (default: ``<stem>.rig.json`` beside it), or a subject's ``body.json`` (``torchtrack.rig.body``: the
+        bundled rig with that body). Any missing file, link, joint or point is an InputError naming the file
+        and the field."""
+        if path is not None and Path(path).suffix == ".json":
+            from torchtrack.rig.body import load_body
+            return cls.load(dtype=dtype).with_body(load_body(path))
         urdf_path = Path(path) if path is not None else DEFAULT_URDF
         table_path = Path(table) if table is not None else table_path_for(urdf_path)
         if not urdf_path.is_file():
@@ -394,6 +402,15 @@ class Rig:
             combined[name] = combined.get(name, 1.0) * s
         return Rig(ET.tostring(robot, encoding="unicode"), self._table, urdf_path=self.urdf_path,
                    table_path=self.table_path, dtype=self.dtype, scales=combined)
+
+    def with_body(self, body) -> "Rig":
+        """The rig of a subject's ``torchtrack.rig.body.Body`` (segment lengths and limb thickness), applied to
+        the rig as loaded (a body replaces an earlier one, it does not compose)."""
+        from torchtrack.rig.body import body_table, body_urdf
+
+        return Rig(body_urdf(self.nominal_urdf_text, body), body_table(self._nominal_table, body),
+                   urdf_path=self.urdf_path, table_path=self.table_path, dtype=self.dtype, body=body,
+                   nominal=(self.nominal_urdf_text, self._nominal_table))
 
     def __repr__(self) -> str:
         return (f"Rig({self.urdf_path.name}, P={self.n_params}, L={len(self.link_names)}, "

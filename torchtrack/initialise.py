@@ -1,0 +1,108 @@
+"""``torchtrack init``: the first pose and the subject's body from the first frames' 2D keypoints.
+
+A user has neither the first pose nor a scan of the subject. From the keypoints of frames 0..N−1 in all views
+(``pose/<camera>_json/``, OpenPose JSON, pixels of the original frames) this fits, as one robust least-squares
+problem (``tracking.bodyfit``), the poses of those frames and the body's segment lengths; it writes
+``REC/init_pose.json`` (frame 0's pose, the floor height estimated from the fit) and ``REC/body.json`` (the
+subject's body, loadable with ``Rig.load``), both atomically, and returns the figures it prints: the
+reprojection error per view (through the lens distortion) and the segment lengths.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchtrack.core import InputError, atomic_write_json
+
+
+def initialise(root: str | Path, cfg: dict, log=print) -> dict:
+    """Fit and write ``init_pose.json`` and ``body.json`` of a recording (module docstring).
+
+    Args:
+        root: the recording folder.  cfg: configs/recording.toml as a dict (sections ``recording``, ``init``).
+    Returns: a summary dict (reprojection per view, segment lengths, floor height, keypoint set, frames).
+    """
+    from torchtrack.camera import CameraSet
+    from torchtrack.data.keypoints import KEYPOINT_SITES, load_keypoints
+    from torchtrack.data.recording import open_source
+    from torchtrack.rig import Rig
+    from torchtrack.rig.body import save_body, segment_lengths_m
+    from torchtrack.tracking.bodyfit import BodyFitConfig, fit_body
+    from torchtrack.tracking.modalities.keypoints import site_binding
+
+    root = Path(root)
+    rc, ic = cfg.get("recording", {}), dict(cfg.get("init", {}))
+    if "iterations" in ic:
+        ic["iterations"] = tuple(int(v) for v in ic["iterations"])
+    try:
+        fit_cfg = BodyFitConfig(**ic)
+    except TypeError as e:
+        raise InputError("configs/recording.toml", "init", str(e)) from None
+    source = open_source(root, rc.get("up_axis", "z"), rc.get("fps") or None, log=log)
+    try:
+        missing = [c.name for c, d in zip(source.cameras, source.keypoint_dirs) if d is None]
+        if missing:
+            raise InputError(str(root / "pose"), None,
+                             f"no keypoints for camera(s) {missing}: provide pose/<camera>_json/ with OpenPose JSON "
+                             f"files of the first frames (any 2D detector that writes OpenPose JSON, e.g. the one "
+                             f"Pose2Sim runs)")
+        n = max(1, min(int(rc.get("init_frames", 10)), source.n_frames))
+        kp = load_keypoints(source.keypoint_dirs, list(range(n)), rc.get("keypoint_set", "auto"))
+        # keypoints into the undistorted pixels of the full-resolution pinhole cameras
+        uv = torch.from_numpy(kp.uv)
+        und = torch.full_like(uv, float("nan"))
+        for c, cam in enumerate(source.cameras):
+            ok = torch.isfinite(uv[:, c]).all(-1)
+            und[:, c][ok] = cam.undistort_pixels(uv[:, c][ok])
+        conf = torch.from_numpy(kp.conf)
+        min_conf = fit_cfg.min_conf
+        seen = [(conf[0, c] >= min_conf).sum().item() for c in range(conf.shape[1])]
+        views = sum(1 for c in range(conf.shape[1])
+                    if all(conf[0, c, kp.sites.index(s)] >= min_conf for s in ("lhip", "rhip"))
+                    or all(conf[0, c, kp.sites.index(s)] >= min_conf for s in ("lshoulder", "rshoulder")))
+        need = int(rc.get("min_views", 2))
+        if views < need:
+            raise InputError(kp.files[0][0] or str(root / "pose"), "people[].pose_keypoints_2d",
+                             f"keypoints cannot be fitted: the hips or shoulders of frame 0 are seen in {views} "
+                             f"view(s) (keypoints per view: {seen}); at least {need} are needed")
+        pins = CameraSet([c.pinhole(1.0, c.width, c.height) for c in source.cameras])
+        rig = Rig.load(dtype=torch.float64)
+        log(f"fitting the first pose and the body to {kp.keypoint_set} keypoints of frames 0..{n - 1} in "
+            f"{len(source.cameras)} views")
+        try:
+            fit = fit_body(rig, pins, kp.sites, KEYPOINT_SITES, und, conf, fit_cfg)
+        except ValueError as e:
+            raise InputError(str(root / "pose"), None, f"keypoints cannot be fitted: {e}") from None
+        # reprojection through the lens distortion, in pixels of the original frames
+        link_idx, local = site_binding(fit.rig, kp.sites, KEYPOINT_SITES)
+        X = fit.rig.bound_points(fit.poses, link_idx, local)                      # (F, N, 3)
+        per_view = {}
+        for c, cam in enumerate(source.cameras):
+            d = (cam.project(X) - uv[:, c]).norm(dim=-1)
+            use = conf[:, c] >= min_conf
+            per_view[cam.name] = {"mean_px": float(d[use].mean()), "median_px": float(d[use].median()),
+                                  "keypoints": int(use.sum())}
+        for name, v in per_view.items():
+            log(f"  {name}: keypoint reprojection mean {v['mean_px']:.1f} px, median {v['median_px']:.1f} px "
+                f"({v['keypoints']} keypoints)")
+        lengths = segment_lengths_m(fit.rig)
+        log("  segment lengths (m): " + ", ".join(f"{k} {v:.3f}" for k, v in lengths.items()))
+        soles = torch.cat([fit.rig.bound_points(fit.poses, *fit.rig.sole_points(s)) for s in ("left", "right")], 1)
+        floor = float(soles[..., 2].min())
+        log(f"  floor height {floor:.3f} m (lowest sole point of the fit, along the up axis)")
+        summary = {"keypoint_set": kp.keypoint_set, "frames": [0, n], "reprojection": per_view,
+                   "segment_lengths_m": lengths, "floor_height": floor, "cameras": [c.name for c in source.cameras],
+                   "matching": source.matching, "lm_cost": fit.cost}
+        fit.body.info = {"fitted_by": "torchtrack init", **summary}
+        save_body(root / "body.json", fit.body, fit.rig)
+        atomic_write_json(root / "init_pose.json", {
+            "param_names": list(rig.param_names), "pose": fit.poses[0].tolist(), "floor_height": floor,
+            "up_axis": rc.get("up_axis", "z"), "source": "torchtrack init (keypoint fit of the body and the first "
+                                                          "frames' poses)"})
+        log(f"wrote {root / 'init_pose.json'} and {root / 'body.json'}")
+        return summary
+    finally:
+        source.close()
