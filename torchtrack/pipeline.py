@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import shutil
 import copy
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -268,14 +269,16 @@ def open_input(path: str | Path, recording_cfg: Optional[dict] = None, log=print
     rig is the subject's body where the folder has a ``body.json`` (``torchtrack init``), else the bundled one."""
     from torchtrack.core import load_config
     from torchtrack.data import load_dataset
-    from torchtrack.data.recording import is_recording, load_recording
+    from torchtrack.data.recording import appearance_groups, is_recording, load_recording
     from torchtrack.rig import Rig
 
     body = Path(path) / "body.json"
     rig = Rig.load(body) if body.is_file() else Rig.load()
     if is_recording(path):
         cfg = recording_cfg if recording_cfg is not None else load_config(None, "recording.toml")
-        return load_recording(path, cfg.get("recording", {}), rig.param_names, rig=rig, log=log), rig
+        rc = cfg.get("recording", {})
+        rig = appearance_groups(rig, rc.get("appearance_groups", "rig"))
+        return load_recording(path, rc, rig.param_names, rig=rig, log=log), rig
     return load_dataset(path, param_names=rig.param_names), rig
 
 
@@ -458,6 +461,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     if getattr(ds, "floor_height", None) is not None:       # the floor of a user's recording, not z = 0
         prior_cfg = copy.deepcopy(prior_cfg)
         prior_cfg["modalities"]["foot_on_ground"]["ground"] = float(ds.floor_height)
+        configs = (dataclasses.replace(configs[0], floor_height=float(ds.floor_height)), *configs[1:])
     first, stop = frames if frames is not None else (0, ds.n_frames)
     gt_markers, labels = None, None
     if (Path(dataset_dir) / GROUNDTRUTH_FILE).is_file():  # for scoring only: never reaches the tracker

@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     """``torchtrack track``: the initial step and ``--iterations`` prior-stabilised iterations, all through
     ``torchtrack.pipeline.run_pipeline``. ``--set`` keys are routed by their first part: ``track.``,
     ``retrieval.`` or ``priors.`` pick the config (no prefix: the tracker's, e.g. ``region.scales=[4,2]``)."""
-    from torchtrack.core import InputError, apply_overrides, load_config
+    from torchtrack.core import InputError, apply_overrides, load_config, merge_config
     from pathlib import Path
 
     from torchtrack.data import load_dataset
@@ -93,15 +93,19 @@ def run(args: argparse.Namespace) -> int:
             sets[head].append(rest)
         else:
             sets["track"].append(item)
-    track_cfg = apply_overrides(load_config(args.config, "track.toml"), sets["track"])
+    track_cfg = load_config(args.config, "track.toml")
     retrieval_cfg = apply_overrides(load_config(args.retrieval_config, "retrieval.toml"), sets["retrieval"])
     prior_cfg = apply_overrides(load_config(args.priors_config, "priors.toml"), sets["priors"])
     recording_cfg = None
     if is_recording(args.dataset):
         recording_cfg = apply_overrides(load_config(args.recording_config, "recording.toml"), sets["recording"])
+        # a recording's tracker settings ([track] of configs/recording.toml) on top of track.toml, under --set
+        track_cfg = merge_config(track_cfg, recording_cfg.get("track", {}), "configs/recording.toml [track]")
+    track_cfg = apply_overrides(track_cfg, sets["track"])
+    if is_recording(args.dataset):
         if not (Path(args.dataset) / "init_pose.json").is_file():
             print(f"{args.dataset} has no init_pose.json: fitting the first pose and the body (torchtrack init)")
-            initialise(args.dataset, recording_cfg)
+            initialise(args.dataset, recording_cfg, track_cfg=track_cfg)
         with open_source(args.dataset, recording_cfg["recording"].get("up_axis", "z"),
                          recording_cfg["recording"].get("fps") or None, log=lambda *a: None) as src:
             frames = parse_frames(args.frames, src.n_frames)

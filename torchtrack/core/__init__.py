@@ -2,10 +2,10 @@
 
 from torchtrack.core.checks import InputError, check_shape, check_finite
 from torchtrack.core.io import read_json_object, atomic_dir, atomic_write_bytes, atomic_write_json, atomic_save_npz
-from torchtrack.core.config import load_config, apply_overrides
+from torchtrack.core.config import load_config, apply_overrides, merge_config
 
 __all__ = [
     "InputError", "check_shape", "check_finite",
     "read_json_object", "atomic_dir", "atomic_write_bytes", "atomic_write_json", "atomic_save_npz",
-    "load_config", "apply_overrides",
+    "load_config", "apply_overrides", "merge_config",
 ]

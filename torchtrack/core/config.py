@@ -45,3 +45,17 @@ def apply_overrides(cfg: dict, overrides: list[str] | None) -> dict:
             value = raw
         node[parts[-1]] = value
     return cfg
+
+
+def merge_config(cfg: dict, updates: dict, source: str) -> dict:
+    """A copy of ``cfg`` with the nested ``updates`` ({section: {key: value}}) applied; every key must exist
+    in ``cfg`` (an InputError naming ``source`` otherwise)."""
+    cfg = copy.deepcopy(cfg)
+    for section, values in updates.items():
+        if not isinstance(values, dict) or not isinstance(cfg.get(section), dict):
+            raise InputError(source, section, f"unknown config section {section!r}")
+        for key, value in values.items():
+            if key not in cfg[section]:
+                raise InputError(source, f"{section}.{key}", f"unknown config key {key!r}")
+            cfg[section][key] = value
+    return cfg

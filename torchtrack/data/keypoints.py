@@ -146,8 +146,8 @@ def load_keypoints(folders: Sequence[Path], frames: Sequence[int], keypoint_set:
     files = [["" for _ in range(C)] for _ in range(F)]
     found_set = None if keypoint_set == "auto" else keypoint_set
     if found_set is not None and found_set not in KEYPOINT_SETS:
-        raise InputError("config", "keypoints.set", f"unknown keypoint set {found_set!r}; expected 'auto' or one "
-                                                    f"of {sorted(KEYPOINT_SETS)}")
+        raise InputError("configs/recording.toml", "recording.keypoint_set",
+                         f"unknown keypoint set {found_set!r}; expected 'auto' or one of {sorted(KEYPOINT_SETS)}")
     for c, folder in enumerate(folders):
         available = keypoint_files(folder)
         hits = [f for f in frames if f in available]

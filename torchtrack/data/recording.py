@@ -54,6 +54,9 @@ def up_rotation(up_axis: str) -> np.ndarray:
     """(3, 3) rotation Q taking the calibration's world into the tracker's z-up frame (X_int = Q X_world) for
     ``up_axis`` in "z", "-z", "y", "-y", "x", "-x" (the calibration's axis that points up)."""
     axes = {"x": 0, "y": 1, "z": 2}
+    if not isinstance(up_axis, str):
+        raise InputError("configs/recording.toml", "recording.up_axis",
+                         f"expected one of x, y, z (optionally signed), got {up_axis!r}")
     a = up_axis.strip().lower()
     sign = -1.0 if a.startswith("-") else 1.0
     a = a.lstrip("+-")
@@ -235,6 +238,13 @@ class Recording(Dataset):
                 f"fps={self.fps:g}, scale={self.scale:.3f}, working size={self.cameras.image_size})")
 
 
+def _config_number(v, field: str, want: str, allow_zero: bool = False) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or \
+            (v == 0 and not allow_zero):
+        raise InputError("configs/recording.toml", field, f"expected {want}, got {v!r}")
+    return float(v)
+
+
 def _safe_name(name: str) -> str:
     return name.replace("/", "_").replace(os.sep, "_") or "camera"
 
@@ -247,6 +257,36 @@ def subject_height_px(rig, pose: torch.Tensor, cameras: Sequence[CalibratedCamer
         uv = cam.project(V)
         out.append(float(uv[:, 1].max() - uv[:, 1].min()))
     return out
+
+
+def appearance_groups(rig, how: str):
+    """The rig with the appearance groups of a recording's subject: "rig" keeps the rig's (skin, shirt,
+    trousers, shoes), "per_link" gives every body link a colour model of its own (``Rig.with_groups``): a
+    user's subject wears what it wears, so no two parts are assumed to look alike."""
+    from torchtrack.rig import BODY_LINKS
+
+    if how == "rig":
+        return rig
+    if how == "per_link":
+        return rig.with_groups({link: link for link in BODY_LINKS})
+    raise InputError("configs/recording.toml", "recording.appearance_groups",
+                     f"expected \"rig\" or \"per_link\", got {how!r}")
+
+
+def choose_scale(rig, pose: torch.Tensor, cameras: Sequence[CalibratedCamera], cfg: dict, log=print) -> float:
+    """The working scale: ``working_scale`` when > 0, else the scale at which the subject (the rig at
+    ``pose``, median over the views) is ``target_subject_px`` tall (at most 1); printed."""
+    scale = _config_number(cfg.get("working_scale", 0.0), "recording.working_scale", "a scale > 0, or 0 (auto)",
+                           allow_zero=True)
+    if scale > 0:
+        return scale
+    target = _config_number(cfg.get("target_subject_px", 215.0), "recording.target_subject_px",
+                            "a positive number of pixels")
+    heights = float(np.median(subject_height_px(rig, pose, cameras)))
+    scale = min(1.0, target / heights)
+    log(f"working scale {scale:.3f}: the subject is {heights:.0f} px tall in the original frames (median over "
+        f"views), {heights * scale:.0f} px at this scale")
+    return scale
 
 
 def load_recording(root: str | os.PathLike, cfg: dict, param_names: Sequence[str], rig=None, log=print,
@@ -268,21 +308,18 @@ def load_recording(root: str | os.PathLike, cfg: dict, param_names: Sequence[str
         floor = cfg.get("floor_height", "auto")
         if floor == "auto":
             floor = extra.get("floor_height")
-        elif isinstance(floor, bool) or not isinstance(floor, (int, float)):
+            if floor is not None and (isinstance(floor, bool) or not isinstance(floor, (int, float))
+                                      or not math.isfinite(floor)):
+                raise InputError(str(init_path), "floor_height", f"expected a number of metres, got {floor!r}")
+        elif isinstance(floor, bool) or not isinstance(floor, (int, float)) or not math.isfinite(floor):
             raise InputError("configs/recording.toml", "recording.floor_height",
                              f"expected \"auto\" or a number of metres, got {floor!r}")
         body_path = root / "body.json"
         body_path = body_path if body_path.is_file() else None
-        scale = float(cfg.get("working_scale", 0.0))
-        if scale <= 0:
-            if rig is None:
-                from torchtrack.rig import Rig
-                rig = Rig.load(body_path) if body_path else Rig.load()
-            heights = subject_height_px(rig, pose, source.cameras)
-            target = float(cfg.get("target_subject_px", 215.0))
-            scale = min(1.0, target / float(np.median(heights)))
-            log(f"working scale {scale:.3f}: the subject is {np.median(heights):.0f} px tall in the original "
-                f"frames (median over views), {target:.0f} px at this scale")
+        if rig is None:
+            from torchtrack.rig import Rig
+            rig = Rig.load(body_path) if body_path else Rig.load()
+        scale = choose_scale(rig, pose, source.cameras, cfg, log)
         rec = Recording(source, scale, pose, names, floor_height=None if floor is None else float(floor),
                         body_path=body_path, **kw)
     except BaseException:

@@ -266,8 +266,10 @@ def load_body(path: str | os.PathLike) -> Body:
             raise InputError(src, key, "missing or not an object")
     try:
         return Body(doc["length_scales"], doc["thickness_scales"], doc.get("info") or {})
-    except InputError as e:
-        raise InputError(src, e.field, e.problem) from None
+    except InputError as e:      # Body names its own attributes (lengths.x): name the file's keys instead
+        kind, _, key = (e.field or "").partition(".")
+        kind = {"lengths": "length_scales", "thickness": "thickness_scales"}.get(kind, kind)
+        raise InputError(src, (f"{kind}.{key}" if key else kind) or None, e.problem) from None
 
 
 def site_factors(body: Body, links: list[str]) -> torch.Tensor:

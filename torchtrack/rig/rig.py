@@ -11,6 +11,7 @@ A point is bound to one link by a local offset: X = R_world_link · local + t_wo
 
 from __future__ import annotations
 
+import copy
 import math
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -402,6 +403,23 @@ class Rig:
             combined[name] = combined.get(name, 1.0) * s
         return Rig(ET.tostring(robot, encoding="unicode"), self._table, urdf_path=self.urdf_path,
                    table_path=self.table_path, dtype=self.dtype, scales=combined)
+
+    def with_groups(self, groups: dict[str, str]) -> "Rig":
+        """A rig whose surface shapes on the named links carry other appearance groups (``groups``: link →
+        group name; links not named keep theirs). The colour models of the region modality are per group, so
+        this says which body parts look alike — e.g. every link its own group for a subject whose clothing is
+        unknown. Geometry, points and body are unchanged."""
+        src = str(self.table_path)
+        for link in groups:
+            if link not in BODY_LINKS:
+                raise InputError(src, f"groups.{link}", f"not a body link; expected one of {BODY_LINKS}")
+        tab = copy.deepcopy(self._table)
+        for shape in tab["shapes"]:
+            shape["group"] = groups.get(shape["link"], shape["group"])
+        tab["group_names"] = list(dict.fromkeys(s["group"] for s in tab["shapes"]))
+        rig = Rig(self._urdf_text, tab, urdf_path=self.urdf_path, table_path=self.table_path, dtype=self.dtype,
+                  scales=self._scales, body=self.body, nominal=(self.nominal_urdf_text, self._nominal_table))
+        return rig
 
     def with_body(self, body) -> "Rig":
         """The rig of a subject's ``torchtrack.rig.body.Body`` (segment lengths and limb thickness), applied to

@@ -39,6 +39,9 @@ class BodyFitConfig:
         min_conf: keypoints below this confidence are ignored.
         body_sigma: σ of the prior on the length factors toward the bundled rig's (1).
         smooth_rad, smooth_m: σ of the frame-to-frame change of joint angles (rad) / root position (m).
+        spine_sigma: σ (rad) of a prior holding the chest joint's angles near 0: the hip keypoints lie on the
+            pelvis' lateral axis, so its pitch is seen only through the spine, and pelvis pitch, spine bend and
+            trunk length trade off against each other without it.
         iterations: LM iterations of the three stages (root, poses, poses and body).
         fit_body: False = keep the bundled rig's body (fit the poses only).
     """
@@ -50,6 +53,7 @@ class BodyFitConfig:
     body_sigma: float = 0.15
     smooth_rad: float = 0.1
     smooth_m: float = 0.03
+    spine_sigma: float = 0.2
     iterations: tuple[int, int, int] = (15, 30, 40)
     fit_body: bool = True
 
@@ -224,6 +228,14 @@ def fit_body(rig, cameras, sites, site_table, uv: torch.Tensor, conf: torch.Tens
         priors.append(LinearModality(A_s[None], torch.zeros(1, (F - 1) * P, dtype=torch.float64),
                                      name="smooth"))
 
+    if cfg.spine_sigma > 0:
+        spine = [i for i, n in enumerate(rig.param_names) if n.startswith("chest_")]
+        A_c = torch.zeros(F * len(spine), F * P + S, dtype=torch.float64)
+        for f in range(F):
+            for k, i in enumerate(spine):
+                A_c[f * len(spine) + k, f * P + i] = 1.0 / cfg.spine_sigma
+        priors.append(LinearModality(A_c[None], torch.zeros(1, A_c.shape[0], dtype=torch.float64), name="spine"))
+
     root = torch.tensor([n.startswith("root_") for n in rig.param_names])
     stages = [torch.cat([root.repeat(F), torch.zeros(S, dtype=torch.bool)]),
               torch.cat([torch.ones(F * P, dtype=torch.bool), torch.zeros(S, dtype=torch.bool)]),
@@ -239,3 +251,50 @@ def fit_body(rig, cameras, sites, site_table, uv: torch.Tensor, conf: torch.Tens
     body = Body.from_vector(s, thickness)
     return BodyFit(rig=rig.with_body(body), body=body, poses=poses.clone(), reprojection_px=mod.reprojection_px(x),
                    cost=costs)
+
+
+def fit_thickness(rig, cameras, images: torch.Tensor, pose: torch.Tensor, region_cfg=None, colour_cfg=None,
+                  factors: tuple[float, ...] = (0.8, 0.9, 1.0, 1.12, 1.25, 1.4), regroup=None,
+                  log=None) -> tuple[dict, dict]:
+    """Limb thickness from the images of one frame: per thickness group (torso, legs, arms, in turn), the
+    factor whose mesh explains the images best at ``pose``.
+
+    The colour models are estimated once, from the split of the body rig as it is (thickness 1); each candidate
+    rig (``Rig.with_body`` with that group's factor changed) is then scored by the region energy of its split
+    under those fixed models (``RegionModality.image_score``: Σ log p_f/(1 − p_f) over its silhouettes). A mesh
+    too thin leaves foreground-coloured pixels outside, one too thick takes in background-coloured ones.
+
+    Args:
+        rig: the subject's rig (with its body; lengths kept).  cameras: the working pinhole ``CameraSet``.
+        images: (1, C, H, W, 3) uint8 working images.  pose: (P,) the pose at that frame.
+        regroup: optional function applied to every candidate rig (e.g. the recording's appearance groups).
+    Returns: (thickness factors by group, {group: {factor: score}}).
+    """
+    from torchtrack.render import Renderer
+    from torchtrack.rig.body import THICKNESS_GROUPS
+    from torchtrack.tracking.modalities.region import RegionModality
+
+    regroup = regroup or (lambda r: r)
+    body = rig.body if rig.body is not None else Body()
+    W, H = cameras.image_size
+    renderer = Renderer(W, H)
+    p = pose.float()[None]
+    base = RegionModality(regroup(rig.with_body(Body(body.lengths, {}))), cameras, region_cfg, colour_cfg,
+                          renderer=renderer)
+    base.set_images(images)
+    base.update_colours(p, reset=True)
+    thickness = {g: 1.0 for g in THICKNESS_GROUPS}
+    scores: dict = {}
+    for group in THICKNESS_GROUPS:
+        scores[group] = {}
+        for f in factors:
+            cand = regroup(rig.with_body(Body(body.lengths, {**thickness, group: f})))
+            mod = RegionModality(cand, cameras, region_cfg, colour_cfg, renderer=renderer)
+            mod.set_images(images)
+            mod.colour = base.colour
+            scores[group][f] = float(mod.image_score(p)[0])
+        thickness[group] = max(scores[group], key=scores[group].get)
+        if log is not None:
+            log(f"  thickness {group}: {thickness[group]:g} (region energy " +
+                ", ".join(f"{k:g}: {v:.0f}" for k, v in scores[group].items()) + ")")
+    return thickness, scores
