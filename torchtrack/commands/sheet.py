@@ -1,5 +1,5 @@
-"""Write a contact-sheet PNG of a data set: all views of a few frames from each labelled segment, with the
-ground-truth markers and skeleton drawn."""
+"""Write a contact-sheet PNG: all views of a few frames of a data set or a recording, with the ground-truth
+markers (where the data set has them) and, with ``--run``, a run's tracked markers and mesh outline drawn."""
 
 from __future__ import annotations
 
@@ -8,22 +8,73 @@ from pathlib import Path
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("dataset", help="data-set folder (with groundtruth.npz)")
-    p.add_argument("--out", default=None, help="PNG path (default: DATASET/contact_sheet.png)")
-    p.add_argument("--frames", default=None, help="comma-separated frames (default: 2 from each segment)")
+    p.add_argument("dataset", help="data-set folder (with groundtruth.npz) or recording folder")
+    p.add_argument("--out", default=None, help="PNG path (default: DATASET/contact_sheet.png, or RUN/sheet_iter<K>.png)")
+    p.add_argument("--run", default=None, metavar="RUN", help="a tracking run of this data set: draw its markers "
+                                                              "and mesh outline")
+    p.add_argument("--iteration", type=int, default=None, metavar="K", help="the run's iteration (default: last)")
+    p.add_argument("--frames", default=None, help="comma-separated frames (default: 2 from each segment, or 5 "
+                                                  "evenly spaced frames without labels)")
     p.add_argument("--per-segment", type=int, default=2, help="frames per segment when --frames is not given")
     p.add_argument("--scale", type=float, default=0.5, help="image scale in the sheet")
 
 
 def run(args: argparse.Namespace) -> int:
-    from torchtrack.data import load_dataset, load_groundtruth
-    from torchtrack.report.sheet import contact_sheet, pick_frames
+    import numpy as np
+    import torch
 
-    ds = load_dataset(args.dataset)
-    gt = load_groundtruth(args.dataset)
-    labels = gt["labels"]
-    frames = [int(f) for f in args.frames.split(",")] if args.frames else pick_frames(labels, args.per_segment)
-    out = Path(args.out) if args.out else Path(args.dataset) / "contact_sheet.png"
-    contact_sheet(ds, gt["markers"], list(gt["marker_names"]), labels, frames, out, scale=args.scale)
+    from torchtrack.core import InputError
+    from torchtrack.data import GROUNDTRUTH_FILE, load_groundtruth
+    from torchtrack.pipeline import open_input
+    from torchtrack.report.sheet import contact_sheet, mesh_outlines, pick_frames
+
+    if not args.scale > 0:
+        raise InputError("--scale", str(args.scale), "must be > 0")
+    ds, rig = open_input(args.dataset, log=lambda *a: None)
+    with ds:
+        gt_markers, names, labels = None, list(rig.marker_names), None
+        if (Path(args.dataset) / GROUNDTRUTH_FILE).is_file():
+            gt = load_groundtruth(args.dataset)
+            gt_markers, names, labels = gt["markers"], list(gt["marker_names"]), gt["labels"]
+        if args.frames:
+            try:
+                frames = [int(f) for f in args.frames.split(",")]
+            except ValueError:
+                raise InputError("--frames", args.frames, "expected comma-separated frame numbers") from None
+        elif labels is not None:
+            frames = pick_frames(labels, args.per_segment)
+        else:
+            frames = [int(round(k * (ds.n_frames - 1) / 4)) for k in range(5)]
+        bad = [f for f in frames if not 0 <= f < ds.n_frames]
+        if bad:
+            raise InputError("--frames", args.frames, f"frames {bad} outside 0..{ds.n_frames - 1}")
+        overlay, outlines = None, None
+        out = Path(args.out) if args.out else Path(args.dataset) / "contact_sheet.png"
+        if args.run is not None:
+            k = args.iteration if args.iteration is not None else _last_iteration(Path(args.run))
+            path = Path(args.run) / f"iter{k}" / "poses.npz"
+            if not path.is_file():
+                raise InputError(str(path), None, "not found (a run's poses of that iteration)")
+            with np.load(path) as z:
+                pose = torch.as_tensor(z["pose"], dtype=torch.float64)
+            if pose.shape[0] <= max(frames):
+                raise InputError(str(path), "pose", f"has {pose.shape[0]} frames, --frames needs {max(frames) + 1}")
+            tracked = rig.markers(pose.float()).double().numpy()
+            idx = [list(rig.marker_names).index(n) for n in names]
+            overlay = {f"tracked (iteration {k})": tracked[:, idx]}
+            outlines = mesh_outlines(rig, pose[frames], ds.cameras)
+            if args.out is None:
+                out = Path(args.run) / f"sheet_iter{k}.png"
+        contact_sheet(ds, gt_markers, names, labels, frames, out, scale=args.scale, overlay=overlay,
+                      outlines=outlines)
     print(f"wrote {out} ({len(frames)} frames x {len(ds.cameras)} views)")
     return 0
+
+
+def _last_iteration(run: Path) -> int:
+    from torchtrack.core import InputError
+
+    ks = sorted(int(p.name[4:]) for p in run.glob("iter*") if p.name[4:].isdigit() and (p / "poses.npz").is_file())
+    if not ks:
+        raise InputError(str(run), None, "no iter<k>/poses.npz: not a tracking run")
+    return ks[-1]

@@ -27,12 +27,31 @@ def pick_frames(labels: np.ndarray, per_segment: int = 2) -> list[int]:
     return sorted(set(min(f, len(labels) - 1) for f in frames))
 
 
-def contact_sheet(dataset, markers: np.ndarray, marker_names: list[str], labels: np.ndarray, frames: list[int],
-                  out: str | Path, scale: float = 0.5, overlay: dict[str, np.ndarray] | None = None) -> Path:
-    """Write a PNG grid: one row per frame, one column per camera; ground-truth markers (and, optionally,
-    other marker sets in ``overlay``: name -> (T, 15, 3)) projected and drawn.
+def mesh_outlines(rig, poses, cameras) -> np.ndarray:
+    """(T, C, H, W) bool: the outline of the rig's mesh at each pose (T, P) in every camera (rendered)."""
+    import torch
+    import torch.nn.functional as F
 
-    Args: dataset: a ``torchtrack.data.Dataset``; markers (T, 15, 3) metres; labels (T,).
+    from torchtrack.render import Renderer
+
+    W, H = cameras.image_size
+    renderer = Renderer(W, H)
+    out = []
+    for pose in torch.as_tensor(poses, dtype=torch.float32):
+        V = rig.mesh_vertices(pose[None])[0]
+        m = (renderer.render(V, rig.mesh.faces, cameras, outputs=("tri_id",))["tri_id"] >= 0).float()[:, None]
+        out.append(((F.max_pool2d(m, 3, 1, 1) - m)[:, 0] > 0).numpy())
+    return np.stack(out)
+
+
+def contact_sheet(dataset, markers: np.ndarray | None, marker_names: list[str], labels, frames: list[int],
+                  out: str | Path, scale: float = 0.5, overlay: dict[str, np.ndarray] | None = None,
+                  outlines: np.ndarray | None = None) -> Path:
+    """Write a PNG grid: one row per frame, one column per camera; ground-truth markers (None: none, e.g. a
+    user's recording), optionally other marker sets in ``overlay`` (name -> (T, 15, 3)) and mesh outlines
+    (``outlines`` (len(frames), C, H, W) bool, e.g. ``mesh_outlines``) drawn.
+
+    Args: dataset: a ``torchtrack.data.Dataset``; markers (T, 15, 3) metres; labels (T,) or None.
     """
     import io
 
@@ -47,13 +66,17 @@ def contact_sheet(dataset, markers: np.ndarray, marker_names: list[str], labels:
     fig, axes = plt.subplots(R, C, figsize=(C * W * scale / 100, R * H * scale / 100 + 0.3 * R), dpi=100,
                              squeeze=False)
     idx = {n: i for i, n in enumerate(marker_names)}
-    sets = {"ground truth": (markers, "#00ff66")}
+    sets = {} if markers is None else {"ground truth": (markers, "#00ff66")}
     for k, (name, m) in enumerate((overlay or {}).items()):
         sets[name] = (m, ["#ff3366", "#33ccff", "#ffcc00"][k % 3])
     for r, t in enumerate(frames):
         for c, cam in enumerate(cams):
             ax = axes[r][c]
-            ax.imshow(dataset.image(c, t).numpy())
+            img = dataset.image(c, t).numpy()
+            if outlines is not None:
+                img = img.copy()
+                img[outlines[r, c]] = (255, 255, 0)
+            ax.imshow(img)
             for name, (m, colour) in sets.items():
                 uv, _ = cam.project(torch.as_tensor(m[t], dtype=torch.float64))
                 uv = uv.numpy()
@@ -64,8 +87,9 @@ def contact_sheet(dataset, markers: np.ndarray, marker_names: list[str], labels:
             ax.set_ylim(H - 1, 0)
             ax.set_xticks([])
             ax.set_yticks([])
-            ax.set_title(f"{cam.name}  frame {t}  [{labels[t]}]", fontsize=8)
-    if len(sets) > 1:
+            label = f"  [{labels[t]}]" if labels is not None else ""
+            ax.set_title(f"{cam.name}  frame {t}{label}", fontsize=8)
+    if len(sets) > 1 or (sets and outlines is not None):
         handles = [plt.Line2D([], [], color=col, lw=2, label=n) for n, (_, col) in sets.items()]
         fig.legend(handles=handles, loc="lower center", ncol=len(sets), fontsize=8)
     fig.tight_layout()
