@@ -5,6 +5,9 @@
 2. Track it: the initial step and three prior-stabilised iterations (classify -> allocate -> re-track).
 3. Print the paper's Table 1 for the run and write its figures (per-frame error, Δ^min with hits, priors,
    pose overlays) under OUT/run/report/.
+4. The real four-camera recording in examples/pose2sim_demo/: fit the first pose and the subject's body to the
+   first frames' keypoints, track it (the initial step), and draw the tracked mesh over every view
+   (OUT/pose2sim_demo/sheet_iter0.png).
 """
 
 from __future__ import annotations
@@ -27,20 +30,25 @@ def main() -> int:
     args = ap.parse_args()
     out = Path(args.out)
     data, run = out / "s4_short", out / "run"
+    recording = Path(__file__).resolve().parents[1] / "examples" / "pose2sim_demo"
+    rec_run = out / "pose2sim_demo"
     t0 = time.perf_counter()
     steps = [
         ["synth", "--out", str(data), "--segments", args.segments, "--seed", str(args.seed), "--overwrite"],
         ["sheet", str(data), "--out", str(out / "contact_sheet.png")],
         ["track", str(data), "--out", str(run), "--iterations", str(args.iterations)],
         ["report", str(run)],
+        ["init", str(recording)],
+        ["track", str(recording), "--out", str(rec_run)],
+        ["sheet", str(recording), "--run", str(rec_run)],
     ]
     for step in steps:
         print(f"\n$ torchtrack {' '.join(step)}", flush=True)
         rc = cli(step)
         if rc:
             return rc
-    print(f"\ndemo done in {time.perf_counter() - t0:.0f} s: look at {out / 'contact_sheet.png'} and "
-          f"{run / 'report'}/; TensorBoard: tensorboard --logdir {run / 'tb'}")
+    print(f"\ndemo done in {time.perf_counter() - t0:.0f} s: look at {out / 'contact_sheet.png'}, "
+          f"{run / 'report'}/ and {rec_run / 'sheet_iter0.png'}; TensorBoard: tensorboard --logdir {run / 'tb'}")
     return 0
 
 
