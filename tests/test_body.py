@@ -12,6 +12,7 @@ from torchtrack.rig import Rig
 from torchtrack.rig.body import (LENGTH_SEGMENTS, SCALE_RANGE, THICKNESS_GROUPS, Body, BodyDerivative, load_body,
                                  save_body, segment_lengths_m)
 from torchtrack.tracking.modalities.keypoints import site_binding
+from inputs import assert_input_error
 
 EPS = 1e-3          # pytorch-kinematics parses the URDF's offsets in float32: a smaller step measures that noise
 FD_RTOL = 1e-4      # measured: ≤ 2.5e-5 of the largest derivative of each segment
@@ -29,17 +30,6 @@ def random_poses(rig, n, seed):
     lo[:6] = torch.tensor([-1.0, -1.0, 0.5, -3.1, -0.5, -0.5], dtype=torch.float64)
     hi[:6] = torch.tensor([1.0, 1.0, 1.5, 3.1, 0.5, 0.5], dtype=torch.float64)
     return lo + (hi - lo) * torch.rand(n, rig.n_params, generator=g, dtype=torch.float64)
-
-
-def assert_input_error(fn, source, field, *words):
-    with pytest.raises(InputError) as ei:
-        fn()
-    e = ei.value
-    assert e.source == str(source) and str(source) in str(e), str(e)
-    assert e.field == field and (field is None or field in str(e)), str(e)
-    for w in words:
-        assert w in e.problem, str(e)
-    return e
 
 
 # ------------------------------------------------------------------------------------------- the derivative

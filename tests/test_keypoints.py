@@ -11,7 +11,6 @@ import torch
 
 from torchtrack.camera import Camera, CameraSet
 from torchtrack.camera.calibration import load_calibration
-from torchtrack.core import InputError
 from torchtrack.data.keypoints import (KEYPOINT_SETS, KEYPOINT_SITES, SITE_NAMES, find_keypoint_folder,
                                        keypoint_files, load_keypoints, read_openpose_json)
 from torchtrack.rig import Rig
@@ -19,23 +18,14 @@ from torchtrack.rig.body import Body
 from torchtrack.tracking.modalities.keypoints import (KeypointModality, keypoint_modality_from,
                                                       project_with_jacobian, site_binding)
 
+from inputs import assert_input_error
+
 DEMO = Path(__file__).resolve().parents[1] / "examples" / "pose2sim_demo"
 CAMS = ["cam01", "cam02", "cam03", "cam04"]
 
 
 def folders(root=DEMO):
     return [root / "pose" / f"{c}_json" for c in CAMS]
-
-
-def assert_input_error(fn, source, field, *words):
-    with pytest.raises(InputError) as ei:
-        fn()
-    e = ei.value
-    assert e.source == str(source) and str(source) in str(e), str(e)
-    assert e.field == field and (field is None or field in str(e)), str(e)
-    for w in words:
-        assert w in e.problem, str(e)
-    return e
 
 
 def person(n, conf=0.9, seed=0):

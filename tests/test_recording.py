@@ -11,7 +11,6 @@ import sys
 import tomllib
 from pathlib import Path
 
-import av
 import cv2
 import numpy as np
 import pytest
@@ -24,6 +23,7 @@ from torchtrack.data.recording import (Recording, is_recording, load_recording, 
                                        working_size)
 from torchtrack.initialise import initialise
 from torchtrack.rig import Rig
+from inputs import remux
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = REPO / "examples" / "pose2sim_demo"
@@ -94,23 +94,6 @@ def assert_open_fails(root: Path, source, field, *words, up_axis="z"):
         open_source(root, up_axis, log=quiet)
     check_error(ei.value, source, field, words)
     return ei.value
-
-
-def remux(src, dst, n_frames=None, slow_down=1):
-    """Copy the first ``n_frames`` packets of ``src``'s video into ``dst`` (PyAV, no re-encoding), timestamps
-    × slow_down (the demo's H.264 has no B-frames, so packets are frames)."""
-    with av.open(str(src)) as inp, av.open(str(dst), "w") as out:
-        ist = inp.streams.video[0]
-        ost = out.add_stream_from_template(ist)
-        k = 0
-        for p in inp.demux(ist):
-            if p.size == 0 or (n_frames is not None and k >= n_frames):
-                continue
-            p.pts, p.dts, p.duration = p.pts * slow_down, p.dts * slow_down, (p.duration or 0) * slow_down
-            p.stream = ost
-            out.mux(p)
-            k += 1
-    return dst
 
 
 # ------------------------------------------------------------------------------------------- opening the demo

@@ -10,6 +10,7 @@ from PIL import Image
 
 from torchtrack.core import InputError
 from torchtrack.data.video import ImageFolderReader, VideoReader, check_synchronised, open_frames
+from inputs import remux
 
 VIDEOS = Path(__file__).resolve().parents[1] / "examples" / "pose2sim_demo" / "videos"
 CAMS = ["cam01", "cam02", "cam03", "cam04"]
@@ -58,22 +59,6 @@ def write_video(path, codec="libx264", n=30, rate=30, first_pts=0, x264=None, b_
         for p in s.encode():
             out.mux(p)
     return path
-
-
-def remux(src, dst, n_frames=None, slow_down=1):
-    """Copy the first ``n_frames`` packets of ``src``'s video (no B-frames there) into ``dst``, timestamps × slow_down."""
-    with av.open(str(src)) as inp, av.open(str(dst), "w") as out:
-        ist = inp.streams.video[0]
-        ost = out.add_stream_from_template(ist)
-        k = 0
-        for p in inp.demux(ist):
-            if p.size == 0 or (n_frames is not None and k >= n_frames):
-                continue
-            p.pts, p.dts, p.duration = p.pts * slow_down, p.dts * slow_down, (p.duration or 0) * slow_down
-            p.stream = ost
-            out.mux(p)
-            k += 1
-    return dst
 
 
 @pytest.fixture(scope="module")

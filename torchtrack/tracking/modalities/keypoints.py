@@ -13,7 +13,6 @@ point Jacobian.
 
 from __future__ import annotations
 
-from typing import Optional
 
 import torch
 
