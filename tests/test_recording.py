@@ -53,6 +53,15 @@ def copy_recording(root: Path, videos=CAMS, pose=True, calibration=True) -> Path
     return root
 
 
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory) -> Path:
+    """A copy of the demo recording with its init_pose.json and body.json (``torchtrack init``, without the
+    thickness fit to keep it quick): a clone has neither, ``init`` or ``track`` writes them."""
+    root = copy_recording(tmp_path_factory.mktemp("demo"))
+    initialise(root, recording_cfg(fit_thickness=False), log=quiet)
+    return root
+
+
 def write_init_pose(root: Path, param_names, floor=None) -> torch.Tensor:
     """A simple init_pose.json: the bundled rig's zero pose at x = 0, y = 0, z = 1."""
     pose = torch.zeros(len(param_names))
@@ -128,13 +137,13 @@ def test_open_the_demo():
         src.readers[0].read(0)
 
 
-def test_load_the_demo_recording(param_names):
-    """The demo as committed (its init_pose.json and body.json): frames (C, H, W, 3) uint8 at the working scale,
+def test_load_the_demo_recording(param_names, demo):
+    """The demo after ``init`` (its init_pose.json and body.json): frames (C, H, W, 3) uint8 at the working scale,
     pinhole working cameras that project like the undistorted original cameras."""
-    with load_recording(DEMO, {"working_scale": SCALE}, param_names, log=quiet) as rec:
+    with load_recording(demo, {"working_scale": SCALE}, param_names, log=quiet) as rec:
         assert isinstance(rec, Recording) and len(rec) == rec.n_frames == 100 and rec.fps == 60.0
-        assert rec.scale == SCALE and rec.body_path == DEMO / "body.json"
-        assert rec.floor_height == pytest.approx(json.loads((DEMO / "init_pose.json").read_text())["floor_height"])
+        assert rec.scale == SCALE and rec.body_path == demo / "body.json"
+        assert rec.floor_height == pytest.approx(json.loads((demo / "init_pose.json").read_text())["floor_height"])
         W, H = working_size(rec.source.cameras, SCALE)
         assert (W, H) == (272, 480) == rec.cameras.image_size
         frames = rec.frames(0)
@@ -158,14 +167,14 @@ def test_load_the_demo_recording(param_names):
         rec._check_index(0, 100)
 
 
-def test_working_images_equal_an_opencv_computation(param_names):
+def test_working_images_equal_an_opencv_computation(param_names, demo):
     """The working image of each camera against OpenCV: (a) the same steps — an area reduction by the integer
     factor k = ⌊1/scale⌋ (cv2.resize INTER_AREA), then the undistortion map of cv2.initUndistortRectifyMap into
     the working pinhole camera, shifted into the reduced frame, applied by cv2.remap — equal up to rounding (≤ 1
     grey level); (b) the other order — cv2.remap undistorting the full-resolution frame, then cv2.resize — differs
     only by the resampling (measured: mean 0.8–1.6 grey levels, sub-pixel shift < 0.1 px)."""
     for scale in (SCALE, 0.3):                                       # k = 4 and 3 (0.3 is not 1/k)
-        with load_recording(DEMO, {"working_scale": scale}, param_names, log=quiet) as rec:
+        with load_recording(demo, {"working_scale": scale}, param_names, log=quiet) as rec:
             W, H = rec.cameras.image_size
             k = int(np.floor(1 / scale + 1e-9))
             frames = rec.frames(7).numpy()
@@ -238,7 +247,7 @@ def test_bad_up_axis(axis):
     check_error(ei.value, "configs/recording.toml", "recording.up_axis", [repr(axis)])
 
 
-def test_y_up_calibration_frame(param_names):
+def test_y_up_calibration_frame(param_names, demo):
     """recording.up_axis = "y": the tracker works in a frame Q·X (its +z the calibration's +y); its cameras see
     Q·X where the calibration's see X, and world_from_internal (written with the markers) maps back."""
     Q = up_rotation("y")
@@ -251,7 +260,7 @@ def test_y_up_calibration_frame(param_names):
         for a, b in zip(src.cameras, cal):
             assert (a.project(X_int) - b.project(X)).abs().max() < 1e-9
             assert torch.allclose(a.center, torch.from_numpy(Q) @ b.center, atol=1e-12)
-    with load_recording(DEMO, {"working_scale": SCALE, "up_axis": "y"}, param_names, log=quiet) as rec:
+    with load_recording(demo, {"working_scale": SCALE, "up_axis": "y"}, param_names, log=quiet) as rec:
         W = rec.world_from_internal
         assert np.allclose(W, Q.T) and np.allclose(W @ Q, np.eye(3))
         markers = X_int.numpy()[None]                                 # (T, 15, 3) in the tracker's frame ...
@@ -478,3 +487,22 @@ def test_track_runs_init_first(tmp_path):
         assert m["markers"].shape[1:] == (15, 3) and np.isfinite(m["markers"]).all()
     with np.load(run / "iter0" / "poses.npz") as p:
         assert np.allclose(p["pose"][0], json.loads((root / "init_pose.json").read_text())["pose"], atol=1e-5)
+
+
+def test_keypoint_modality_of_a_recording(param_names, demo):
+    """``[recording] keypoint_weight`` > 0 gives a keypoint modality at the frames with keypoint files (0–9 in the
+    demo) in the working images' pixels, none at the others; weight 0 (the default) gives none at all."""
+    from torchtrack.pipeline import keypoint_modalities
+    from torchtrack.tracking.modalities.keypoints import KeypointModality
+
+    rig = Rig.load(demo / "body.json")
+    with load_recording(demo, {"working_scale": SCALE}, param_names, log=quiet) as rec:
+        assert keypoint_modalities(rec, {}) is None
+        at = keypoint_modalities(rec, {"keypoint_weight": 2.0})
+        mods = at(0, rig)
+        assert len(mods) == 1 and isinstance(mods[0], KeypointModality) and mods[0].weight == 2.0
+        assert at(50, rig) == []
+        # the fitted first pose projects onto its keypoints within a few working pixels
+        pose = torch.tensor(json.loads((demo / "init_pose.json").read_text())["pose"], dtype=torch.float64)
+        err = mods[0].reprojection_px(pose[None])
+        assert torch.nanmedian(err) < 6.0 * SCALE * 4

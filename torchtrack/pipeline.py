@@ -87,7 +87,7 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                gt_markers: Optional[torch.Tensor] = None, board=None, progress: bool = True,
                desc: str = "track", earlier: Optional[torch.Tensor] = None,
                earlier_at_priors: bool = False, earlier_margin: Optional[float] = None,
-               hypothesis_margin: Optional[float] = None) -> PassResult:
+               hypothesis_margin: Optional[float] = None, keypoints=None) -> PassResult:
     """Track every frame of ``dataset`` from its given first-frame pose, with the priors in ``specs`` (a list of
     ``PriorSpec``; none for the initial step) added per frame as modalities.
 
@@ -109,6 +109,8 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
         hypothesis_margin: where priors act, a leg hypothesis whose image score lies within this fraction of the
             tracked pose's is chosen by the priors' cost (``Tracker.try_leg_hypotheses``, ``[loop]
             hypothesis_margin``; None = by the images alone, as in the initial step).
+        keypoints: optional ``keypoints(t, rig) -> list of modalities``: the 2D keypoints of frame t as a
+            modality where a recording has them (``keypoint_modalities``; off by default).
     """
     tcfg, rcfg, ccfg = configs
     tracker = Tracker(rig, dataset.cameras, tcfg, rcfg, ccfg)
@@ -126,6 +128,8 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
             else:
                 mods = prior_modalities(specs, t, rig, tracker, prior_cfg, dataset.fps) if specs else []
                 counts[t] = len(mods)
+                if keypoints is not None:
+                    mods += keypoints(t, rig)
                 tracker.modalities = [*own, *mods]
                 cand = None
                 if earlier is not None and (earlier_at_priors or earlier_margin is not None or not mods):
@@ -154,6 +158,29 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
     result.error_mm = np.asarray(errors) if errors else None
     result.prior_count = counts
     return result
+
+
+def keypoint_modalities(dataset, rc: dict):
+    """``keypoints(t, rig)`` for ``track_pass``: a ``KeypointModality`` of a recording's keypoints at frame t
+    (``[recording] keypoint_weight`` > 0; σ ``keypoint_sigma_px`` in original pixels, scaled to the working
+    images), or None when off or the data set has no keypoints."""
+    from torchtrack.data.keypoints import KEYPOINT_SITES
+    from torchtrack.tracking.modalities.keypoints import keypoint_modality_from
+
+    weight = float(rc.get("keypoint_weight", 0.0))
+    if weight <= 0 or not hasattr(dataset, "keypoints"):
+        return None
+    sigma = float(rc.get("keypoint_sigma_px", 8.0)) * dataset.scale
+    kset = rc.get("keypoint_set", "auto")
+
+    def at(t: int, rig) -> list:
+        kp = dataset.keypoints(t, kset)
+        if kp is None:
+            return []
+        sites, uv, conf = kp
+        return [keypoint_modality_from(rig, dataset.cameras, sites, uv[None], conf[None], KEYPOINT_SITES,
+                                       sigma_px=sigma, weight=weight)]
+    return at
 
 
 def specs_signature(specs, earlier: Optional[torch.Tensor] = None, earlier_at_priors: bool = False,
@@ -470,6 +497,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
         gt_markers = gt.markers[:stop, [names.index(n) for n in rig.marker_names]]
         labels = list(gt.labels)[:stop]
     view = _FirstFrames(ds, stop)
+    keypoints = keypoint_modalities(ds, (recording_cfg or {}).get("recording", {}))
     database = load_database(templates) if iterations else None
     tau = float(retrieval_cfg["classify"]["tau"])
     matching = tracked_matching(retrieval_cfg)
@@ -521,7 +549,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                     res = track_pass(view, rig, configs, specs=specs, prior_cfg=prior_cfg, gt_markers=gt_markers,
                                      board=board, progress=progress, desc=f"iter {k}", earlier=earlier,
                                      earlier_at_priors=earlier_at_priors, earlier_margin=earlier_margin,
-                                     hypothesis_margin=hypothesis_margin)
+                                     hypothesis_margin=hypothesis_margin, keypoints=keypoints)
                 finally:
                     board.close()
             passes.setdefault(sig, (k, res))

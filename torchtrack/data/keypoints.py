@@ -134,12 +134,14 @@ def find_keypoint_folder(pose_dir: Path, camera: str, video_stem: str) -> Path |
     return None
 
 
-def load_keypoints(folders: Sequence[Path], frames: Sequence[int], keypoint_set: str = "auto") -> Keypoints:
+def load_keypoints(folders: Sequence[Path], frames: Sequence[int], keypoint_set: str = "auto",
+                   missing_ok: bool = False) -> Keypoints:
     """Read the keypoints of ``frames`` for every camera's folder (same order as the cameras).
 
     A frame whose file is missing, or lists no person, counts as undetected in that view. The set is told by
     the keypoint count (``keypoint_set="auto"``) and must be the same in every file. InputError when a folder
-    has none of the frames, a file is malformed, or the count matches no known set.
+    has none of the frames (unless ``missing_ok``: then they are all undetected), a file is malformed, or the
+    count matches no known set.
     """
     C, F = len(folders), len(frames)
     sites = SITE_NAMES
@@ -153,7 +155,7 @@ def load_keypoints(folders: Sequence[Path], frames: Sequence[int], keypoint_set:
     for c, folder in enumerate(folders):
         available = keypoint_files(folder)
         hits = [f for f in frames if f in available]
-        if not hits:
+        if not hits and not missing_ok:
             raise InputError(str(folder), None, f"no keypoint file for frames {frames[0]}..{frames[-1]} (expected "
                                                 f"OpenPose JSON files named like <camera>_{frames[0]:06d}.json)")
         for i, f in enumerate(frames):
@@ -180,6 +182,8 @@ def load_keypoints(folders: Sequence[Path], frames: Sequence[int], keypoint_set:
                     j = sites.index(site)
                     uv[i, c, j] = (x, y)
                     conf[i, c, j] = min(float(cf), 1.0)
+    if found_set is None and missing_ok:
+        found_set = keypoint_set
     if found_set is None:
         raise InputError(str(folders[0].parent), None, f"no person detected in any keypoint file of frames "
                                                        f"{frames[0]}..{frames[-1]}")

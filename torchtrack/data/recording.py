@@ -198,6 +198,7 @@ class Recording(Dataset):
         self.source, self.scale = source, float(scale)
         self.world_from_internal = source.world_from_internal
         self.floor_height, self.body_path = floor_height, body_path
+        self._keypoint_index: Optional[list] = None
         # per camera: integer area-reduction factor, then the undistortion map into the reduced frame
         self._reduce = max(1, int(math.floor(1.0 / scale + 1e-9)))
         k = self._reduce
@@ -205,6 +206,26 @@ class Recording(Dataset):
 
     def image_path(self, cam_idx: int, frame: int) -> Path:
         return self.source.readers[cam_idx].path
+
+    def keypoints(self, frame: int, keypoint_set: str = "auto"):
+        """The 2D keypoints of ``frame`` in every view, in the working images' pixels (undistorted, scaled):
+        (sites, uv (C, N, 2) float64, conf (C, N)), or None when no view has a keypoint file for that frame."""
+        from torchtrack.data.keypoints import keypoint_files, load_keypoints
+
+        if self._keypoint_index is None:
+            self._keypoint_index = [keypoint_files(d) if d is not None else {} for d in self.source.keypoint_dirs]
+        if not any(frame in idx for idx in self._keypoint_index):
+            return None
+        folders = [d for d in self.source.keypoint_dirs]
+        if any(d is None for d in folders):
+            return None
+        kp = load_keypoints(folders, [frame], keypoint_set, missing_ok=True)
+        uv = torch.from_numpy(kp.uv[0])
+        out = torch.full_like(uv, float("nan"))
+        for c, cam in enumerate(self.source.cameras):
+            ok = torch.isfinite(uv[c]).all(-1)
+            out[c][ok] = cam.undistort_pixels(uv[c][ok], self.scale)
+        return kp.sites, out, torch.from_numpy(kp.conf[0])
 
     def image(self, cam_idx: int, frame: int) -> torch.Tensor:
         self._check_index(cam_idx, frame)
