@@ -161,13 +161,13 @@ def test_body_json_round_trip(rig, tmp_path):
     assert b2.thickness == {k: 1.0 for k in THICKNESS_GROUPS}
 
 
-def test_the_demo_body_json_loads():
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "examples" / "pose2sim_demo" / "body.json"
-    body = load_body(path)
+def test_a_written_body_json_loads_with_its_segment_lengths(tmp_path):
+    """body.json as ``init`` writes it (factors and the resulting segment lengths) loads as that body's rig."""
+    body = Body({"thigh": 0.97, "trunk": 1.11, "foot": 1.3}, {"torso": 1.25, "legs": 1.12})
+    path = save_body(tmp_path / "body.json", body, Rig.load(dtype=torch.float64).with_body(body))
     r = Rig.load(path, dtype=torch.float64)
-    assert r.body.lengths == body.lengths
+    assert r.body.lengths == load_body(path).lengths == body.lengths
+    assert r.body.thickness == body.thickness
     doc = json.loads(path.read_text())
     assert segment_lengths_m(r) == pytest.approx(doc["segment_lengths_m"], abs=1e-6)
 
