@@ -27,11 +27,11 @@ from torchtrack.core import InputError
 
 # site -> (link, offset in the link frame of the bundled rig, metres)
 KEYPOINT_SITES: dict[str, tuple[str, tuple[float, float, float]]] = {
-    # face points on the head sphere (centre 0.175, top 0.2775 above the neck joint): eyes about 0.12 m below the
-    # top of the head, the ears at eye level, the nose tip 3 cm lower and forward
-    "nose": ("neck", (0.10, 0.125, 0.0)),
-    "reye": ("neck", (0.085, 0.155, 0.032)), "leye": ("neck", (0.085, 0.155, -0.032)),
-    "rear": ("neck", (0.0, 0.15, 0.075)), "lear": ("neck", (0.0, 0.15, -0.075)),
+    # face points above the neck joint (at shoulder height): ears ~0.18 m up and 0.15 m apart, eyes a little
+    # higher and 6.4 cm apart, the nose tip lower and forward
+    "nose": ("neck", (0.10, 0.165, 0.0)),
+    "reye": ("neck", (0.085, 0.195, 0.032)), "leye": ("neck", (0.085, 0.195, -0.032)),
+    "rear": ("neck", (0.0, 0.18, 0.075)), "lear": ("neck", (0.0, 0.18, -0.075)),
     "rshoulder": ("right_shoulder", (0.0, 0.0, 0.0)), "lshoulder": ("left_shoulder", (0.0, 0.0, 0.0)),
     "relbow": ("right_elbow", (0.0, 0.0, 0.0)), "lelbow": ("left_elbow", (0.0, 0.0, 0.0)),
     "rwrist": ("right_wrist", (0.0, 0.0, 0.0)), "lwrist": ("left_wrist", (0.0, 0.0, 0.0)),

@@ -14,7 +14,8 @@ length segment      what it scales
 ``head``            the head (its points and shapes, about the neck joint)
 =================  ==========================================================================================
 
-Thickness groups (``torso``, ``legs``, ``arms``) scale the radii of the surface shapes across their bone.
+Thickness groups (``torso``, ``legs``, ``arms``, ``head``) scale the radii of the surface shapes across their
+bone; the head's size is its thickness (the ``head`` length places the face and the head on the neck).
 
 Link frames are DeepMimic's: a limb's bone runs along the link's y axis, so a length scales the y component of
 joint offsets, points and shapes on the link; ``foot`` and ``head`` scale their link's geometry uniformly.
@@ -40,7 +41,7 @@ from torchtrack.core import InputError, atomic_write_json, read_json_object
 
 LENGTH_SEGMENTS: tuple[str, ...] = ("pelvis_width", "trunk", "shoulder_width", "thigh", "shank", "foot",
                                     "upper_arm", "forearm", "head")
-THICKNESS_GROUPS: tuple[str, ...] = ("torso", "legs", "arms")
+THICKNESS_GROUPS: tuple[str, ...] = ("torso", "legs", "arms", "head")
 BODY_FORMAT = "torchtrack-body"
 
 _SIDES = ("right", "left")
@@ -60,7 +61,7 @@ JOINT_SEGMENTS: dict[str, list[tuple[int, str]]] = {
 LINK_GEOMETRY: dict[str, tuple[str, bool, str | None, str | None]] = {
     "root": ("trunk", False, "torso", "pelvis_width"),
     "chest": ("trunk", False, "torso", "shoulder_width"),
-    "neck": ("head", True, None, None),
+    "neck": ("head", True, "head", None),
     **{f"{s}_hip": ("thigh", False, "legs", None) for s in _SIDES},
     **{f"{s}_knee": ("shank", False, "legs", None) for s in _SIDES},
     **{f"{s}_ankle": ("foot", True, None, None) for s in _SIDES},
@@ -180,7 +181,7 @@ def body_table(table: dict, body: Body) -> dict:
         elif kind == "ellipsoid":
             s["radii"] = scale(s["radii"], [f[0] * r, f[1], f[2] * r * lat])
         elif kind == "sphere":
-            s["radius"] = s["radius"] * (f[0] if f[0] == f[1] else r)
+            s["radius"] = s["radius"] * r
         elif kind == "box":
             s["size"] = scale(s["size"], f)
     return tab

@@ -254,9 +254,9 @@ def fit_body(rig, cameras, sites, site_table, uv: torch.Tensor, conf: torch.Tens
 
 
 def fit_thickness(rig, cameras, images: torch.Tensor, pose: torch.Tensor, region_cfg=None, colour_cfg=None,
-                  factors: tuple[float, ...] = (0.8, 0.9, 1.0, 1.12, 1.25, 1.4), regroup=None,
+                  factors: tuple[float, ...] = (0.7, 0.8, 0.9, 1.0, 1.12, 1.25, 1.4), regroup=None,
                   log=None) -> tuple[dict, dict]:
-    """Limb thickness from the images of one frame: per thickness group (torso, legs, arms, in turn), the
+    """Limb thickness from the images of one frame: per thickness group (torso, legs, arms, head, in turn), the
     factor whose mesh explains the images best at ``pose``.
 
     The colour models are estimated once, from the split of the body rig as it is (thickness 1); each candidate
