@@ -37,3 +37,15 @@ def test_overrides():
     assert out == {"a": {"b": 2.5, "c": "hello"}} and cfg["a"]["b"] == 1
     with pytest.raises(InputError, match="unknown config key"):
         apply_overrides(cfg, ["a.zz=1"])
+
+
+def test_atomic_writes_get_ordinary_permissions(tmp_path):
+    """Outputs are written through a private temporary file but end with the mode a plain open() gives."""
+    import os
+
+    from torchtrack.core import atomic_write_bytes
+
+    mask = os.umask(0)
+    os.umask(mask)
+    path = atomic_write_bytes(tmp_path / "out.bin", b"x")
+    assert path.stat().st_mode & 0o777 == 0o666 & ~mask

@@ -19,6 +19,7 @@ SUBCOMMANDS = {
     "templates": "build or inspect the motion-template database",
     "classify": "classify a motion (ground truth or tracked poses) with the motion templates",
     "report": "print Table 1 and write the figures of one or two runs",
+    "export": "export a run for Blender (BVH), OpenSim/Pose2Sim (TRC), lab software (C3D) or spreadsheets (CSV)",
     "overlay": "write videos of a run's tracked mesh outline and skeleton drawn on every view, and a contact sheet",
     "sheet": "write a contact-sheet PNG of a data set (all views of a few frames, markers drawn)",
 }

@@ -45,6 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "several times faster than two for these small kernels)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-tb", action="store_true", help="no TensorBoard logs")
+    p.add_argument("--no-export", action="store_true",
+                   help="do not write RUN/export/ (BVH, TRC, C3D, CSV of the last iteration; torchtrack export)")
 
 
 def parse_frames(spec: str | None, n_frames: int) -> tuple[int, int]:
@@ -116,4 +118,9 @@ def run(args: argparse.Namespace) -> int:
                  retrieval_cfg=retrieval_cfg, prior_cfg=prior_cfg, frames=frames, progress=not args.no_progress,
                  tensorboard=not args.no_tb, threads=args.threads, templates=args.templates, initial=args.initial,
                  initial_upto=args.initial_upto, recording_cfg=recording_cfg)
+    if not args.no_export:
+        from torchtrack.export import FORMATS, export_run
+
+        written = [export_run(args.out, fmt) for fmt in FORMATS]
+        print("exported the last iteration: " + ", ".join(str(p) for p in written))
     return 0

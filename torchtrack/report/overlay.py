@@ -23,6 +23,7 @@ from typing import Iterable, Optional, Sequence
 import numpy as np
 
 from torchtrack.core import InputError, atomic_write_bytes
+from torchtrack.core.io import FILE_MODE
 from torchtrack.report.sheet import BONES
 
 OUTLINE_COLOUR = (255, 255, 0)         # yellow
@@ -249,6 +250,7 @@ def write_overlay_videos(dataset, rig, poses, out_dir, fps: float, frames: Optio
         if sheet_png is not None:
             _compose_sheet(cams, [(t, keep[t]) for t in sheet_frames], sheet_png)
         for tmp, target in zip(temps, targets):
+            os.chmod(tmp, FILE_MODE)
             os.replace(tmp, target)
         temps = []
     finally:
