@@ -160,6 +160,7 @@ def test_track_command_writes_outputs_and_keeps_them_on_error(scene, tmp_path, c
     assert it0["iteration"] == 0 and len(it0["per_frame_mm"]) == 3 and it0["max_mm"] < 15
     assert metrics["timing"]["track_ms_per_frame"] > 0
     assert any(f.name.startswith("events") for f in (run / "tb" / "iter0").iterdir())
+    assert sorted(p.suffix for p in (run / "export").iterdir()) == [".bvh", ".c3d", ".csv", ".trc"]  # by default
     capsys.readouterr()
 
     before = {p: p.read_bytes() for p in (run / "iter0").iterdir()} | {run / "metrics.json": (run / "metrics.json").read_bytes()}
