@@ -42,7 +42,33 @@ _LAST_NUMBER = re.compile(r"(\d+)(?!.*\d)")
 _8BIT_MODES = {"1", "L", "LA", "P", "PA", "RGB", "RGBA", "RGBX", "CMYK", "YCbCr"}
 
 
-class VideoReader:
+class _Frames:
+    """What the two readers share: ``len``, the context manager and the index check of ``read``."""
+
+    path: Path
+    n_frames: int
+
+    def __len__(self) -> int:
+        return self.n_frames
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _checked_index(self, t) -> int:
+        """``t`` as an int in [0, n_frames); IndexError otherwise."""
+        t = operator.index(t)
+        if not 0 <= t < self.n_frames:
+            raise IndexError(f"{self.path}: frame {t} out of range [0, {self.n_frames})")
+        return t
+
+    def _closed_error(self) -> ValueError:
+        return ValueError(f"{self.path}: read from a closed {type(self).__name__}")
+
+
+class VideoReader(_Frames):
     """Random access to the frames of one video file.
 
     Attributes: ``path`` (Path), ``n_frames`` (T), ``fps`` (float, the stream's average rate), ``width`` (W),
@@ -89,17 +115,12 @@ class VideoReader:
             raise
 
     # ------------------------------------------------------------------ access
-    def __len__(self) -> int:
-        return self.n_frames
-
     def read(self, t: int) -> np.ndarray:
         """(H, W, 3) uint8 RGB image of frame ``t`` (0-based); IndexError if t is out of range."""
-        t = operator.index(t)
-        if not 0 <= t < self.n_frames:
-            raise IndexError(f"{self.path}: frame {t} out of range [0, {self.n_frames})")
+        t = self._checked_index(t)
         with self._lock:
             if self._closed:
-                raise ValueError(f"{self.path}: read from a closed VideoReader")
+                raise self._closed_error()
             if self._last is None or self._last[0] != t:
                 self._last = (t, self._to_rgb(self._decode_frame(t), t))
             return self._last[1].copy()
@@ -112,12 +133,6 @@ class VideoReader:
                 self._frames = self._last = None
                 self._recent.clear()
                 self._container.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
     def __repr__(self) -> str:
         return (f"VideoReader({str(self.path)!r}, n_frames={self.n_frames}, fps={self.fps:g}, "
@@ -254,7 +269,7 @@ class VideoReader:
         return np.ascontiguousarray(np.rot90(rgb, self.rotation // 90)) if self.rotation else rgb
 
 
-class ImageFolderReader:
+class ImageFolderReader(_Frames):
     """The frames of one camera as a folder of images, with the ``VideoReader`` interface.
 
     Files: png, jpg, jpeg, bmp, tif or tiff, 8-bit, ordered by the last number in their name (``000000.png``,
@@ -305,16 +320,11 @@ class ImageFolderReader:
                                                     f"{self.width}×{self.height}")
         self._closed = False
 
-    def __len__(self) -> int:
-        return self.n_frames
-
     def read(self, t: int) -> np.ndarray:
         """(H, W, 3) uint8 RGB image of frame ``t`` (0-based: the first file is frame 0)."""
-        t = operator.index(t)
-        if not 0 <= t < self.n_frames:
-            raise IndexError(f"{self.path}: frame {t} out of range [0, {self.n_frames})")
+        t = self._checked_index(t)
         if self._closed:
-            raise ValueError(f"{self.path}: read from a closed ImageFolderReader")
+            raise self._closed_error()
         file = self.files[t]
         try:
             with Image.open(file) as im:
@@ -330,12 +340,6 @@ class ImageFolderReader:
 
     def close(self) -> None:
         self._closed = True
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
     def __repr__(self) -> str:
         return (f"ImageFolderReader({str(self.path)!r}, n_frames={self.n_frames}, fps={self.fps:g}, "
