@@ -419,7 +419,7 @@ def test_keypoint_count_of_no_known_set(tmp_path):
     ("init", "sigma_px", 0.0), ("init", "smooth_rad", 0.0), ("init", "body_sigma", -1.0),
     ("init", "min_conf", 1.5), ("init", "loss", "square"), ("init", "iterations", [15, 30]),
     ("init", "fit_body", "yes"), ("recording", "init_frames", 0), ("recording", "min_views", 1),
-    ("recording", "up_axis", "w"), ("recording", "keypoint_set", "openpose"),
+    ("recording", "up_axis", "w"), ("recording", "keypoint_set", "openpose"), ("recording", "fit_thickness", "no"),
 ])
 def test_bad_configuration(tmp_path, section, key, value):
     """A bad value of configs/recording.toml is one InputError naming the key, before anything is fitted."""

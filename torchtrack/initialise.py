@@ -45,6 +45,7 @@ def initialise(root: str | Path, cfg: dict, log=print, track_cfg: dict | None = 
     Returns: a summary dict (reprojection per view, segment lengths, floor height, keypoint set, frames).
     """
     from torchtrack.camera import CameraSet
+    from torchtrack.core import load_config, merge_config
     from torchtrack.data.keypoints import KEYPOINT_SITES, load_keypoints
     from torchtrack.data.recording import open_source
     from torchtrack.rig import Rig
@@ -52,8 +53,6 @@ def initialise(root: str | Path, cfg: dict, log=print, track_cfg: dict | None = 
     from torchtrack.retrieval.threads import intra_op_threads
     from torchtrack.tracking.bodyfit import fit_body
     from torchtrack.tracking.modalities.keypoints import site_binding
-
-    from torchtrack.core import load_config, merge_config
 
     root = Path(root)
     if track_cfg is None:
@@ -63,6 +62,9 @@ def initialise(root: str | Path, cfg: dict, log=print, track_cfg: dict | None = 
     fit_cfg = _fit_config(cfg.get("init", {}))
     n_init = _whole(rc.get("init_frames", 10), "recording.init_frames", 1)
     need = _whole(rc.get("min_views", 2), "recording.min_views", 2)    # triangulation needs two views
+    thickness = rc.get("fit_thickness", True)
+    if not isinstance(thickness, bool):
+        raise InputError(CONFIG, "recording.fit_thickness", f"expected true or false, got {thickness!r}")
     source = open_source(root, rc.get("up_axis", "z"), rc.get("fps") or None, log=log)
     try:
         missing = [c.name for c, d in zip(source.cameras, source.keypoint_dirs) if d is None]
@@ -112,11 +114,10 @@ def initialise(root: str | Path, cfg: dict, log=print, track_cfg: dict | None = 
         for name, v in per_view.items():
             log(f"  {name}: keypoint reprojection mean {v['mean_px']:.1f} px, median {v['median_px']:.1f} px "
                 f"({v['keypoints']} keypoints)")
-        body_rig = fit.rig
-        if rc.get("fit_thickness", True):
-            body_rig = refine_thickness(source, fit.rig, fit.poses[0], cfg, track_cfg, log)
-            fit.body = body_rig.body
-        fit.rig = body_rig
+        if thickness:
+            with intra_op_threads(1):
+                fit.rig = refine_thickness(source, fit.rig, fit.poses[0], cfg, track_cfg, log)
+            fit.body = fit.rig.body
         lengths = segment_lengths_m(fit.rig)
         log("  segment lengths (m): " + ", ".join(f"{k} {v:.3f}" for k, v in lengths.items()))
         soles = torch.cat([fit.rig.bound_points(fit.poses, *fit.rig.sole_points(s)) for s in ("left", "right")], 1)
