@@ -1,7 +1,8 @@
 """Print the paper's Table 1 for one run (or two: without and with noise, side by side) and write the figures:
 the per-frame error of each iteration (Fig. 11), Δ^min with the hits for the first and the last iteration's
 poses (Fig. 9) with the priors allocated from them, and pose overlays on the images (Figs. 10, 12); the figures
-are also logged as TensorBoard images under RUN/tb/report."""
+are also logged as TensorBoard images under RUN/tb/report. A run without ground truth (a user's recording) gets
+what can be shown without it: Fig. 9, the priors' timelines and the tracked mesh drawn over every view."""
 
 from __future__ import annotations
 
@@ -38,19 +39,24 @@ def run(args: argparse.Namespace) -> int:
 
     from torchtrack.core import InputError, atomic_write_json
     from torchtrack.report.table import (format_coverage, format_prior_effect, hit_coverage, load_metrics, plot_errors,
-                                         plot_priors, prior_effect, table1)
+                                         plot_priors, prior_effect, run_iterations, table1)
 
     if len(args.runs) > 2:
         raise InputError("RUN", " ".join(args.runs), "give one or two runs")
-    docs = [load_metrics(r) for r in args.runs]
+    docs = [load_metrics(r, scored=False) for r in args.runs]
     names = args.names.split(",") if args.names else [Path(r).name for r in args.runs]
     if len(names) != len(docs):
         raise InputError("--names", args.names, f"expected {len(docs)} names")
-    print(table1(list(zip(names, docs))))
+    scored = [(n, d) for n, d in zip(names, docs) if d["iterations"]]
+    if scored:
+        print(table1(scored))
+    for n, d in zip(names, docs):
+        if not d["iterations"]:
+            print(f"{n}: no ground truth, so no error rows")
     truths = [_groundtruth(doc) for doc in docs]
     for run_dir, doc, name, gt in zip(args.runs, docs, names, truths):
         out = Path(args.out) / name if args.out else Path(run_dir) / "report"
-        rows = prior_effect(doc, run_dir)
+        rows = prior_effect(doc, run_dir) if doc["iterations"] else []
         if rows:   # where the priors acted and where not, against the initial step and the previous iteration
             print(f"\n{name}: error change where each prior kind acted (negative = better)")
             print(format_prior_effect(rows))
@@ -72,14 +78,18 @@ def run(args: argparse.Namespace) -> int:
     from torchtrack.retrieval.io import plot_fig9
     from torchtrack.rig import Rig
 
-    rig = Rig.load()
     db = load_database(args.templates)
     for run_dir, doc, name, gt in zip(args.runs, docs, names, truths):
         run_dir = Path(run_dir)
         out = Path(args.out) / name if args.out else run_dir / "report"
         labels = list(gt.labels) if gt is not None else None
-        written = [plot_errors(doc, out / "fig11_error_per_frame.png", labels, title=f"{name}: error per frame")]
-        its = sorted(r["iteration"] for r in doc["iterations"])
+        body = Path(doc.get("dataset") or "") / "body.json"
+        rig = Rig.load(body) if doc.get("dataset") and body.is_file() else Rig.load()    # the run's subject
+        written = []
+        if doc["iterations"]:
+            written.append(plot_errors(doc, out / "fig11_error_per_frame.png", labels,
+                                       title=f"{name}: error per frame"))
+        its = run_iterations(doc)
         run_retrieval = doc.get("config", {}).get("retrieval", {})
         tau = args.tau or run_retrieval.get("classify", {}).get("tau", 0.07)
         matching = tracked_matching(run_retrieval)               # as the run's loop did
@@ -108,6 +118,17 @@ def run(args: argparse.Namespace) -> int:
             written.append(contact_sheet(ds, gt.markers.numpy(), list(gt.marker_names), np.asarray(labels), frames,
                                          out / "fig10_overlays.png", scale=0.4, overlay=overlay))
             ds.close()
+        elif doc.get("dataset") and Path(doc["dataset"]).is_dir():    # no ground truth: the track on the footage
+            from torchtrack.pipeline import open_input
+            from torchtrack.report.overlay import overlay_sheet
+
+            ds, _ = open_input(doc["dataset"], log=lambda *a: None)
+            with ds:
+                T = poses[its[-1]].shape[0]
+                frames = ([int(f) for f in args.frames.split(",")] if args.frames
+                          else sorted({int(round(i * (T - 1) / 4)) for i in range(5)}))
+                written.append(overlay_sheet(ds, rig, poses[its[-1]], frames,
+                                             out / f"overlay_sheet_iter{its[-1]}.png"))
         for p in written:
             print(f"  wrote {p}")
         if not args.no_tb:

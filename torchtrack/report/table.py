@@ -18,12 +18,21 @@ PAPER = {  # Table 1 of the paper (HumanEva-II S4), mean / σ / max mm
 }
 
 
-def load_metrics(run: str | Path) -> dict:
+def load_metrics(run: str | Path, scored: bool = True) -> dict:
+    """A run's metrics.json; with ``scored`` it must hold scored iterations (a data set with ground truth)."""
     path = Path(run) / "metrics.json"
     doc = read_json_object(path, "'iterations' (is this a tracking run folder?)")
-    if not doc.get("iterations"):
+    if not isinstance(doc.get("iterations"), list):
+        raise InputError(str(path), "iterations", "missing: not the metrics.json of a tracking run")
+    if scored and not doc["iterations"]:
         raise InputError(str(path), "iterations", "no scored iteration (was the data set without ground truth?)")
     return doc
+
+
+def run_iterations(doc: dict) -> list[int]:
+    """The iterations a run tracked (scored or not): from its timing records, else its error rows."""
+    its = [t["iteration"] for t in doc.get("timing", {}).get("iterations", []) if "iteration" in t]
+    return sorted(set(its or [r["iteration"] for r in doc["iterations"]]))
 
 
 def iteration_summary(run: str | Path) -> dict:
