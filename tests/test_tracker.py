@@ -160,6 +160,11 @@ def test_track_command_writes_outputs_and_keeps_them_on_error(scene, tmp_path, c
     assert it0["iteration"] == 0 and len(it0["per_frame_mm"]) == 3 and it0["max_mm"] < 15
     assert metrics["timing"]["track_ms_per_frame"] > 0
     assert any(f.name.startswith("events") for f in (run / "tb" / "iter0").iterdir())
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    events = EventAccumulator(str(run / "tb" / "iter0"), size_guidance={"images": 0})
+    events.Reload()
+    shots = events.Images("overlay/views")                       # every 25 frames: frame 0 of these 3
+    assert [e.step for e in shots] == [0] and shots[0].width == len(cams) * cams[0].width
     assert sorted(p.suffix for p in (run / "export").iterdir()) == [".bvh", ".c3d", ".csv", ".trc"]  # by default
     capsys.readouterr()
 

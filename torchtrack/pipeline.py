@@ -119,6 +119,10 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
     poses, errors, counts = [], [], np.zeros(T, dtype=np.int64)
     result = PassResult(pose=torch.empty(0), markers=torch.empty(0), error_mm=None)
     bar = tqdm(total=T, desc=desc, unit="frame", disable=not progress)
+    drawer = None
+    if board is not None and getattr(board, "image_every", 0) > 0 and getattr(board, "writer", None) is not None:
+        from torchtrack.report.overlay import FrameDrawer
+        drawer = FrameDrawer(dataset, rig)                      # TensorBoard overlay images every N frames
     try:
         for t in range(T):
             images = dataset.frames(t)[None]                          # (1, C, H, W, 3)
@@ -149,10 +153,14 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                 post = {"err_mm": f"{err:.0f}", "mean_mm": f"{np.mean(errors):.1f}"}
             if board is not None and info is not None:
                 board.frame(t, info, errors[-1] if errors else None)
+            if drawer is not None and board.wants_image(t):
+                board.overlay(t, drawer.draw(t, pose[0].double().numpy()))
             bar.set_postfix(post, refresh=False)
             bar.update(1)
     finally:
         bar.close()
+        if drawer is not None:
+            drawer.close()
     result.pose = torch.stack(poses)
     result.markers = rig.markers(result.pose.float()).double()
     result.error_mm = np.asarray(errors) if errors else None
@@ -454,7 +462,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                  retrieval_cfg: dict, prior_cfg: dict, frames: Optional[tuple[int, int]] = None,
                  progress: bool = True, tensorboard: bool = True, threads: int = 1, templates=None,
                  initial: Optional[str | Path] = None, initial_upto: int = 0,
-                 recording_cfg: Optional[dict] = None) -> dict:
+                 recording_cfg: Optional[dict] = None, tb_image_every: int = 25) -> dict:
     """Iteration 0 (the initial step) and ``iterations`` prior-stabilised iterations on a data set.
 
     Writes ``RUN/iter<k>/`` for every pass and rewrites ``RUN/metrics.json`` after each pass (atomically), so a
@@ -544,7 +552,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                 res = load_pass(Path(initial) / "iter0", rig, gt_markers, stop)
                 timing["reused_from"] = str(Path(initial).resolve())
             else:
-                board = TrackingBoard(out / "tb" / f"iter{k}", enabled=tensorboard)
+                board = TrackingBoard(out / "tb" / f"iter{k}", enabled=tensorboard, image_every=tb_image_every)
                 try:
                     res = track_pass(view, rig, configs, specs=specs, prior_cfg=prior_cfg, gt_markers=gt_markers,
                                      board=board, progress=progress, desc=f"iter {k}", earlier=earlier,

@@ -45,6 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "several times faster than two for these small kernels)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-tb", action="store_true", help="no TensorBoard logs")
+    p.add_argument("--tb-image-every", type=int, default=25, metavar="N",
+                   help="TensorBoard: every N frames an image of all views with the tracked mesh drawn (0 = none)")
     p.add_argument("--no-export", action="store_true",
                    help="do not write RUN/export/ (BVH, TRC, C3D, CSV of the last iteration; torchtrack export)")
 
@@ -82,6 +84,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.iterations < 0:
         raise InputError("--iterations", str(args.iterations), "must be 0 or more")
+    if args.tb_image_every < 0:
+        raise InputError("--tb-image-every", str(args.tb_image_every), "must be 0 or more")
     if args.threads < 1:
         raise InputError("--threads", str(args.threads), "must be at least 1")
     if args.initial is not None and args.iterations == 0:
@@ -117,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
     run_pipeline(args.dataset, args.out, iterations=args.iterations, track_cfg=track_cfg,
                  retrieval_cfg=retrieval_cfg, prior_cfg=prior_cfg, frames=frames, progress=not args.no_progress,
                  tensorboard=not args.no_tb, threads=args.threads, templates=args.templates, initial=args.initial,
-                 initial_upto=args.initial_upto, recording_cfg=recording_cfg)
+                 initial_upto=args.initial_upto, recording_cfg=recording_cfg, tb_image_every=args.tb_image_every)
     if not args.no_export:
         from torchtrack.export import FORMATS, export_run
 

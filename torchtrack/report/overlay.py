@@ -115,7 +115,7 @@ def outline_of(mask: np.ndarray) -> np.ndarray:
     return grown & ~mask
 
 
-class _Drawer:
+class FrameDrawer:
     """Draws every view of a frame for a pose, with one ``Renderer`` for all frames."""
 
     def __init__(self, dataset, rig):
@@ -216,7 +216,7 @@ def write_overlay_videos(dataset, rig, poses, out_dir, fps: float, frames: Optio
     W, H = cams.image_size
     We, He = W + W % 2, H + H % 2
     rate = Fraction(float(fps)).limit_denominator(1001)
-    drawer = _Drawer(dataset, rig)
+    drawer = FrameDrawer(dataset, rig)
     temps: list[str] = []
     outs, streams = [], []
     bar = tqdm(total=len(frames), desc="overlay", unit="frame", disable=not progress)
@@ -282,7 +282,7 @@ def overlay_sheet(dataset, rig, poses, frames: Sequence[int], out_png, scale: fl
     poses, frames = _check_poses(dataset, rig, poses, frames)
     if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0 < scale <= 4:
         raise InputError(None, "scale", f"expected a number in (0, 4], got {scale!r}")
-    drawer = _Drawer(dataset, rig)
+    drawer = FrameDrawer(dataset, rig)
     try:
         rows = [(t, drawer.draw(t, poses[t])) for t in frames]
     finally:

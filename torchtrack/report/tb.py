@@ -2,6 +2,8 @@
 
 Tags: ``error/frame_mm`` (when ground truth is known), ``lm/cost``, ``lm/initial_cost``, ``lm/iterations``,
 ``region/lines``, ``region/abs_mu_px``, ``time/frame_ms`` and per-stage ``time/<stage>``; the step is the frame.
+Every ``image_every`` frames also the image ``overlay/views``: all views side by side with the tracked mesh
+outline and skeleton drawn (``report.overlay``), so a long run can be watched while it runs.
 """
 
 from __future__ import annotations
@@ -12,8 +14,9 @@ from pathlib import Path
 class TrackingBoard:
     """Thin wrapper of ``SummaryWriter``; ``enabled=False`` makes every call a no-op."""
 
-    def __init__(self, log_dir: str | Path, enabled: bool = True):
+    def __init__(self, log_dir: str | Path, enabled: bool = True, image_every: int = 25):
         self.writer = None
+        self.image_every = int(image_every) if enabled else 0
         if enabled:
             from torch.utils.tensorboard import SummaryWriter
             self.writer = SummaryWriter(log_dir=str(log_dir))
@@ -33,6 +36,18 @@ class TrackingBoard:
         w.add_scalar("time/frame_ms", float(info.ms), t)
         for k, v in info.timing.items():
             w.add_scalar(f"time/{k}", float(v), t)
+
+    def wants_image(self, t: int) -> bool:
+        """Whether frame ``t`` gets an overlay image."""
+        return self.writer is not None and self.image_every > 0 and t % self.image_every == 0
+
+    def overlay(self, t: int, views) -> None:
+        """Log the drawn views (C images (H, W, 3) uint8) of frame ``t`` side by side as ``overlay/views``."""
+        if self.writer is None:
+            return
+        import numpy as np
+
+        self.writer.add_image("overlay/views", np.concatenate(list(views), axis=1), t, dataformats="HWC")
 
     def close(self) -> None:
         if self.writer is not None:
