@@ -75,16 +75,15 @@ def run(args: argparse.Namespace) -> int:
     from torchtrack.pipeline import classify_poses, tracked_matching
     from torchtrack.report.sheet import contact_sheet
     from torchtrack.retrieval.database import load_database
+    from torchtrack.export import run_rig
     from torchtrack.retrieval.io import plot_fig9
-    from torchtrack.rig import Rig
 
     db = load_database(args.templates)
     for run_dir, doc, name, gt in zip(args.runs, docs, names, truths):
         run_dir = Path(run_dir)
         out = Path(args.out) / name if args.out else run_dir / "report"
         labels = list(gt.labels) if gt is not None else None
-        body = Path(doc.get("dataset") or "") / "body.json"
-        rig = Rig.load(body) if doc.get("dataset") and body.is_file() else Rig.load()    # the run's subject
+        rig, _ = run_rig(run_dir)                                  # the run's subject (its data set's body.json)
         written = []
         if doc["iterations"]:
             written.append(plot_errors(doc, out / "fig11_error_per_frame.png", labels,

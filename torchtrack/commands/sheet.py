@@ -20,9 +20,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-    import torch
-
     from torchtrack.core import InputError
     from torchtrack.data import GROUNDTRUTH_FILE, load_groundtruth
     from torchtrack.pipeline import open_input
@@ -51,12 +48,11 @@ def run(args: argparse.Namespace) -> int:
         overlay, outlines = None, None
         out = Path(args.out) if args.out else Path(args.dataset) / "contact_sheet.png"
         if args.run is not None:
+            from torchtrack.export import load_run_poses
+
             k = args.iteration if args.iteration is not None else _last_iteration(Path(args.run))
-            path = Path(args.run) / f"iter{k}" / "poses.npz"
-            if not path.is_file():
-                raise InputError(str(path), None, "not found (a run's poses of that iteration)")
-            with np.load(path) as z:
-                pose = torch.as_tensor(z["pose"], dtype=torch.float64)
+            data = load_run_poses(args.run, k, rig)          # checked: the iteration exists, names, finite poses
+            path, pose = data.path, data.pose.double()
             if pose.shape[0] <= max(frames):
                 raise InputError(str(path), "pose", f"has {pose.shape[0]} frames, --frames needs {max(frames) + 1}")
             tracked = rig.markers(pose.float()).double().numpy()
@@ -73,8 +69,9 @@ def run(args: argparse.Namespace) -> int:
 
 def _last_iteration(run: Path) -> int:
     from torchtrack.core import InputError
+    from torchtrack.export import run_iterations
 
-    ks = sorted(int(p.name[4:]) for p in run.glob("iter*") if p.name[4:].isdigit() and (p / "poses.npz").is_file())
+    ks = run_iterations(run)
     if not ks:
         raise InputError(str(run), None, "no iter<k>/poses.npz: not a tracking run")
     return ks[-1]
