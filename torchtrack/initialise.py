@@ -47,7 +47,7 @@ def initialise(root: str | Path, cfg: dict, log=print, track_cfg: dict | None = 
     from torchtrack.camera import CameraSet
     from torchtrack.core import load_config, merge_config
     from torchtrack.data.keypoints import KEYPOINT_SITES, load_keypoints
-    from torchtrack.data.recording import open_source
+    from torchtrack.data.recording import open_source, undistort_keypoints
     from torchtrack.rig import Rig
     from torchtrack.rig.body import save_body, segment_lengths_m
     from torchtrack.retrieval.threads import intra_op_threads
@@ -77,10 +77,7 @@ def initialise(root: str | Path, cfg: dict, log=print, track_cfg: dict | None = 
         kp = load_keypoints(source.keypoint_dirs, list(range(n)), rc.get("keypoint_set", "auto"))
         # keypoints into the undistorted pixels of the full-resolution pinhole cameras
         uv = torch.from_numpy(kp.uv)
-        und = torch.full_like(uv, float("nan"))
-        for c, cam in enumerate(source.cameras):
-            ok = torch.isfinite(uv[:, c]).all(-1)
-            und[:, c][ok] = cam.undistort_pixels(uv[:, c][ok])
+        und = undistort_keypoints(source.cameras, uv)
         conf = torch.from_numpy(kp.conf)
         min_conf = fit_cfg.min_conf
         seen = [(conf[0, c] >= min_conf).sum().item() for c in range(conf.shape[1])]

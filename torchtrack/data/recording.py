@@ -177,6 +177,16 @@ def _keypoint_dir(root: Path, camera: str, stem: str) -> Optional[Path]:
     return find_keypoint_folder(pose, camera, stem) if pose.is_dir() else None
 
 
+def undistort_keypoints(cameras: Sequence[CalibratedCamera], uv: torch.Tensor, scale: float = 1.0) -> torch.Tensor:
+    """Keypoints (F, C, N, 2) in the original (distorted) pixels of each camera → the pixels of its pinhole camera
+    at ``scale`` (``CalibratedCamera.undistort_pixels``); NaN (missing) stays NaN."""
+    out = torch.full_like(uv, float("nan"))
+    for c, cam in enumerate(cameras):
+        ok = torch.isfinite(uv[:, c]).all(-1)
+        out[:, c][ok] = cam.undistort_pixels(uv[:, c][ok], scale)
+    return out
+
+
 def working_size(cameras: Sequence[CalibratedCamera], scale: float) -> tuple[int, int]:
     """(W, H) shared by all working images: the largest original size times ``scale``, rounded."""
     return (max(1, round(max(c.width for c in cameras) * scale)),
@@ -216,16 +226,11 @@ class Recording(Dataset):
             self._keypoint_index = [keypoint_files(d) if d is not None else {} for d in self.source.keypoint_dirs]
         if not any(frame in idx for idx in self._keypoint_index):
             return None
-        folders = [d for d in self.source.keypoint_dirs]
-        if any(d is None for d in folders):
+        if any(d is None for d in self.source.keypoint_dirs):
             return None
-        kp = load_keypoints(folders, [frame], keypoint_set, missing_ok=True)
-        uv = torch.from_numpy(kp.uv[0])
-        out = torch.full_like(uv, float("nan"))
-        for c, cam in enumerate(self.source.cameras):
-            ok = torch.isfinite(uv[c]).all(-1)
-            out[c][ok] = cam.undistort_pixels(uv[c][ok], self.scale)
-        return kp.sites, out, torch.from_numpy(kp.conf[0])
+        kp = load_keypoints(self.source.keypoint_dirs, [frame], keypoint_set, missing_ok=True)
+        uv = undistort_keypoints(self.source.cameras, torch.from_numpy(kp.uv), self.scale)[0]
+        return kp.sites, uv, torch.from_numpy(kp.conf[0])
 
     def image(self, cam_idx: int, frame: int) -> torch.Tensor:
         self._check_index(cam_idx, frame)
