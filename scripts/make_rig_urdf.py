@@ -29,8 +29,9 @@ import pybullet_data
 
 SCALE = 0.25
 ROOT = Path(__file__).resolve().parents[1]
-OUT_URDF = ROOT / "assets" / "humanoid.urdf"
-OUT_JSON = ROOT / "assets" / "humanoid.rig.json"
+ASSETS = ROOT / "torchtrack" / "assets"  # the package data in the source tree (the top-level assets/ links here)
+OUT_URDF = ASSETS / "humanoid.urdf"
+OUT_JSON = ASSETS / "humanoid.rig.json"
 
 # Anatomical ranges (radians) of the spherical components, in each joint's DeepMimic frame (limbs: y along the
 # bone towards the parent, z lateral, x forward; the side's +z is the body's left). z = flexion (+ forward),

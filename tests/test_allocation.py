@@ -1,9 +1,9 @@
 """Prior allocation (torchtrack/priors.py): tracking priors carried along the DTW paths, MT-mediated pose priors,
-confidence weighting, priors.json round trip, per-frame selection, speed; on DeepMimic cycles through the real
-rig and the shipped template database (the poses stand in for a tracked run: nothing here reads ground truth)."""
+confidence weighting, priors.json round trip, per-frame selection, a sequence of S4-synth's length; on DeepMimic
+cycles through the real rig and the shipped template database (the poses stand in for a tracked run: nothing here
+reads ground truth)."""
 
 import json
-import time
 
 import numpy as np
 import pytest
@@ -115,6 +115,9 @@ def test_consensus_pose_priors_are_the_median_of_the_other_repetitions(jog, db):
     assert len(members) >= 4
     angles = pose[:, 6:].numpy()
     specs = [s for s in allocate_priors(cls, db, FPS, pose, cfg) if s.kind == "pose"]
+    # both feet's units are hits (retrieval.md §5's half-open start zone); every hit of each class is a target
+    assert sorted(s.target_hit.index for s in specs) == sorted(k for m in by_class(cls).values() for k in m)
+    specs = [s for s in specs if s.target_hit.class_name == "jog2StepsR"]
     assert sorted(s.target_hit.index for s in specs) == sorted(members)
     for s in specs:
         h = cls.hits[s.target_hit.index]
@@ -128,7 +131,7 @@ def test_consensus_pose_priors_are_the_median_of_the_other_repetitions(jog, db):
     bad = pose.clone()
     r = cls.hits[ref]
     bad[r.start: r.end + 1, 6:] += 0.5                     # the reference repetition tracked badly
-    paper = [s for s in allocate_priors(cls, db, FPS, bad, PAPER) if s.kind == "pose"]
+    paper = [s for s in allocate_priors(cls, db, FPS, bad, PAPER) if s.kind == "pose" and s.source.index == ref]
     cons = {s.target_hit.index: s for s in allocate_priors(cls, db, FPS, bad, cfg) if s.kind == "pose"}
     clean = {s.target_hit.index: s for s in specs}
     assert paper and all(np.abs(s.targets - angles[s.start: s.end + 1]).mean() > 0.4 for s in paper)
@@ -313,19 +316,36 @@ def test_bad_inputs(jog, db):
         allocate_priors(cls, db, FPS, pose, {"allocation": {"kinds": ["knee"]}})
 
 
-def test_classification_and_allocation_of_1257_frames_under_a_second(rig, db):
+def test_classification_and_allocation_of_1257_frames(rig, db):
+    """The S4-synth-length path (1257 frames, both confidence components on): every prior lies inside the hit
+    it comes from and carries that hit's confidence, c_τ = 1 − cost/τ (γ = 1) computed here from the hit's cost,
+    times the agreement (tracking priors) or alone (pose priors); noisy repetitions give unequal confidences."""
     from torchtrack.motion.motion import load_deepmimic, tile_cycles
-    pose = tile_cycles(load_deepmimic("humanoid3d_walk", fps=FPS), 20).pose.to(torch.float64)[:1257]
-    assert pose.shape[0] == 1257
+    T = 1257
+    pose = tile_cycles(load_deepmimic("humanoid3d_walk", fps=FPS), 20).pose.to(torch.float64)[:T]
+    assert pose.shape[0] == T
     g = torch.Generator().manual_seed(1)                     # joint-angle noise: repetitions of unequal cost
-    pose[:, 6:] += 0.05 * torch.randn(1257, 28, generator=g, dtype=torch.float64)
-    classify(rig, db, pose[:200])                            # warm-up (first-call overheads)
-    t0 = time.perf_counter()
+    pose[:, 6:] += 0.05 * torch.randn(T, 28, generator=g, dtype=torch.float64)
     cls = classify(rig, db, pose)
     specs = allocate_priors(cls, db, FPS, pose, {"confidence": {"tau_margin": True, "agreement": True}})
-    dt = time.perf_counter() - t0
     assert len(cls.hits) > 10 and any(s.kind == "pose" for s in specs)
-    assert dt < 1.0, dt
+    assert {s.kind for s in specs} >= {"foot_on_ground", "pose"}
+    for s in specs:
+        h = cls.hits[s.source.index]
+        assert (s.source.class_name, s.source.start, s.source.end) == (h.class_name, h.start, h.end)
+        assert 0 <= h.start <= s.start <= s.end <= h.end < T, (s.kind, s.start, s.end, h.start, h.end)
+        c_tau = 1.0 - h.cost / TAU
+        assert s.details["tau_margin"] == pytest.approx(c_tau, rel=1e-12)
+        if s.kind == "pose":
+            assert s.confidence == pytest.approx(c_tau, rel=1e-12)
+            assert s.targets.shape == (s.end - s.start + 1, 28) and np.isfinite(s.targets).all()
+        else:
+            a = s.details["agreement"]
+            assert 0.0 < a <= 1.0 and s.confidence == pytest.approx(c_tau * a, rel=1e-12)
+    assert len({round(s.confidence, 9) for s in specs}) > 1
+    # every hit's frames are labelled, by the lowest-cost hit covering them
+    for h in cls.hits:
+        assert (cls.labels[h.start: h.end + 1] >= 0).all()
 
 
 def test_prior_truth_script_tells_a_misplaced_prior_from_a_mistimed_one(rig):

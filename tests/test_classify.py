@@ -2,6 +2,7 @@
 transfer; on DeepMimic training cycles through the real rig."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -117,6 +118,21 @@ def test_walk_and_jog_are_classified(rig, db, clips):
         # consistent bookkeeping: hit frames are labelled, Δ^min at a hit's end is its cost
         h = res.hits[0]
         assert res.labels[h.start] == h.class_index and res.delta_min[h.end30].item() == pytest.approx(h.cost)
+
+
+def test_units_of_both_feet_are_found(rig, db, clips):
+    """retrieval.md §5's half-open start zone [s - ⌈0.1L⌉, s + ⌈0.5L⌉): on a cyclic walk or jog, the next
+    two-step unit of the other foot starts half a unit after a hit, exactly on the upper end of its start zone.
+    A closed zone drops every such unit (only one foot's hits, ~94 % of the frames covered)."""
+    for kind, names in (("walk", ("walk2StepsL", "walk2StepsR")), ("jog", ("jog2StepsL", "jog2StepsR"))):
+        hits = sorted(classify_features(db.templates, features(rig, clips[kind]), 60.0, 0.07).hits,
+                      key=lambda h: h.start30)
+        assert {h.class_name for h in hits} == set(names), [(h.class_name, h.start30) for h in hits]
+        # the feet alternate, and some unit of the other foot starts on an earlier hit's zone end
+        assert all(a.class_name != b.class_name for a, b in zip(hits, hits[1:])), [h.class_name for h in hits]
+        on_end = [b for a in hits for b in hits if b.class_name != a.class_name
+                  and b.start30 == a.start30 + math.ceil(0.5 * (a.end30 - a.start30 + 1))]
+        assert on_end, [(h.class_name, h.start30, h.end30) for h in hits]
 
 
 def test_standing_still_gives_no_hit(rig, db, clips):

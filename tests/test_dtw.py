@@ -85,7 +85,7 @@ def test_hit_selection_rules():
     starts = torch.arange(L) - 9
     delta[20], delta[45] = 0.02, 0.05
     delta[30] = 0.04           # ends at 30, but give it the start of the first hit's zone
-    starts[30] = 12            # first hit: s = 11, L = 10 -> start zone [10, 16]
+    starts[30] = 12            # first hit: s = 11, L = 10 -> start zone [10, 16)
     classes = torch.zeros(L, dtype=torch.long)
     classes[45] = 2
     hits = select_hits(delta, starts.clamp_min(0), tau=0.1, classes=classes)
@@ -97,6 +97,27 @@ def test_hit_selection_rules():
     delta[21] = 0.03          # inside [20 - 5, 20 + 1]: suppressed by the first hit
     hits = select_hits(delta, starts.clamp_min(0), tau=0.1, classes=classes)
     assert [(h.start, h.end) for h in hits] == [(11, 20), (36, 45)]
+
+
+def test_start_zone_is_half_open():
+    """retrieval.md §5: the start zone of a hit (s, L) is [s - ⌈0.1L⌉, s + ⌈0.5L⌉): a unit starting exactly on
+    its upper end (the next two-step unit of the other foot) is a hit; one starting a column earlier, or on the
+    zone's lower end, is not."""
+    L = 60
+    delta = torch.full((L,), 1.0, dtype=torch.float64)
+    starts = torch.arange(L) - 9
+    delta[20] = 0.02           # first hit: s = 11, e = 20, L = 10 -> start zone [10, 16), Δ = ∞ on [15, 21]
+    classes = torch.zeros(L, dtype=torch.long)
+    classes[25] = 1
+    delta[25], starts[25] = 0.03, 16   # starts exactly on the zone's upper end 11 + ⌈0.5·10⌉ = 16: recorded
+    hits = select_hits(delta, starts.clamp_min(0), tau=0.1, classes=classes)
+    assert [(h.start, h.end, h.class_index) for h in hits] == [(11, 20, 0), (16, 25, 1)]
+    for inside in (15, 10):    # the last column of the zone and its (closed) lower end: nothing recorded
+        starts[25] = inside
+        hits = select_hits(delta, starts.clamp_min(0), tau=0.1, classes=classes)
+        assert [(h.start, h.end) for h in hits] == [(11, 20)], inside
+    starts[25] = 9             # just below the lower end: recorded
+    assert [(h.start, h.end) for h in select_hits(delta, starts.clamp_min(0), tau=0.1)] == [(11, 20), (9, 25)]
 
 
 def test_global_dtw_equals_librosa_default():

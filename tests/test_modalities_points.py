@@ -1,7 +1,7 @@
 """Point-to-line incidence modality: geometry, Jacobian, rigid and articulated recovery, robustness, batching.
 
 The kinematic tests run on a small synthetic tree (``ToyChain``, written here with the rig's conventions and
-its ``jacobian`` signature) and, when ``torchtrack.rig`` is available, on the real 34-DoF humanoid.
+its ``jacobian`` signature) and on the real 34-DoF humanoid (a rig that fails to load fails those tests).
 """
 
 import math
@@ -300,14 +300,13 @@ def test_shapes_are_checked():
         PointToLineModality(chain, link_idx, local, n, n, focal=500.0)
 
 
-# --- the real rig (skipped until torchtrack.rig provides Rig) -------------------------------------------------
+# --- the real rig -------------------------------------------------------------------------------------------
 
-def _real_rig():
-    try:
-        from torchtrack.rig import Rig
-        return Rig.load(dtype=DT)
-    except Exception as exc:  # the rig module is being written by another engineer
-        pytest.skip(f"torchtrack.rig.Rig not available: {exc}")
+@pytest.fixture(scope="module")
+def real_rig():
+    """The shipped rig; a rig that does not load is an error of these tests, never a skip."""
+    from torchtrack.rig import Rig
+    return Rig.load(dtype=DT)
 
 
 def _rig_surface_points(rig, per_link=12, seed=0):
@@ -322,8 +321,8 @@ def _rig_surface_points(rig, per_link=12, seed=0):
     return mesh.vertex_link[idx], mesh.vertices[idx].to(DT)[None]
 
 
-def test_real_rig_articulated_recovery_from_exact_correspondences():
-    rig = _real_rig()
+def test_real_rig_articulated_recovery_from_exact_correspondences(real_rig):
+    rig = real_rig
     P = len(rig.param_names)
     link_idx, local = _rig_surface_points(rig)
     names = list(rig.param_names)
@@ -358,8 +357,8 @@ def _rig_truth_pose(rig, B):
     return torch.minimum(torch.maximum(truth, lo + 0.05), hi - 0.05)
 
 
-def test_real_rig_modality_jacobian_matches_finite_differences():
-    rig = _real_rig()
+def test_real_rig_modality_jacobian_matches_finite_differences(real_rig):
+    rig = real_rig
     link_idx, local = _rig_surface_points(rig, per_link=3)
     pose = _rig_truth_pose(rig, 2)
     P = pose.shape[1]
@@ -373,8 +372,8 @@ def test_real_rig_modality_jacobian_matches_finite_differences():
     assert torch.allclose(J, Jn, atol=1e-5 * J.abs().max())
 
 
-def test_real_rig_rigid_body_recovers_6dof_offset():
-    rig = _real_rig()
+def test_real_rig_rigid_body_recovers_6dof_offset(real_rig):
+    rig = real_rig
     link_idx, local = _rig_surface_points(rig, per_link=6)
     truth = _rig_truth_pose(rig, 2)
     P = truth.shape[1]
@@ -390,11 +389,11 @@ def test_real_rig_rigid_body_recovers_6dof_offset():
     assert (pose - truth).abs().max() < 1e-8
 
 
-def test_real_rig_float32_with_camera_plucker_lines():
+def test_real_rig_float32_with_camera_plucker_lines(real_rig):
     """The tracker's setting: float32 pose, lines from pixels through ``camera.plucker_lines``, 4 views."""
     from torchtrack.camera import look_at, plucker_lines
 
-    rig = _real_rig()
+    rig = real_rig
     link_idx, local = _rig_surface_points(rig, per_link=10)
     B = 2
     truth = _rig_truth_pose(rig, B)

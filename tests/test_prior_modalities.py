@@ -246,7 +246,8 @@ def test_safeguard_keeps_unseen_priors_and_drops_contradicted_ones(rig):
         m.update_correspondences(pose0)
     assert guarded[1].factor.item() > 0.99 and guarded[1].fight.item() < 1e-6
     assert guarded[0].factor.item() < 0.1
-    assert torch.as_tensor(guarded[0].weight).item() == pytest.approx(10.0 * guarded[0].factor.item())
+    # the weights the solver will use: the fighting prior's is cut from 10, the unseen one's kept
+    assert torch.as_tensor(guarded[0].weight).item() < 1.0 and torch.as_tensor(guarded[1].weight).item() > 9.9
     pose, _ = solve(pose0, [image, *guarded])
     assert abs(pose[0, idx(rig, "right_elbow")].item() - 0.2) < 0.05      # the image wins where it sees
     assert pose[0, idx(rig, "left_elbow")].item() > 1.0                   # the unseen prior still acts
@@ -258,11 +259,44 @@ def test_safeguard_keeps_unseen_priors_and_drops_contradicted_ones(rig):
     assert guarded[0].factor.item() > 0.9
 
 
+def test_safeguard_factor_matches_the_closed_form(rig):
+    """The factor against an independent closed form: an image of two rows on the right elbow (targets 0 and
+    0.4 rad, weight w_I) is minimised at 0.2 rad with cost E_min = ½·w_I·(0.2² + 0.2²); with a pose prior toward
+    1.2 rad (residual (χ−1.2)/σ, weight w_p) the joint minimum is the weighted mean χ* = (2w_I·0.2 + k·1.2) /
+    (2w_I + k), k = w_p/σ², where the image cost is E_min + w_I·(χ*−0.2)². Undamped, the safeguard's two trial
+    steps land on these minima, so f = w_I·(χ*−0.2)²/E_min and s = 1/(1 + (f/tolerance)²)."""
+    P = rig.n_params
+    A = torch.zeros(1, 2, P, dtype=DT)
+    A[0, :, idx(rig, "right_elbow")] = 1.0
+    w_i, w_p, sigma_deg, tol = 1.0, 0.004, 10.0, 0.1
+    image = LinearModality(A, torch.tensor([[0.0, 0.4]], dtype=DT), name="image", weight=w_i)
+    prior = PosePriorModality(rig.param_names, torch.tensor([[1.2]]), joints=["right_elbow"], sigma_deg=sigma_deg,
+                              weight=w_p)
+    g = SafeguardedPrior(prior, ImageEvidence(image), tolerance=tol, damping=0.0)
+    pose0 = pose_with(rig, right_elbow=0.2)
+    image.update_correspondences(pose0)
+    g.update_correspondences(pose0)
+    k = w_p / math.radians(sigma_deg) ** 2
+    chi = (2 * w_i * 0.2 + k * 1.2) / (2 * w_i + k)
+    f = w_i * (chi - 0.2) ** 2 / (0.5 * w_i * (0.2 ** 2 + 0.2 ** 2))
+    s = 1.0 / (1.0 + (f / tol) ** 2)
+    assert 0.3 < s < 0.7                     # a partial cut: neither the floor nor the full weight
+    assert g.fight.item() == pytest.approx(f, rel=1e-6)
+    assert g.factor.item() == pytest.approx(s, rel=1e-6)
+    assert torch.as_tensor(g.weight).item() == pytest.approx(w_p * s, rel=1e-6)
+
+
 def test_safeguard_without_image_cost(rig):
-    image = _image_holding(rig, ["right_elbow"], [0.0], weight=1.0)
-    g = SafeguardedPrior(ElbowBentModality(rig, "right"), ImageEvidence(image), min_factor=0.25)
-    g.update_correspondences(pose_with(rig))
-    assert 0.25 <= g.factor.item() <= 1.0
+    """Where the image is already satisfied (E_I = 0), any image cost a prior's pull adds is an unbounded relative
+    increase: the factor drops to ``min_factor`` exactly; a prior on a joint the image does not see adds none and
+    keeps its full weight."""
+    image = _image_holding(rig, ["right_elbow"], [0.0], weight=1.0)      # rest pose: right elbow at 0, as seen
+    fights = SafeguardedPrior(ElbowBentModality(rig, "right"), ImageEvidence(image), min_factor=0.25)
+    unseen = SafeguardedPrior(ElbowBentModality(rig, "left"), ImageEvidence(image), min_factor=0.25)
+    for g in (fights, unseen):
+        g.update_correspondences(pose_with(rig))
+    assert fights.factor.item() == 0.25 and fights.fight.item() > 1e6
+    assert unseen.factor.item() == 1.0 and unseen.fight.item() == 0.0
 
 
 def test_factory_builds_every_kind(rig):

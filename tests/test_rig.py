@@ -59,8 +59,9 @@ def test_used_clips_within_limits(rig64):
         assert inside.all(), f"{clip}: outside the joint limits: {bad}"
 
 
-def _pybullet_link_positions(frames, link_names, rows):
-    """pybullet's own FK: the URDF link frame origins (getLinkState[4]) for the given frames, z-up."""
+@pytest.fixture(scope="module")
+def pybullet_humanoid():
+    """DeepMimic's humanoid in one pybullet session for the module: (pybullet, client, body, joint index by name)."""
     pb = pytest.importorskip("pybullet")
     import pybullet_data
     cid = pb.connect(pb.DIRECT)
@@ -70,29 +71,36 @@ def _pybullet_link_positions(frames, link_names, rows):
                         flags=pb.URDF_MAINTAIN_LINK_ORDER)
         index = {pb.getJointInfo(h, j, physicsClientId=cid)[12].decode(): j
                  for j in range(pb.getNumJoints(h, physicsClientId=cid))}
-        out = []
-        for t in rows:
-            f = frames[t]
-            # as DeepMimic's humanoid_stable_pd applies a frame (quaternions stored w-first)
-            pb.resetBasePositionAndOrientation(h, f[1:4], [f[5], f[6], f[7], f[4]], physicsClientId=cid)
-            for joint, col, kind in _LAYOUT:
-                q = [f[col + 1], f[col + 2], f[col + 3], f[col]] if kind == "q" else [f[col]]
-                pb.resetJointStateMultiDof(h, index[joint], q, physicsClientId=cid)
-            out.append([pb.getLinkState(h, index[n], computeForwardKinematics=True, physicsClientId=cid)[4]
-                        for n in link_names])
-        return np.asarray(out) @ C_YUP_TO_ZUP.T
+        yield pb, cid, h, index
     finally:
         pb.disconnect(cid)
 
 
+def _pybullet_link_positions(humanoid, frames, link_names):
+    """pybullet's own FK: the URDF link frame origins (getLinkStates [4]) for every frame (T, 44), z-up (T, L, 3).
+    Per frame one reset of the base, one of all joints and one FK query for all links."""
+    pb, cid, h, index = humanoid
+    joints = [index[joint] for joint, _, _ in _LAYOUT]
+    links = [index[n] for n in link_names]
+    out = np.empty((len(frames), len(links), 3))
+    for t, f in enumerate(frames):
+        # as DeepMimic's humanoid_stable_pd applies a frame (quaternions stored w-first)
+        pb.resetBasePositionAndOrientation(h, f[1:4], [f[5], f[6], f[7], f[4]], physicsClientId=cid)
+        q = [[f[col + 1], f[col + 2], f[col + 3], f[col]] if kind == "q" else [f[col]] for _, col, kind in _LAYOUT]
+        pb.resetJointStatesMultiDof(h, joints, q, physicsClientId=cid)
+        out[t] = [s[4] for s in pb.getLinkStates(h, links, computeForwardKinematics=True, physicsClientId=cid)]
+    return out @ C_YUP_TO_ZUP.T
+
+
 @pytest.mark.parametrize("clip", list_clips())
-def test_fk_matches_pybullet(rig64, clip):
+def test_fk_matches_pybullet(rig64, pybullet_humanoid, clip):
+    """Every frame of every shipped clip: our batched FK (one call for the whole clip) against pybullet's."""
     frames, _ = read_frames(resolve_clip(clip))
-    rows = np.linspace(0, len(frames) - 1, 4).round().astype(int)
-    want = _pybullet_link_positions(frames, BODY_LINKS, rows)
-    pose = frames_to_pose(frames[rows])
-    got = rig64.link_transforms(pose)[:, rig64.link_index(BODY_LINKS), :3, 3].numpy()
-    assert np.abs(got - want).max() < 1e-5
+    want = _pybullet_link_positions(pybullet_humanoid, frames, BODY_LINKS)
+    got = rig64.link_transforms(frames_to_pose(frames))[:, rig64.link_index(BODY_LINKS), :3, 3].numpy()
+    assert got.shape == want.shape == (len(frames), len(BODY_LINKS), 3)
+    err = np.abs(got - want).max(axis=(1, 2))
+    assert err.max() < 1e-5, f"{clip}: frame {int(err.argmax())} off by {err.max():.2e} m"
 
 
 def test_points_batch_shapes(rig):

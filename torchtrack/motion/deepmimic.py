@@ -86,7 +86,11 @@ def read_frames(path: str | Path) -> tuple[np.ndarray, str]:
         bad = int(np.argwhere(arr[:-1, 0] <= 0)[0, 0])
         raise InputError(src, f"Frames[{bad}][0]", "frame duration dt must be positive")
     # several shipped clips store quaternions up to ~40 % off unit length (kick, roll, backflip); they are
-    # normalised here (as pybullet does) and only near-zero ones are rejected
+    # normalised here and only near-zero ones are rejected. pybullet does not normalise the base quaternion:
+    # resetBasePositionAndOrientation keeps a non-unit one and its forward kinematics then scales and shears the
+    # whole body instead of rotating it (only the spherical joints' quaternions, resetJointStateMultiDof, give the
+    # same link positions unnormalised). A quaternion stands for the rotation of its direction, so normalising
+    # all of them here is right; tests/test_rig.py compares our FK with pybullet's on these normalised frames.
     quat_cols = [4] + [c for _, c, kind in _LAYOUT if kind == "q"]
     norms = np.linalg.norm(np.stack([arr[:, c:c + 4] for c in quat_cols], 1), axis=-1)  # (T, 9)
     if (norms < 0.1).any():

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
+from importlib.resources import files
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +32,7 @@ from torchtrack.retrieval.templates import MotionTemplate, learn_class_template
 from torchtrack.retrieval.threads import intra_op_threads, single_threaded
 
 CLASS_NAMES = ("walk2StepsL", "walk2StepsR", "jog2StepsL", "jog2StepsR", "walk2jogL", "walk2jogR")
-DEFAULT_PATH = Path(__file__).resolve().parents[2] / "assets" / "templates.json"
+DEFAULT_PATH = Path(str(files("torchtrack") / "assets" / "templates.json"))  # package data (assets/ links here)
 FORMAT = "torchtrack-motion-templates/1"
 
 

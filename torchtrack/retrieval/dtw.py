@@ -116,11 +116,14 @@ class RawHit:
 
 def select_hits(delta: torch.Tensor, starts: torch.Tensor, tau: float,
                 classes: torch.Tensor | None = None) -> list[RawHit]:
-    """Hit selection of §5 (the toolbox's essential local minima), exactly:
+    """Hit selection of retrieval.md §5 (the toolbox's essential local minima), exactly:
 
     repeat while min Δ <= τ: e = argmin Δ; s = start of the best path ending at e; L = e-s+1; if s lies in the
     start zone of an earlier hit record nothing, else record (s, e, class, cost) and mark the start zone
-    [s-⌈0.1L⌉, s+⌈0.5L⌉]; in both cases set Δ = ∞ on [e-⌈0.5L⌉, e+⌈0.1L⌉].
+    [s-⌈0.1L⌉, s+⌈0.5L⌉); in both cases set Δ = ∞ on [e-⌈0.5L⌉, e+⌈0.1L⌉] (closed).
+
+    The start zone is half-open (retrieval.md §5): the next two-step unit of the other foot starts half a unit
+    later, exactly on the zone's upper end s+⌈0.5L⌉, and a closed zone dropped it.
 
     Args:
         delta: (L,) Δ (e.g. Δ^min); starts: (L,) long start column of the path ending at each j;
@@ -140,7 +143,7 @@ def select_hits(delta: torch.Tensor, starts: torch.Tensor, tau: float,
         length = e - s + 1
         if not in_start_zone[s]:
             hits.append(RawHit(s, e, int(cl[e]), float(delta[e])))
-            in_start_zone[max(0, s - math.ceil(0.1 * length)): s + math.ceil(0.5 * length) + 1] = True
+            in_start_zone[max(0, s - math.ceil(0.1 * length)): s + math.ceil(0.5 * length)] = True   # [a, b)
         d[max(0, e - math.ceil(0.5 * length)): e + math.ceil(0.1 * length) + 1] = math.inf
     return hits
 

@@ -14,10 +14,9 @@ from dataclasses import dataclass, field
 import torch
 
 from torchtrack.retrieval.dtw import global_dtw_batched
+from torchtrack.retrieval.mtcost import STAR, compute_mt_cost
 from torchtrack.retrieval.threads import single_threaded
 from torchtrack.retrieval.features import FEATURE_NAMES, MIRROR_PERMUTATION, feature_number, mirror_feature_rows
-
-STAR = 0.5  # the value that stores '*' in a quantized template
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -240,7 +239,7 @@ def mirror_class_name(name: str) -> str:
 def learn_pose_table(quantized: torch.Tensor, units: list[torch.Tensor], unit_poses: list[torch.Tensor]
                      ) -> torch.Tensor:
     """The MT's pose table (ours): every training unit k (features (f, m_k), poses (m_k, P)) is aligned to the
-    quantized MT (f, n) by global DTW on §5's local cost (``classify.compute_mt_cost`` with unit column weights);
+    quantized MT (f, n) by global DTW on §5's local cost (``mtcost.compute_mt_cost`` with unit column weights);
     template column i takes the mean pose of the unit columns matched to it, and the table is the element-wise
     median over the units, (n, P).
 
@@ -252,8 +251,6 @@ def learn_pose_table(quantized: torch.Tensor, units: list[torch.Tensor], unit_po
     bad = [k for k, (u, p) in enumerate(zip(units, unit_poses)) if p.dim() != 2 or p.shape[0] != u.shape[1]]
     if bad:
         raise ValueError(f"learn_pose_table: units {bad} have poses of another length than their features")
-    from torchtrack.retrieval.classify import compute_mt_cost     # classify imports this module
-
     n = quantized.shape[1]
     lengths = torch.tensor([u.shape[1] for u in units])
     padded = torch.zeros(len(units), quantized.shape[0], int(lengths.max()), dtype=torch.float64)

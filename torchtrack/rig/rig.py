@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 import math
 import xml.etree.ElementTree as ET
+from importlib.resources import files
 from pathlib import Path
 
 import torch
@@ -22,7 +23,7 @@ import pytorch_kinematics as pk
 from torchtrack.core import InputError, check_shape, read_json_object
 from torchtrack.rig.mesh import RigMesh, build_mesh
 
-ASSETS = Path(__file__).resolve().parents[2] / "assets"
+ASSETS = Path(str(files("torchtrack") / "assets"))  # package data; the top-level assets/ links here
 DEFAULT_URDF = ASSETS / "humanoid.urdf"
 
 SPHERICAL = ("chest", "neck", "right_hip", "right_ankle", "right_shoulder", "left_hip", "left_ankle",
