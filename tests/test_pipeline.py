@@ -10,6 +10,7 @@ import torch
 
 from torchtrack.core import apply_overrides, load_config
 from torchtrack.pipeline import run_pipeline
+from torchtrack.tracking.confidence import frame_confidence
 from torchtrack.synth.generate import synthesize
 
 W, H = 200, 150
@@ -67,6 +68,11 @@ def test_iteration_outputs(runs):
         assert len(r["per_frame_mm"]) == 150 and r["max_mm"] >= r["mean_mm"] > 0
     t = metrics["timing"]["iterations"][1]
     assert {"classify_ms", "allocate_ms", "track_s", "hits", "priors"} <= set(t)
+    for k, c in enumerate(metrics["confidence"]):        # per-frame confidence from the recorded agreement
+        z = np.load(run / f"iter{k}" / "agreement.npz")
+        assert c["iteration"] == k and z["agreement"].shape == z["pixels"].shape == (150, len(z["link_names"]))
+        np.testing.assert_allclose(c["per_frame"], frame_confidence(z["agreement"], z["pixels"]), atol=1e-4)
+        assert c["per_frame"][0] == 1.0 and 0 <= c["min"] <= c["mean"] <= 1
     final = json.loads((run / "final" / "classification.json").read_text())   # of iteration 1's poses
     assert final["n_frames"] == 150 and final["hits"] == metrics["final_hits"]
 

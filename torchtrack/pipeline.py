@@ -41,6 +41,7 @@ from tqdm import tqdm
 from torchtrack.core import atomic_save_npz
 from torchtrack.priors import active_specs, allocate_priors, save_priors
 from torchtrack.report.metrics import per_frame_error_mm
+from torchtrack.tracking.confidence import ConfidenceConfig, confidence_at, summarize_confidence
 from torchtrack.retrieval.classify import (Classification, classify_features, combine_classifications,
                                            select_by_coverage)
 from torchtrack.retrieval.features import compute_features_from_poses
@@ -67,6 +68,9 @@ class PassResult:
     lm_iterations: list[int] = field(default_factory=list)
     prior_count: Optional[np.ndarray] = None
     taken: list[float] = field(default_factory=list)
+    agreement: Optional[np.ndarray] = None
+    agreement_pixels: Optional[np.ndarray] = None
+    link_names: list[str] = field(default_factory=list)
 
 
 def prior_modalities(specs, frame: int, rig, tracker: Tracker, prior_cfg: dict, fps: float) -> list:
@@ -116,7 +120,7 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
     tracker = Tracker(rig, dataset.cameras, tcfg, rcfg, ccfg)
     own = list(tracker.modalities)                # region (+ the tracker's temporal / neutral terms if configured)
     T = dataset.n_frames
-    poses, errors, counts = [], [], np.zeros(T, dtype=np.int64)
+    poses, errors, counts, agree, pixels = [], [], np.zeros(T, dtype=np.int64), [], []
     result = PassResult(pose=torch.empty(0), markers=torch.empty(0), error_mm=None)
     bar = tqdm(total=T, desc=desc, unit="frame", disable=not progress)
     drawer = None
@@ -129,6 +133,8 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
             if t == 0:
                 pose = tracker.start(dataset.init_pose[None], images)
                 info = None
+                agree.append(tracker.agreement0[0].numpy())
+                pixels.append(tracker.pixels0[0].numpy())
             else:
                 mods = prior_modalities(specs, t, rig, tracker, prior_cfg, dataset.fps) if specs else []
                 counts[t] = len(mods)
@@ -145,6 +151,8 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                     result.taken.append(info.timing.get("candidate_taken", 0.0))
                 result.ms.append(info.ms)
                 result.lm_iterations.append(int(info.lm_iterations[0]))
+                agree.append(info.agreement[0].numpy())
+                pixels.append(info.pixels[0].numpy())
             poses.append(pose[0].double())
             post = {}
             if gt_markers is not None:
@@ -152,7 +160,8 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                 errors.append(err)
                 post = {"err_mm": f"{err:.0f}", "mean_mm": f"{np.mean(errors):.1f}"}
             if board is not None and info is not None:
-                board.frame(t, info, errors[-1] if errors else None)
+                board.frame(t, info, errors[-1] if errors else None,
+                            confidence=float(confidence_at(agree[-1], agree[0], pixels[0])))
             if drawer is not None and board.wants_image(t):
                 board.overlay(t, drawer.draw(t, pose[0].double().numpy()))
             bar.set_postfix(post, refresh=False)
@@ -165,6 +174,8 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
     result.markers = rig.markers(result.pose.float()).double()
     result.error_mm = np.asarray(errors) if errors else None
     result.prior_count = counts
+    result.agreement, result.agreement_pixels = np.stack(agree), np.stack(pixels)
+    result.link_names = list(tracker.region.link_names)
     return result
 
 
@@ -335,6 +346,9 @@ def save_pass(it_dir: Path, rig, res: PassResult, fps: float, world_from_interna
                     fps=np.float64(fps), frames=frames, world_from_internal=Q, **extra)
     atomic_save_npz(it_dir / "markers.npz", markers=res.markers.numpy() @ Q.T,
                     marker_names=np.array(rig.marker_names), frames=frames)
+    if res.agreement is not None:
+        atomic_save_npz(it_dir / "agreement.npz", agreement=res.agreement, pixels=res.agreement_pixels,
+                        link_names=np.array(res.link_names), frames=frames)
 
 
 def load_pass(it_dir: Path, rig, gt_markers: Optional[torch.Tensor] = None, stop: Optional[int] = None
@@ -359,8 +373,13 @@ def load_pass(it_dir: Path, rig, gt_markers: Optional[torch.Tensor] = None, stop
         kept = None if kept is None else kept[:stop]
     markers = rig.markers(pose.float()).double()
     err = None if gt_markers is None else per_frame_error_mm(markers, gt_markers)
-    return PassResult(pose=pose, markers=markers, error_mm=err, prior_count=count,
-                      taken=[] if kept is None else kept[1:].tolist())
+    res = PassResult(pose=pose, markers=markers, error_mm=err, prior_count=count,
+                     taken=[] if kept is None else kept[1:].tolist())
+    if (Path(it_dir) / "agreement.npz").is_file():
+        with np.load(Path(it_dir) / "agreement.npz") as z:
+            res.agreement, res.agreement_pixels = z["agreement"][:stop], z["pixels"][:stop]
+            res.link_names = [str(n) for n in z["link_names"]]
+    return res
 
 
 # configs/priors.toml keys added after runs that may still be reused, each off when negative (as those runs tracked)
@@ -375,6 +394,7 @@ def tracker_config_key(track_cfg: dict) -> dict:
     import copy
 
     c = copy.deepcopy(track_cfg)
+    c.pop("confidence", None)             # reporting only: does not change what is tracked
     tracker = c.get("tracker", {})
     for first, *rest in TRACKER_OFF_WHEN_ZERO:
         if not tracker.get(first, 0):
@@ -490,6 +510,10 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
         configs = config_from_dict(track_cfg)
     except (ValueError, TypeError) as e:
         raise InputError("configs/track.toml", None, str(e)) from None
+    try:
+        conf_cfg = ConfidenceConfig(**track_cfg.get("confidence", {}))
+    except TypeError as e:
+        raise InputError("configs/track.toml", "confidence", str(e)) from None
     torch.set_num_threads(threads)
     out = Path(out)
     ds, rig = open_input(dataset_dir, recording_cfg)
@@ -568,6 +592,11 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                 timing["earlier_pose_kept_frames"] = int(round(sum(res.taken)))
             timing["lm_iterations_per_frame"] = float(np.mean(res.lm_iterations)) if res.lm_iterations else None
             save_pass(it_dir, rig, res, ds.fps, getattr(ds, "world_from_internal", None))
+            if res.agreement is not None:
+                conf = {"iteration": k, **summarize_confidence(res.agreement, res.agreement_pixels, res.link_names,
+                                                                conf_cfg)}
+                doc.setdefault("confidence", []).append(conf)
+                _warn_lost(k, conf, first, stop)
             if res.error_mm is not None:
                 row = {"iteration": k, **summarize(res.error_mm[first:stop]), "frames": [first, stop],
                        "by_segment": error_by_segment(res.error_mm[first:stop], labels[first:stop])}
@@ -599,6 +628,17 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     finally:
         ds.close()
     return doc
+
+
+def _warn_lost(k: int, conf: dict, first: int, stop: int) -> None:
+    """Print a warning for each likely lost stretch of iteration ``k`` (``tracking/confidence.py``)."""
+    lost = [x for x in conf["lost"] if x["frames"][1] >= first and x["frames"][0] < stop]
+    if not lost:
+        return
+    spans = ", ".join(f"{a}-{b} ({', '.join(x['weakest_links'][:2])})" for x in lost[:6] for a, b in [x["frames"]])
+    more = f" and {len(lost) - 6} more" if len(lost) > 6 else ""
+    print(f"iteration {k}: warning: the track is likely lost in {conf['lost_frames']} frames "
+          f"({100 * conf['lost_share']:.0f} %, confidence < {conf['threshold']}): frames {spans}{more}")
 
 
 def _loop_options(prior_cfg: dict) -> tuple[bool, bool, Optional[float], int, Optional[float]]:

@@ -173,6 +173,33 @@ def plot_errors(doc: dict, path: str | Path, labels: Optional[Sequence[str]] = N
     return atomic_write_bytes(path, _fig_bytes(fig))
 
 
+def plot_confidence(doc: dict, path: str | Path, labels: Optional[Sequence[str]] = None, title: str = "") -> Path:
+    """The per-frame tracking confidence of every iteration (``tracking/confidence.py``; needs no ground
+    truth), the warning threshold dotted and the likely lost stretches of the last iteration shaded."""
+    plt = _plt()
+    confs = doc.get("confidence", [])
+    if not confs:
+        raise ValueError("the run's metrics.json has no per-frame confidence (tracked before it was recorded)")
+    fig, ax = plt.subplots(figsize=(12, 3.4), dpi=110)
+    if labels is not None:
+        _shade_segments(ax, labels)
+    for c in confs:
+        y = np.asarray(c["per_frame"])
+        ax.plot(np.arange(y.size), y, lw=0.9,
+                label=f"{'initial' if c['iteration'] == 0 else 'iteration %d' % c['iteration']}: mean {c['mean']:.2f}, "
+                      f"{c['lost_frames']} frames likely lost")
+    for a, b in (x["frames"] for x in confs[-1]["lost"]):
+        ax.axvspan(a, b + 1, color="0.8", alpha=0.6, lw=0, zorder=0)
+    ax.axhline(confs[-1]["threshold"], color="0.3", ls=":", lw=0.8)
+    ax.set_ylim(0, 1.05)
+    ax.set_xlabel("frame")
+    ax.set_ylabel("confidence")
+    ax.legend(fontsize=8, loc="lower left")
+    ax.set_title(title or "tracking confidence per frame (share of the body explained as well as at frame 0)")
+    fig.tight_layout()
+    return atomic_write_bytes(path, _fig_bytes(fig))
+
+
 def _shade_segments(ax, labels: Sequence[str], first: int = 0) -> None:
     lab = list(labels)
     start = 0

@@ -1,7 +1,7 @@
 """TensorBoard scalars of a tracking run (``RUN/tb``), through ``torch.utils.tensorboard``.
 
 Tags: ``error/frame_mm`` (when ground truth is known), ``lm/cost``, ``lm/initial_cost``, ``lm/iterations``,
-``region/lines``, ``region/abs_mu_px``, ``time/frame_ms`` and per-stage ``time/<stage>``; the step is the frame.
+``region/lines``, ``region/abs_mu_px``, ``confidence/frame`` (``tracking/confidence.py``), ``time/frame_ms`` and per-stage ``time/<stage>``; the step is the frame.
 Every ``image_every`` frames also the image ``overlay/views``: all views side by side with the tracked mesh
 outline and skeleton drawn (``report.overlay``), so a long run can be watched while it runs.
 """
@@ -21,8 +21,9 @@ class TrackingBoard:
             from torch.utils.tensorboard import SummaryWriter
             self.writer = SummaryWriter(log_dir=str(log_dir))
 
-    def frame(self, t: int, info, error_mm: float | None = None, problem: int = 0) -> None:
-        """Log one tracked frame's ``FrameInfo`` (problem ``problem`` of the batch) and its error."""
+    def frame(self, t: int, info, error_mm: float | None = None, problem: int = 0,
+              confidence: float | None = None) -> None:
+        """Log one tracked frame's ``FrameInfo`` (problem ``problem`` of the batch), its error and confidence."""
         if self.writer is None:
             return
         w = self.writer
@@ -33,6 +34,8 @@ class TrackingBoard:
         w.add_scalar("lm/iterations", float(info.lm_iterations[problem]), t)
         w.add_scalar("region/lines", float(info.lines[problem]), t)
         w.add_scalar("region/abs_mu_px", float(info.abs_mu_px[problem]), t)
+        if confidence is not None:
+            w.add_scalar("confidence/frame", float(confidence), t)
         w.add_scalar("time/frame_ms", float(info.ms), t)
         for k, v in info.timing.items():
             w.add_scalar(f"time/{k}", float(v), t)

@@ -119,6 +119,9 @@ class FrameInfo:
         lines: (B,) correspondence lines in the last update; abs_mu_px: (B,) their mean |μ| (pixels).
         ms: wall-clock milliseconds of the step (all problems together).
         timing: dict stage → milliseconds (render+correspondences, solve, leg hypothesis, colour update).
+        agreement: (B, L) per body link, the mean posterior of its silhouette pixels in all views at the tracked
+            pose under the colour models before this frame's update (``RegionModality.link_agreement``), or None;
+            pixels: (B, L) their pixel counts. ``tracking/confidence.py`` turns them into a confidence.
     """
 
     lm_iterations: torch.Tensor
@@ -128,6 +131,8 @@ class FrameInfo:
     abs_mu_px: torch.Tensor
     ms: float
     timing: dict = field(default_factory=dict)
+    agreement: Optional[torch.Tensor] = None
+    pixels: Optional[torch.Tensor] = None
 
 
 def config_from_dict(cfg: dict) -> tuple[TrackerConfig, RegionConfig, ColourConfig]:
@@ -185,6 +190,8 @@ class Tracker:
                                     torch.full((P,), self.cfg.tikhonov_trans)).double()
         self.lower, self.upper = rig.lower.float(), rig.upper.float()
         self.history: list[torch.Tensor] = []
+        self.agreement0: Optional[torch.Tensor] = None
+        self.pixels0: Optional[torch.Tensor] = None
         self.frame = 0                      # frames tracked since ``start``
         self.switches = 0.0                 # problems (summed over frames) that took the uncrossed-legs hypothesis
 
@@ -197,10 +204,18 @@ class Tracker:
         pose0 = self.clamp(pose0.float())
         self.region.set_images(images)
         self.region.update_colours(pose0, reset=True)
+        self.agreement0, self.pixels0 = self.agreement(pose0)     # the reference of ``confidence.py``
         self.history = [pose0]
         self.frame = 0
         self.switches = 0.0
         return pose0
+
+    def agreement(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per body link the silhouette agreement (B, L) at ``pose`` (B, P) over all views, pixel-weighted, and its
+        pixel counts (B, L) (``RegionModality.link_agreement``)."""
+        a, n = self.region.link_agreement(pose)
+        count = n.sum(1)
+        return (a * n).sum(1) / count.clamp_min(1), count
 
     def leg_hypothesis(self, kind: str, pose: torch.Tensor) -> torch.Tensor:
         """The starting pose (B, P) of leg hypothesis ``kind`` (``TrackerConfig.leg_hypotheses``) from ``pose``."""
@@ -307,6 +322,9 @@ class Tracker:
                 taken |= took
             info.timing["candidate_ms"] = 1000 * (time.perf_counter() - tc)
             info.timing["candidate_taken"] = float(taken.float().mean())
+        ta = time.perf_counter()
+        info.agreement, info.pixels = self.agreement(pose)
+        info.timing["agreement_ms"] = 1000 * (time.perf_counter() - ta)
         t1 = time.perf_counter()
         self.region.update_colours(pose)
         info.timing["colour_ms"] = 1000 * (time.perf_counter() - t1)

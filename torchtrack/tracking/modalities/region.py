@@ -353,6 +353,31 @@ class RegionModality(Modality):
         pf = (hf / (hf + hb)).clamp(eps, 1 - eps).double()
         return torch.zeros(B, dtype=torch.float64).index_add_(0, b, torch.log(pf) - torch.log1p(-pf))
 
+    def link_agreement(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """How well each link's projected silhouette at ``pose`` (B, P) is explained by the colour models: the
+        mean over its pixels of p_f, its group's posterior against the background next to it (as in
+        ``image_score``). A limb that slid onto the background covers pixels of background colour and scores
+        low; a well-placed one scores near the frame-0 value. Returns the means (B, C, L) (0 where a link has no
+        pixel in a view) and the pixel counts (B, C, L) float; L = the body links (``self.link_names``)."""
+        tri, _, y0, x0, _ = self.render(pose)
+        B, C, L = pose.shape[0], len(self.cams), len(self.link_names)
+        bc, v, u = (tri >= 0).nonzero(as_tuple=True)
+        t = tri[bc, v, u]
+        b, c = bc // C, bc % C
+        cell = self.cells[b, c, v + y0[bc], u + x0[bc]]
+        inside = cell >= 0
+        b, c, t, cell = b[inside], c[inside], t[inside], cell[inside]
+        hist = self.colour.hist
+        link = self.face_link[t]
+        hf = hist[b, c, self.face_group[t], cell]
+        hb = hist[b, c, self.colour.bg_row(link), cell]
+        eps = self.cfg.posterior_clip
+        pf = (hf / (hf + hb).clamp_min(1e-30)).clamp(eps, 1 - eps)
+        key = (b * C + c) * L + link
+        total = torch.zeros(B * C * L).index_add_(0, key, pf.float())
+        count = torch.zeros(B * C * L).index_add_(0, key, torch.ones_like(pf, dtype=torch.float32))
+        return (total / count.clamp_min(1)).reshape(B, C, L), count.reshape(B, C, L)
+
     def update_colours(self, pose: torch.Tensor, reset: bool = False) -> None:
         """Re-estimate the colour models from the split at ``pose`` (B, P) in the current images (α = 1 with
         ``reset``, i.e. the initialisation at frame 0 from the given initial pose)."""

@@ -1,0 +1,95 @@
+"""Per-frame tracking confidence: the silhouette agreement of the region modality, the frame confidence built on
+it and the lost-track runs (tracking/confidence.py)."""
+
+import numpy as np
+import pytest
+import torch
+
+from torchtrack.tracking.colour import ColourConfig
+from torchtrack.tracking.confidence import (ConfidenceConfig, confidence_at, frame_confidence, low_runs,
+                                            relative_agreement, summarize_confidence, weakest_links)
+from torchtrack.tracking.modalities.region import RegionModality
+from torchtrack.tracking.tracker import Tracker
+
+from scenes import make_scene
+from test_region import small_region_config
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_scene()
+
+
+def test_frame_confidence_is_the_area_weighted_share_explained_as_at_frame_0():
+    a = np.array([[0.9, 0.8, 0.6], [0.9, 0.4, 0.6], [0.99, 0.8, 0.0]])
+    n = np.array([[100, 300, 600], [1, 1, 1], [5, 5, 5]], dtype=float)
+    c = frame_confidence(a, n)
+    # frame 1: link 1 at half its frame-0 agreement, weights 0.1, 0.3, 0.6 of frame 0's pixels
+    assert c[0] == pytest.approx(1.0)
+    assert c[1] == pytest.approx(0.1 + 0.3 * 0.5 + 0.6)
+    # frame 2: better than at frame 0 counts as 1, not more; link 2 lost
+    assert c[2] == pytest.approx(0.1 + 0.3)
+    assert confidence_at(a[1], a[0], n[0]) == pytest.approx(c[1])
+    np.testing.assert_allclose(relative_agreement(a, a[0])[1], [1.0, 0.5, 1.0])
+    with pytest.raises(ValueError):
+        frame_confidence(a, n[:, :2])
+
+
+def test_low_runs_are_maximal_and_at_least_min_frames_long():
+    c = np.array([1, 0.5, 0.5, 1, 0.2, 0.2, 0.2, 0.9, 0.1, 0.1, 0.1, 0.1])
+    assert low_runs(c, 0.8, 3) == [(4, 6), (8, 11)]
+    assert low_runs(c, 0.8, 2) == [(1, 2), (4, 6), (8, 11)]
+    assert low_runs(c, 0.05, 1) == []
+
+
+def test_summary_names_the_weakest_links_of_a_lost_stretch():
+    T, L = 20, 4
+    a = np.full((T, L), 0.9)
+    n = np.full((T, L), 50.0)
+    a[10:15, 2] = 0.1                    # link 2 leaves the person for five frames
+    s = summarize_confidence(a, n, ["a", "b", "c", "d"], ConfidenceConfig(threshold=0.9, min_frames=3))
+    assert s["lost"] == [{"frames": [10, 14], "min_confidence": pytest.approx(0.75 + 0.25 / 9),
+                          "weakest_links": ["c", "a", "b"]}]
+    assert s["lost_frames"] == 5 and s["lost_share"] == pytest.approx(0.25)
+    assert weakest_links(a, ["a", "b", "c", "d"], np.arange(10, 15), k=1) == ["c"]
+    assert len(s["per_frame"]) == T and s["min"] < s["mean"] < 1
+
+
+def test_agreement_drops_where_a_limb_leaves_the_person(scene):
+    rig, cams, renderer, bg, pose, img = scene
+    mod = RegionModality(rig, cams, small_region_config(), ColourConfig(bg_band_px=12), renderer=renderer)
+    mod.set_images(img[None])
+    mod.update_colours(pose[None], reset=True)
+    a0, n0 = mod.link_agreement(pose[None])
+    assert a0.shape == n0.shape == (1, len(cams), len(mod.link_names))
+    seen = n0[0] > 0
+    assert seen.sum(0).min() >= 1, "every link seen in some view"
+    assert float(a0[0][seen].min()) > 0.5, "at the true pose every link is explained by its colours"
+    # swing the right arm far off (onto the background) and move nothing else
+    moved = pose.clone()
+    names = list(rig.param_names)
+    moved[names.index("right_shoulder_x")] = 1.4
+    moved[names.index("right_shoulder_y")] = 1.2
+    a1, n1 = mod.link_agreement(moved[None])
+    arm = [mod.link_names.index(n) for n in mod.link_names if n.startswith("right_") and
+           any(k in n for k in ("elbow", "wrist"))]
+    still = [i for i, n in enumerate(mod.link_names) if n.startswith("left_") or "hip" in n or "knee" in n]
+
+    def mean(a, n, ix):
+        return float((a[0][:, ix] * n[0][:, ix]).sum() / n[0][:, ix].sum())
+
+    assert mean(a1, n1, arm) < 0.75 * mean(a0, n0, arm), "the moved forearm covers background"
+    assert mean(a1, n1, still) == pytest.approx(mean(a0, n0, still), rel=0.1), "the other limbs are unchanged"
+
+
+def test_tracker_records_agreement_per_frame(scene):
+    rig, cams, renderer, bg, pose, img = scene
+    tr = Tracker(rig, cams, region=small_region_config(), colour=ColourConfig(bg_band_px=12), renderer=renderer)
+    tr.cfg.correspondence_iters, tr.cfg.update_iters = 1, 1
+    tr.start(pose[None], img[None])
+    _, info = tr.step(img[None])
+    L = len(tr.region.link_names)
+    assert info.agreement.shape == info.pixels.shape == tr.agreement0.shape == (1, L)
+    c = confidence_at(info.agreement[0].numpy(), tr.agreement0[0].numpy(), tr.pixels0[0].numpy())
+    assert c > 0.9, "the same images at (nearly) the same pose: as confident as at frame 0"
+    torch.testing.assert_close(info.pixels.sum(), tr.pixels0.sum(), rtol=0.05, atol=0)
