@@ -40,7 +40,7 @@ def main() -> int:
     summary = {"data": args.data, "initial": args.initial, "frames": args.frames, "variants": {}}
     for name in args.variants.split(","):
         run = out / name
-        cmd = ["track", args.data, "--out", str(run), "--iterations", "1", "--initial", args.initial,
+        cmd = ["track", args.data, "--out", str(run), "--overwrite", "--iterations", "1", "--initial", args.initial,
                "--no-progress", "--no-tb"]
         if args.frames:
             cmd += ["--frames", f"0:{args.frames}"]

@@ -36,10 +36,10 @@ def main() -> int:
     steps = [
         ["synth", "--out", str(data), "--segments", args.segments, "--seed", str(args.seed), "--overwrite"],
         ["sheet", str(data), "--out", str(out / "contact_sheet.png")],
-        ["track", str(data), "--out", str(run), "--iterations", str(args.iterations)],
+        ["track", str(data), "--out", str(run), "--iterations", str(args.iterations), "--overwrite"],
         ["report", str(run)],
         ["init", str(recording)],
-        ["track", str(recording), "--out", str(rec_run)],
+        ["track", str(recording), "--out", str(rec_run), "--overwrite"],
         ["sheet", str(recording), "--run", str(rec_run)],
     ]
     for step in steps:

@@ -91,7 +91,7 @@ def main() -> int:
             summary["seeds"][str(seed)] = {"error": f"synth failed (exit {rc}); see its message above"}
             atomic_write_json(out / "seeds.json", summary)
             continue
-        rc = cli(["track", str(data), "--out", str(run), "--iterations", str(args.iterations), "--no-progress",
+        rc = cli(["track", str(data), "--out", str(run), "--overwrite", "--iterations", str(args.iterations), "--no-progress",
                   "--threads", str(args.threads), *extra])
         entry = summarize_run(run, data) if rc == 0 else {"error": f"track failed (exit {rc})"}
         done += rc == 0

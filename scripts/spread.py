@@ -4,9 +4,9 @@
         [--jitter-deg 0.01] [--jitter-mm 0.1] [--seed 0] [--start 0] [--set KEY=VALUE ...]
 
 The frame-by-frame tracker is extremely sensitive to its input: the same S4-synth sequence re-synthesised with
-float rounding differences (ground-truth poses equal to 5e-8) gave an initial step of 39.1 mm instead of 52.2
-(session 9). One run per configuration therefore cannot resolve a few mm, nor a ratio of iteration 3 to the
-initial step to better than its spread. This script measures that spread. Sample 0 tracks DATA as it is; sample
+float rounding differences (ground-truth poses equal to 5e-8) gave a clearly different initial-step error. One
+run per configuration therefore cannot resolve a few mm, nor a ratio of iteration 3 to the initial step to
+better than its spread. This script measures that spread. Sample 0 tracks DATA as it is; sample
 i ≥ 1 tracks a copy of DATA (every file linked, nothing copied, except ``init_pose.json``) whose first-frame
 pose has every parameter moved by a uniform random amount of at most ``--jitter-deg`` (angles) or
 ``--jitter-mm`` (root translation): 0.01° and 0.1 mm by default, far below anything that tracking, a marker
@@ -139,7 +139,7 @@ def main(argv=None) -> int:
         rng = np.random.default_rng([args.seed, i])
         src = data if i == 0 else perturbed_copy(data, out / f"data_{i}", rng, np.radians(args.jitter_deg),
                                                  args.jitter_mm / 1000.0)
-        cmd = [exe, "track", str(src), "--out", str(out / f"run_{i}"), "--iterations", str(args.iterations),
+        cmd = [exe, "track", str(src), "--out", str(out / f"run_{i}"), "--overwrite", "--iterations", str(args.iterations),
                "--threads", str(args.threads), "--no-progress", "--no-tb",
                *[x for kv in args.set for x in ("--set", kv)]]
         jobs.append((i, cmd))

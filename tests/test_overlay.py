@@ -267,20 +267,25 @@ def test_a_failed_write_leaves_no_file(scene, tmp_path):
 
 def test_report_of_a_run_without_ground_truth(scene, tmp_path):
     """``torchtrack report`` on a run whose data set has no ground truth prints no error table and writes what it
-    can: Fig. 9 of the first and last iteration and the tracked mesh drawn over every view (the overlay sheet,
-    equal to ``overlay_sheet``'s drawing)."""
+    can: Fig. 9 of the first and last iteration, the confidence curve and the tracked mesh drawn over every view
+    (the overlay sheet, equal to ``overlay_sheet``'s drawing)."""
     from torchtrack.commands import report as report_cmd
 
     run = save_run(tmp_path / "run", scene["ds_dir"], {0: scene["shifted"], 1: scene["poses"]},
                    list(scene["rig"].param_names))
+    conf = [{"iteration": k, "per_frame": [1.0, 0.9, 0.5, 0.4, 0.45], "mean": 0.65, "min": 0.4, "threshold": 0.8,
+             "min_frames": 3, "lost": [{"frames": [2, 4], "min_confidence": 0.4, "weakest_links": ["root"]}],
+             "lost_frames": 3, "lost_share": 0.6} for k in (0, 1)]
     (run / "metrics.json").write_text(json.dumps({"dataset": str(scene["ds_dir"]), "iterations": [],
-                                                  "timing": {"iterations": [{"iteration": 0}, {"iteration": 1}]}}))
+                                                  "timing": {"iterations": [{"iteration": 0}, {"iteration": 1}]},
+                                                  "confidence": conf}))
     p = argparse.ArgumentParser()
     report_cmd.add_arguments(p)
     assert report_cmd.run(p.parse_args([str(run), "--no-tb", "--frames", "0,4"])) == 0
     out = run / "report"
     assert (out / "fig9_iter0.png").is_file() and (out / "fig9_iter1.png").is_file()
     assert not (out / "fig11_error_per_frame.png").exists()               # no ground truth: no error curve
+    assert Image.open(out / "confidence_per_frame.png").size[0] > 500        # but the confidence curve
     sheet = np.asarray(Image.open(out / "overlay_sheet_iter1.png").convert("RGB"))
     ref = overlay_sheet(scene["ds"], scene["rig"], scene["poses"], [0, 4], tmp_path / "ref.png")
     assert np.array_equal(sheet, np.asarray(Image.open(ref).convert("RGB")))

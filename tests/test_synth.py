@@ -8,7 +8,8 @@ import torch
 
 from torchtrack.core import InputError, apply_overrides, load_config
 from torchtrack.rig import Rig
-from torchtrack.synth.generate import synthesize
+from torchtrack.synth import generate
+from torchtrack.synth.generate import plan_scene, prepare_scene, room_draws, synthesize
 from torchtrack.synth.sequence import build_s4_motion, parse_segments
 
 SEGMENTS = "walk:40,walk2jog:20,jog:40,balance:260"
@@ -121,7 +122,14 @@ def test_dataset_files(small_dataset):
     assert set(init) >= {"param_names", "pose"} and np.asarray(init["pose"]).ndim == 1  # frame 0 only
     d = scene["difficulty"]
     assert all(0.3 <= v <= 0.6 for v in d["bhattacharyya_rgb16"].values())
-    assert json.loads((out / "scene.json").read_text())["seed"] == scene["seed"]
+    written = json.loads((out / "scene.json").read_text())
+    assert written["seed"] == scene["seed"] and written["plan"] == scene["plan"]
+    # seed 0 meets the ranges with its own room and the configured cameras: the plan keeps both
+    plan = scene["plan"]
+    assert plan["room_draw"] == 0 and plan["focal_px"] == plan["focal_px_config"] == 262.5
+    assert plan["layout"].startswith("benchmark cameras, other segments") and not plan["enforced"]
+    assert all(0.31 <= v <= 0.59 for v in plan["predicted"]["bhattacharyya_rgb16"].values())
+    assert 0.41 <= plan["predicted"]["height_span_median"] <= 0.69
 
 
 def test_model_mismatch(small_dataset):
@@ -151,20 +159,65 @@ def test_deterministic_and_seeded(small_dataset, tmp_path):
     assert not np.array_equal(np.load(other / "groundtruth.npz")["markers"], a["markers"])
 
 
-def test_noise_variant_and_failure_leaves_nothing(tmp_path):
-    # 8 frames only: the size/overlap ranges (checked at full length) are not this test's subject
-    cfg = small_cfg(**{"segments": "'walk:4,jog:4'", "checks.height_span": "[0.0, 1.0]",
-                       "checks.bhattacharyya": "[0.0, 1.0]"})
+def test_noise_variant_and_other_layouts_warn(tmp_path):
+    # 8 frames, 2 cameras: not the benchmark's layout, so the seed's own room and the configured focal length,
+    # and a figure outside its range is a warning in scene.json, not a refusal
+    cfg = small_cfg(**{"segments": "'walk:4,jog:4'", "cameras.count": "2"})
     noisy = tmp_path / "noisy"
     synthesize(noisy, apply_overrides(cfg, ["noise.sigma=40.0"]), progress=False)
     clean = tmp_path / "clean"
-    synthesize(clean, cfg, progress=False)
+    scene = synthesize(clean, apply_overrides(cfg, ["checks.bhattacharyya=[0.95, 1.0]"]), progress=False)
     from PIL import Image
     a = np.asarray(Image.open(noisy / "images/C1/000002.png")).astype(float)
     b = np.asarray(Image.open(clean / "images/C1/000002.png")).astype(float)
     assert 25 < (a - b).std() < 45  # sigma 40, reduced by clipping at 0 and 255
-    # an impossible difficulty range fails at the end and leaves no folder behind
+    assert scene["plan"]["predicted"] is None and not scene["plan"]["enforced"]
+    assert any("colour overlap" in w for w in scene["warnings"])
+    assert json.loads((clean / "scene.json").read_text())["warnings"] == scene["warnings"]
+
+
+def test_benchmark_layout_refused_before_rendering(tmp_path, monkeypatch):
+    """The benchmark's layout (4 cameras, the full sequence) meets its ranges by construction: a range no room
+    can meet is refused by the plan, before any frame is rendered or written, and leaves nothing behind."""
+    def no_frames(*args, **kwargs):
+        raise AssertionError("a frame was written")
+    monkeypatch.setattr(generate, "write_frame_png", no_frames)
+    cfg = small_cfg(**{"segments": f"'{generate.BENCHMARK_SEGMENTS}'", "checks.measure_every": "40",
+                       "checks.bhattacharyya": "[0.95, 1.0]", "checks.room_draws": "2"})
+    assert generate.is_benchmark_layout(cfg)
     bad = tmp_path / "bad"
-    with pytest.raises(InputError, match="colour overlap"):
-        synthesize(bad, apply_overrides(cfg, ["checks.bhattacharyya=[0.95, 1.0]"]), progress=False)
-    assert not bad.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".bad")]
+    with pytest.raises(InputError, match="colour overlap.*before rendering"):
+        synthesize(bad, cfg, progress=False)
+    assert not list(tmp_path.iterdir())
+
+
+def test_room_redrawn_deterministically():
+    """A seed whose own room misses the colour-overlap range (90417: 0.12-0.24 measured before the plan existed)
+    gets the first of its seeded candidate rooms that meets it; the candidates are a function of the seed."""
+    assert room_draws(7, 3) == room_draws(7, 3) and room_draws(7, 3)[0] == 7 and len(set(room_draws(7, 3))) == 3
+    cfg = small_cfg(**{"seed": "90417", "segments": "'walk:2'", "checks.measure_every": "40"})
+    sc = prepare_scene(cfg)   # plans on the seed's benchmark sequence; renders nothing of the data set
+    plan = sc.plan
+    assert plan["room_draw"] > 0 and plan["room_seed"] == room_draws(plan["candidates"][0]["room_seed"], 64)[
+        plan["room_draw"]] == sc.room_seed
+    assert any(not 0.31 <= x <= 0.59 for x in plan["candidates"][0]["bhattacharyya_rgb16"])
+    assert all(0.31 <= x <= 0.59 for x in plan["predicted"]["bhattacharyya_rgb16"].values())
+
+
+def test_plan_predicts_the_measured_figures(tmp_path):
+    """The pre-render prediction agrees with the post-render measurement: colour overlap (subject-only pass and
+    a strided room), subject height (projected vertices) and self-occlusion, on a tiny render of 20 frames."""
+    cfg = small_cfg(**{"segments": "'walk:10,jog:10'", "checks.measure_every": "2", "cameras.count": "3",
+                       "cameras.width": "328", "cameras.height": "245", "cameras.focal_px": "525.0"})
+    scene = synthesize(tmp_path / "d", cfg, progress=False)   # 3 cameras: the seed's own room, unplanned
+    sc = prepare_scene(cfg)
+    cams, room, plan, _ = plan_scene(apply_overrides(cfg, ["checks.room_draws=1", "checks.height_span=[0.0, 1.0]"]),
+                                     sc.subject, sc.cameras, sc.room_seed, sc.renderer,
+                                     sc.motion.pose.to(torch.float32), enforce=False)
+    assert room == sc.room_seed and cams is sc.cameras
+    pred, meas = plan["predicted"], scene["difficulty"]
+    for name, v in meas["bhattacharyya_rgb16"].items():
+        assert abs(pred["bhattacharyya_rgb16"][name] - v) < 0.01, (name, pred["bhattacharyya_rgb16"][name], v)
+    assert abs(pred["height_span_median"] - meas["height_span_median"]) < 0.01
+    assert abs(pred["selfocclusion_max_over_cameras_min_over_frames"]
+               - meas["selfocclusion_max_over_cameras_min_over_frames"]) < 1e-6

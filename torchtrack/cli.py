@@ -25,8 +25,14 @@ SUBCOMMANDS = {
 }
 
 
+DESCRIPTION = ("Markerless multi-view human motion capture stabilised by retrieved motion priors (Baak et al., "
+               "ICCV 2009, in PyTorch): synthesize the S4-synth benchmark, track a data set or a recording, score, "
+               "classify, report and export the result.")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="torchtrack", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="torchtrack", description=DESCRIPTION,
+                                     epilog="`torchtrack COMMAND --help` describes each command.")
     parser.add_argument("--version", action="store_true", help="print the version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, help_text in SUBCOMMANDS.items():

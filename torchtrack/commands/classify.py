@@ -34,13 +34,46 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-figures", action="store_true", help="skip the PNGs")
 
 
+EXPECTED = ("expected a ground truth (groundtruth.npz of a data set, or the data-set folder) or a tracking run's "
+            "poses (RUN/iter<k>/poses.npz from `torchtrack track`)")
+
+
+def read_input(path, param_names: tuple) -> dict:
+    """``read_pose_file`` of INPUT, with an InputError saying what ``classify`` takes where INPUT is of another kind
+    (a run folder, a folder without either file, a markers.npz, any file that is not such an .npz)."""
+    import zipfile
+
+    from torchtrack.core import InputError
+    from torchtrack.retrieval.io import read_pose_file
+
+    p = Path(path)
+    if p.is_dir():
+        if not any((p / n).is_file() for n in ("groundtruth.npz", "poses.npz")):
+            iters = sorted(int(q.name[4:]) for q in p.glob("iter*")
+                           if q.name[4:].isdigit() and (q / "poses.npz").is_file())
+            if iters:
+                raise InputError(str(p), None, f"a tracking run folder: give one of its iterations' poses, e.g. "
+                                               f"{p / f'iter{iters[-1]}' / 'poses.npz'} (the last)")
+            raise InputError(str(p), None, f"holds no groundtruth.npz or poses.npz: {EXPECTED}")
+    elif p.is_file() and not zipfile.is_zipfile(p):
+        raise InputError(str(p), None, f"not an .npz file: {EXPECTED}")
+    try:
+        return read_pose_file(p, param_names)
+    except InputError as e:
+        if e.problem == "missing field" or e.problem.startswith("not a readable .npz"):
+            markers = e.field == "pose" and p.name == "markers.npz"
+            hint = " (a markers file: its poses.npz is beside it)" if markers else ""
+            raise InputError(e.source, e.field, f"{e.problem}{hint}: {EXPECTED}") from None
+        raise
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
 
     from torchtrack.core import InputError
     from torchtrack.pipeline import TrackedMatching, classify_poses, tracked_matching
     from torchtrack.retrieval.database import load_database
-    from torchtrack.retrieval.io import plot_fig4, plot_fig9, read_pose_file, write_classification
+    from torchtrack.retrieval.io import plot_fig4, plot_fig9, write_classification
     from torchtrack.retrieval.priors import transfer_all_priors
     from torchtrack.rig import Rig
 
@@ -58,9 +91,9 @@ def run(args: argparse.Namespace) -> int:
     if any(o.resolve() == source for o in outputs):
         raise InputError("--out", args.out, f"would overwrite the input {args.input}")
     matching = tracked_matching(cfg) if args.tracked else TrackedMatching()
-    db = load_database(tpath)
     rig = Rig.load(dtype=torch.float64)
-    data = read_pose_file(args.input, tuple(rig.param_names))
+    data = read_input(args.input, tuple(rig.param_names))
+    db = load_database(tpath)
     t0 = time.perf_counter()
     result = classify_poses(rig, data["pose"], data["fps"], db, tau, matching)
     dt = time.perf_counter() - t0

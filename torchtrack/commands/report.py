@@ -1,8 +1,9 @@
 """Print the paper's Table 1 for one run (or two: without and with noise, side by side) and write the figures:
 the per-frame error of each iteration (Fig. 11), Δ^min with the hits for the first and the last iteration's
-poses (Fig. 9) with the priors allocated from them, and pose overlays on the images (Figs. 10, 12); the figures
-are also logged as TensorBoard images under RUN/tb/report. A run without ground truth (a user's recording) gets
-what can be shown without it: Fig. 9, the priors' timelines and the tracked mesh drawn over every view."""
+poses (Fig. 9) with the priors allocated from them, the tracking confidence per frame of every iteration, and pose
+overlays on the images (Figs. 10, 12); the figures are also logged as TensorBoard images under RUN/tb/report. A
+run without ground truth (a user's recording) gets what can be shown without it: Fig. 9, the priors' timelines,
+the confidence and the tracked mesh drawn over every view."""
 
 from __future__ import annotations
 
@@ -38,8 +39,9 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from torchtrack.core import InputError, atomic_write_json
-    from torchtrack.report.table import (format_coverage, format_prior_effect, hit_coverage, load_metrics, plot_errors,
-                                         plot_priors, prior_effect, run_iterations, table1)
+    from torchtrack.report.table import (format_coverage, format_prior_effect, hit_coverage, load_metrics,
+                                         plot_confidence, plot_errors, plot_priors, prior_effect, run_iterations,
+                                         table1)
 
     if len(args.runs) > 2:
         raise InputError("RUN", " ".join(args.runs), "give one or two runs")
@@ -47,12 +49,28 @@ def run(args: argparse.Namespace) -> int:
     names = args.names.split(",") if args.names else [Path(r).name for r in args.runs]
     if len(names) != len(docs):
         raise InputError("--names", args.names, f"expected {len(docs)} names")
+    if args.tau is not None and not 0 < args.tau < float("inf"):
+        raise InputError("--tau", str(args.tau), "must be a positive number")
+    if args.frames is not None:          # before any figure: every frame must be one that each run tracked
+        try:
+            wanted = [int(f) for f in args.frames.split(",")]
+        except ValueError:
+            raise InputError("--frames", args.frames, "expected comma-separated frame numbers") from None
+        for run_dir, doc in zip(args.runs, docs):
+            tracked = _tracked_frames(run_dir, doc)
+            bad = [f for f in wanted if not 0 <= f < tracked]
+            if bad:
+                raise InputError("--frames", args.frames, f"frames {bad} outside 0..{tracked - 1} (the {tracked} "
+                                                          f"frames {run_dir} tracked)")
     scored = [(n, d) for n, d in zip(names, docs) if d["iterations"]]
     if scored:
         print(table1(scored))
     for n, d in zip(names, docs):
         if not d["iterations"]:
             print(f"{n}: no ground truth, so no error rows")
+        for c in d.get("confidence", []):
+            print(f"{n}: iteration {c['iteration']}: confidence mean {c['mean']:.2f}, min {c['min']:.2f}; "
+                  f"{c['lost_frames']} frames likely lost ({100 * c['lost_share']:.0f} %)")
     truths = [_groundtruth(doc) for doc in docs]
     for run_dir, doc, name, gt in zip(args.runs, docs, names, truths):
         out = Path(args.out) / name if args.out else Path(run_dir) / "report"
@@ -88,6 +106,9 @@ def run(args: argparse.Namespace) -> int:
         if doc["iterations"]:
             written.append(plot_errors(doc, out / "fig11_error_per_frame.png", labels,
                                        title=f"{name}: error per frame"))
+        if doc.get("confidence"):
+            written.append(plot_confidence(doc, out / "confidence_per_frame.png", labels,
+                                           title=f"{name}: tracking confidence per frame"))
         its = run_iterations(doc)
         run_retrieval = doc.get("config", {}).get("retrieval", {})
         tau = args.tau or run_retrieval.get("classify", {}).get("tau", 0.07)
@@ -134,6 +155,25 @@ def run(args: argparse.Namespace) -> int:
             _log_images(run_dir / "tb" / "report", written)
             print(f"  logged {len(written)} figures to TensorBoard: {run_dir / 'tb' / 'report'}")
     return 0
+
+
+def _tracked_frames(run_dir, doc: dict) -> int:
+    """How many frames a run tracked (its last iteration's poses.npz), for checking --frames; an InputError where
+    the run has no finished iteration."""
+    import numpy as np
+
+    from torchtrack.core import InputError
+    from torchtrack.report.table import run_iterations
+
+    its = run_iterations(doc)
+    if not its:
+        raise InputError(str(Path(run_dir) / "metrics.json"), "iterations", "none finished: nothing to report")
+    path = Path(run_dir) / f"iter{its[-1]}" / "poses.npz"
+    try:
+        with np.load(path) as z:
+            return int(z["pose"].shape[0])
+    except (OSError, KeyError, ValueError) as e:
+        raise InputError(str(path), "pose", f"not readable ({e}): the run's poses") from None
 
 
 def _log_images(tb_dir: Path, pngs: list) -> None:

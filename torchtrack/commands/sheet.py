@@ -25,26 +25,29 @@ def run(args: argparse.Namespace) -> int:
     from torchtrack.pipeline import open_input
     from torchtrack.report.sheet import contact_sheet, mesh_outlines, pick_frames
 
-    if not args.scale > 0:
-        raise InputError("--scale", str(args.scale), "must be > 0")
+    if not args.scale > 0 or args.scale != args.scale or args.scale == float("inf"):
+        raise InputError("--scale", str(args.scale), "must be a positive number (the images' scale in the sheet)")
+    if args.per_segment < 1:
+        raise InputError("--per-segment", str(args.per_segment), "must be at least 1")
+    frames = None
+    if args.frames is not None:
+        try:
+            frames = [int(f) for f in args.frames.split(",")]
+        except ValueError:
+            raise InputError("--frames", args.frames, "expected comma-separated frame numbers") from None
     ds, rig = open_input(args.dataset, log=lambda *a: None)
     with ds:
         gt_markers, names, labels = None, list(rig.marker_names), None
         if (Path(args.dataset) / GROUNDTRUTH_FILE).is_file():
             gt = load_groundtruth(args.dataset)
             gt_markers, names, labels = gt["markers"], list(gt["marker_names"]), gt["labels"]
-        if args.frames:
-            try:
-                frames = [int(f) for f in args.frames.split(",")]
-            except ValueError:
-                raise InputError("--frames", args.frames, "expected comma-separated frame numbers") from None
-        elif labels is not None:
-            frames = pick_frames(labels, args.per_segment)
-        else:
-            frames = [int(round(k * (ds.n_frames - 1) / 4)) for k in range(5)]
+        if frames is None:
+            frames = (pick_frames(labels, args.per_segment) if labels is not None
+                      else [int(round(k * (ds.n_frames - 1) / 4)) for k in range(5)])
         bad = [f for f in frames if not 0 <= f < ds.n_frames]
         if bad:
-            raise InputError("--frames", args.frames, f"frames {bad} outside 0..{ds.n_frames - 1}")
+            raise InputError("--frames", args.frames, f"frames {bad} outside 0..{ds.n_frames - 1} (the data set's "
+                                                      f"{ds.n_frames} frames)")
         overlay, outlines = None, None
         out = Path(args.out) if args.out else Path(args.dataset) / "contact_sheet.png"
         if args.run is not None:

@@ -44,11 +44,23 @@ def run(args: argparse.Namespace) -> int:
             print(f"{t.name:12s} {t.n_columns:3d} columns (weight {float(t.weights.sum()):.1f}), "
                   f"{t.info.get('n_training', '?')} units, {table}; priors: {pri}")
         return 0
+    from torchtrack.core import InputError
+
+    if args.units is not None and args.units < 1:
+        raise InputError("--units", str(args.units), "must be at least 1 (training units per class)")
+    if args.seed is not None and args.seed < 0:
+        raise InputError("--seed", str(args.seed), "must be 0 or more")
     cfg = apply_overrides(load_config(args.config, "retrieval.toml"), args.set)
     if args.seed is not None:
         cfg["database"]["seed"] = args.seed
     if args.units is not None:
         cfg["database"]["units_per_class"] = args.units
+    for key, least in (("units_per_class", 1), ("seed", 0), ("units_per_clip", 1), ("max_clips_per_kind", 1)):
+        v = cfg["database"].get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < least:
+            given = any(item.split("=", 1)[0].strip() == f"database.{key}" for item in args.set)
+            raise InputError("--set" if given else (args.config or "configs/retrieval.toml"), f"database.{key}",
+                             f"expected an integer >= {least}, got {v!r}")
     t0 = time.perf_counter()
     db = build_database(database_config(cfg), log=lambda m: print("  " + m))
     path = db.save(args.out)

@@ -6,7 +6,9 @@ the ground truth for tracking — and writes per iteration k RUN/iter<k>/poses.n
 fps, frames), RUN/iter<k>/markers.npz (markers (T, 15, 3) metres, marker_names, frames), for k ≥ 1 the
 classification and priors.json, and, when DIR has groundtruth.npz, RUN/metrics.json with the HumanEva error
 (mean / std / max mm and the per-frame curve) of each iteration and the timing of each stage. Every file is
-written atomically after its pass, so a crash or Ctrl-C leaves the earlier outputs of RUN intact.
+written atomically after its pass, so a crash or Ctrl-C leaves the earlier outputs of RUN intact. A RUN that
+already holds a run is refused unless ``--overwrite``, which replaces the whole old run (never a mix of old and new
+iterations); RUN may not be DIR itself, nor the ``--initial`` run.
 TensorBoard scalars go to RUN/tb/iter<k> (per frame) and RUN/tb/summary (per iteration)."""
 
 from __future__ import annotations
@@ -18,7 +20,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dataset", metavar="DIR",
                    help="data-set folder (cameras.json, images/, init_pose.json) or recording folder "
                         "(calibration/, videos/ or images/, pose/ keypoints of the first frames)")
-    p.add_argument("--out", required=True, metavar="RUN", help="run folder (created; outputs are replaced)")
+    p.add_argument("--out", required=True, metavar="RUN",
+                   help="run folder (created; one that already holds a run is refused unless --overwrite)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the run RUN holds (its iterations, metrics.json, final/, export/, tb/, report/, "
+                        "overlay/): set aside while the new run runs, deleted after it (put back if the new run "
+                        "fails before finishing its first pass)")
     p.add_argument("--iterations", type=int, default=0,
                    help="prior-stabilised iterations after the initial step: classify -> allocate priors -> "
                         "re-track (Baak et al. 2009, Sects. 3-4); writes RUN/iter<k>/ for each")
@@ -70,6 +77,132 @@ def parse_frames(spec: str | None, n_frames: int) -> tuple[int, int]:
     return a, b
 
 
+# what a tracking run folder holds (``run_pipeline``, ``torchtrack export``, and what ``report``, ``overlay`` and
+# ``sheet --run`` write into it): replaced as a whole by ``--overwrite``, so that no old iteration stays beside new ones
+RUN_FOLDERS = ("final", "export", "tb", "report", "overlay")
+# the folders of a data set or a recording that a run folder must not be or lie in
+DATA_FOLDERS = ("images", "videos", "calibration", "pose")
+SET_ASIDE = ".replaced-run"            # RUN/.replaced-run/: the old run while the --overwrite run runs
+
+
+def run_entries(run) -> list:
+    """The files and folders of a tracking run in the folder ``run`` (``RUN_FOLDERS``, iter<k>/, metrics.json,
+    sheet_iter<k>.png), sorted; [] for a missing or empty folder or one holding other things only."""
+    from pathlib import Path
+
+    run = Path(run)
+    if not run.is_dir():
+        return []
+    out = []
+    for p in run.iterdir():
+        n = p.name
+        if (n == "metrics.json" or n in RUN_FOLDERS or (n.startswith("iter") and n[4:].isdigit())
+                or (n.startswith("sheet_iter") and n.endswith(".png"))):
+            out.append(p)
+    return sorted(out)
+
+
+def check_output(out, dataset, initial, overwrite: bool) -> list:
+    """Refuse, before any work, a run folder that cannot take this run: not a folder, the data set itself or inside
+    its images/videos/calibration/pose, the ``--initial`` run, or one holding a run without ``overwrite``.
+    Returns the entries of the run it holds (``run_entries``), to replace."""
+    from pathlib import Path
+
+    from torchtrack.core import InputError
+
+    out, data = Path(out), Path(dataset)
+    if out.exists() and not out.is_dir():
+        raise InputError("--out", str(out), "exists and is not a folder")
+    o, d = out.resolve(), data.resolve()
+    if o == d:
+        raise InputError("--out", str(out), f"is the data set folder {dataset} itself: give a run folder of its own")
+    if o.is_relative_to(d) and o.relative_to(d).parts[0] in DATA_FOLDERS:
+        raise InputError("--out", str(out), f"lies inside the data set's {o.relative_to(d).parts[0]}/ folder: give a "
+                                            "run folder outside it")
+    if initial is not None:
+        if Path(initial).resolve() == o:
+            raise InputError("--initial", str(initial), "is the --out folder: the run would replace the initial step "
+                                                        "it reuses (give another --out)")
+        if not (Path(initial) / "iter0" / "poses.npz").is_file():
+            raise InputError("--initial", str(initial), "not a tracking run: no iter0/poses.npz")
+    entries = run_entries(out)
+    if entries and not overwrite:
+        names = ", ".join(p.name + ("/" if p.is_dir() else "") for p in entries[:5]) + (", ..." * (len(entries) > 5))
+        raise InputError("--out", str(out), f"already holds a tracking run ({names}): give --overwrite to replace it, "
+                                            "or another folder")
+    for flag, path in (("DIR", dataset), ("--initial", initial)):
+        if path is not None and any(Path(path).resolve().is_relative_to(e.resolve()) for e in entries):
+            raise InputError(flag, str(path), f"lies in the run of {out} that --overwrite would replace")
+    return entries
+
+
+def _set_aside(out, entries):
+    """Move ``entries`` (the old run of ``out``) into out/.replaced-run/; returns that folder."""
+    import os
+    import shutil
+
+    aside = out / SET_ASIDE
+    shutil.rmtree(aside, ignore_errors=True)
+    aside.mkdir(parents=True)
+    for p in entries:
+        os.replace(p, aside / p.name)
+    return aside
+
+
+def _after_failure(out, aside) -> None:
+    """The new run failed: where it finished no pass (no metrics.json) the old run comes back, else the new one's
+    finished passes stay (as after any crash) and the old run goes."""
+    import os
+    import shutil
+
+    if not (out / "metrics.json").is_file():
+        for p in run_entries(out):
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+        for p in aside.iterdir():
+            os.replace(p, out / p.name)
+    shutil.rmtree(aside, ignore_errors=True)
+
+
+def shortest_template(templates=None):
+    """(name, columns at 30 Hz) of the shortest motion template of a database JSON (None: the default one), as
+    the classification matches it (columns expanded by their weights); None where the file cannot be read (the
+    loop's ``load_database`` then says why). Reads only the weights, without building the templates."""
+    import json
+    from pathlib import Path
+
+    from torchtrack.retrieval import database
+
+    path = templates or getattr(database, "DEFAULT_PATH", None)      # what load_database(None) reads
+    if path is None:
+        return None
+    try:
+        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+        lengths = {t["name"]: sum(max(1, int(abs(float(w)) + 0.5)) for w in t["weights"]) for t in doc["templates"]}
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return min(lengths.items(), key=lambda kv: kv[1]) if lengths else None
+
+
+def short_sequence_warning(n_frames: int, fps: float, templates=None):
+    """The one-line warning for a sequence of ``n_frames`` at ``fps`` shorter than the shortest motion template
+    (at 30 Hz, as the classification sub-samples it), or None."""
+    from torchtrack.retrieval.features import subsample_indices
+
+    shortest = shortest_template(templates)
+    if shortest is None:
+        return None
+    name, columns = shortest
+    n30 = len(subsample_indices(n_frames, fps))
+    if n30 >= columns:
+        return None
+    return (f"warning: the {n_frames} tracked frames ({n_frames / fps:.2f} s) are shorter than the shortest motion "
+            f"template ({name}, {columns / 30.0:.2f} s): no template fits in them, so no prior can fire in the "
+            f"--iterations")
+
+
 def run(args: argparse.Namespace) -> int:
     """``torchtrack track``: the initial step and ``--iterations`` prior-stabilised iterations, all through
     ``torchtrack.pipeline.run_pipeline``. ``--set`` keys are routed by their first part: ``track.``,
@@ -90,6 +223,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--threads", str(args.threads), "must be at least 1")
     if args.initial is not None and args.iterations == 0:
         raise InputError("--initial", args.initial, "only with --iterations 1 or more (it replaces iteration 0)")
+    old_run = check_output(args.out, args.dataset, args.initial, args.overwrite)
     sets = {"track": [], "retrieval": [], "priors": [], "recording": []}
     for item in args.set:
         head, _, rest = item.partition(".")
@@ -114,14 +248,30 @@ def run(args: argparse.Namespace) -> int:
             initialise(args.dataset, recording_cfg, track_cfg=track_cfg)
         with open_source(args.dataset, recording_cfg["recording"].get("up_axis", "z"),
                          recording_cfg["recording"].get("fps") or None, log=lambda *a: None) as src:
-            frames = parse_frames(args.frames, src.n_frames)
+            frames, fps = parse_frames(args.frames, src.n_frames), src.fps
     else:
         with load_dataset(args.dataset) as ds:      # only its frame count, to check --frames before tracking
-            frames = parse_frames(args.frames, ds.n_frames)
-    run_pipeline(args.dataset, args.out, iterations=args.iterations, track_cfg=track_cfg,
-                 retrieval_cfg=retrieval_cfg, prior_cfg=prior_cfg, frames=frames, progress=not args.no_progress,
-                 tensorboard=not args.no_tb, threads=args.threads, templates=args.templates, initial=args.initial,
-                 initial_upto=args.initial_upto, recording_cfg=recording_cfg, tb_image_every=args.tb_image_every)
+            frames, fps = parse_frames(args.frames, ds.n_frames), ds.fps
+    if args.iterations > 0:
+        warning = short_sequence_warning(frames[1], fps, args.templates)
+        if warning:
+            print(warning)
+    aside = _set_aside(Path(args.out), old_run) if old_run else None
+    try:
+        run_pipeline(args.dataset, args.out, iterations=args.iterations, track_cfg=track_cfg,
+                     retrieval_cfg=retrieval_cfg, prior_cfg=prior_cfg, frames=frames, progress=not args.no_progress,
+                     tensorboard=not args.no_tb, threads=args.threads, templates=args.templates,
+                     initial=args.initial, initial_upto=args.initial_upto, recording_cfg=recording_cfg,
+                     tb_image_every=args.tb_image_every)
+    except BaseException:
+        if aside is not None:
+            _after_failure(Path(args.out), aside)
+        raise
+    if aside is not None:
+        import shutil
+
+        shutil.rmtree(aside, ignore_errors=True)
+        print(f"replaced the earlier run in {args.out} (--overwrite)")
     if not args.no_export:
         from torchtrack.export import FORMATS, export_run
 

@@ -39,15 +39,18 @@ def _region_colours(noise_fields: list, palette: np.ndarray, choice: np.ndarray,
 
 
 def make_room_background(camera, palette: np.ndarray, weights: np.ndarray, octaves: int, room: tuple[float, float],
-                         rng: np.random.Generator) -> np.ndarray:
+                         rng: np.random.Generator, stride: int = 1) -> np.ndarray:
     """The empty capture room seen by ``camera``: a tiled, textured floor (z = 0) and textured walls of a box
     room (half-sizes ``room`` in x and y), ray-cast per pixel, (H, W, 3) uint8.
 
     Colours come from ``palette`` (chosen with probability ``weights``); the same seeded room is seen
     consistently by every camera when they share ``rng`` state at the call (pass a fresh generator per scene).
+    ``stride`` > 1 ray-casts only every stride-th pixel in each direction (the same room, the same pixel values
+    at those pixels; an (ceil(H / stride), ceil(W / stride), 3) image): a cheap sample of the room's colours.
     """
-    H, W = camera.height, camera.width
-    uv = camera.pixel_grid(dtype=torch.float64).reshape(-1, 2)
+    grid = camera.pixel_grid(dtype=torch.float64)[::stride, ::stride]
+    H, W = grid.shape[:2]
+    uv = grid.reshape(-1, 2)
     origin, d = camera.pixel_rays(uv)
     o, d = origin.numpy(), d.numpy()
     hx, hy = room

@@ -45,3 +45,33 @@ def self_occlusion(uv: torch.Tensor, depth: torch.Tensor, normals: torch.Tensor,
     zb = zbuf[torch.arange(C)[:, None], v.clamp(0, H - 1), u.clamp(0, W - 1)]
     hidden = cand & (depth > zb + tol)
     return hidden.sum(-1).float() / cand.sum(-1).clamp_min(1).float()
+
+
+def weighted_rgb_histogram(pixels: torch.Tensor, weights: torch.Tensor, bins: int = 16) -> torch.Tensor:
+    """Joint RGB histogram (bins³,) of uint8 pixels (N, 3), each counted with its weight (N,)."""
+    q = (pixels.long() * bins) // 256
+    idx = (q[:, 0] * bins + q[:, 1]) * bins + q[:, 2]
+    return torch.bincount(idx, weights=weights.double(), minlength=bins**3)
+
+
+def projected_height_spans(vertices: torch.Tensor, cameras) -> torch.Tensor:
+    """Subject height as a fraction of image height, (F, C), from projecting the surface vertices (F, V, 3) into
+    each camera: the vertical extent of the projections, clipped to the image (0 where nothing is in view).
+
+    The prediction of ``height_span`` without rendering: the silhouette's top and bottom rows are the extreme
+    projected vertices (within a pixel at 656×490).
+    """
+    out = torch.zeros(vertices.shape[0], len(cameras), dtype=torch.float64)
+    X = vertices.float()
+    for ci, cam in enumerate(cameras):
+        uv, depth = cam.project(X)
+        W, H = cam.width, cam.height
+        ok = (depth > 0) & (uv[..., 0] >= -0.5) & (uv[..., 0] <= W - 0.5) & (uv[..., 1] >= -0.5) \
+            & (uv[..., 1] <= H - 0.5)
+        v = uv[..., 1]
+        top = torch.where(ok, v, torch.full_like(v, float("inf"))).min(-1).values
+        bot = torch.where(ok, v, torch.full_like(v, float("-inf"))).max(-1).values
+        seen = ok.any(-1)
+        span = (bot.clamp(-0.5, H - 0.5) - top.clamp(-0.5, H - 0.5)) / H
+        out[:, ci] = torch.where(seen, span, torch.zeros_like(span))
+    return out
