@@ -6,8 +6,8 @@ problems (4 views, 656×490), each B in a fresh subprocess so that its peak RSS 
 Without --dataset the scene is the rig mesh rendered over textured backgrounds walking 2 cm per frame with
 swinging legs (the same kind of scene as tests/test_tracker.py, at full resolution). With --dataset the first
 frames of that data set are tracked (its init pose; B copies of the sequence). The first two tracked frames
-are warm-up and not timed. Memory is the subprocess's peak RSS (tracemalloc is not used: it slowed the tracked
-frames by 20-25 %, measured with and without it on the same scene).
+are warm-up and not timed. Memory is the subprocess's peak RSS (tracemalloc is not used: it slows the tracked
+frames down).
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ import torch
 from torchtrack.core import InputError
 from torchtrack.priors import (
     KINDS, PriorSpec, active_specs, allocate_priors, corresponding_frames, dumps_priors, frame_coverage,
-    interpolate_rows, load_priors, save_priors,
+    load_priors, save_priors,
 )
 from torchtrack.retrieval.classify import classify_features
 from torchtrack.retrieval.database import load_database
@@ -104,48 +104,11 @@ def test_pose_priors_come_from_the_lowest_cost_hit_of_the_class(jog, db):
             assert err < 6.0 and shifted > 3 * err, (err, shifted)
 
 
-def test_consensus_pose_priors_are_the_median_of_the_other_repetitions(jog, db):
-    """[allocation] pose_reference = "consensus": in a class of >= 3 hits every hit (the lowest-cost one too) is
-    a target, of the median of the other hits at the MT-corresponding frames; one badly tracked repetition
-    (its angles off by 0.5 rad) passes nothing on, where with the paper's rule, as the reference, it passes on
-    everything."""
+def test_pose_reference_is_validated(jog, db):
     pose, cls = jog
-    cfg = {"allocation": {"pose_reference": "consensus"}}
-    members = by_class(cls)["jog2StepsR"]
-    assert len(members) >= 4
-    angles = pose[:, 6:].numpy()
-    specs = [s for s in allocate_priors(cls, db, FPS, pose, cfg) if s.kind == "pose"]
-    # both feet's units are hits (retrieval.md §5's half-open start zone); every hit of each class is a target
-    assert sorted(s.target_hit.index for s in specs) == sorted(k for m in by_class(cls).values() for k in m)
-    specs = [s for s in specs if s.target_hit.class_name == "jog2StepsR"]
-    assert sorted(s.target_hit.index for s in specs) == sorted(members)
-    for s in specs:
-        h = cls.hits[s.target_hit.index]
-        others = [k for k in members if k != s.target_hit.index]
-        assert s.details["consensus_of"] == sorted(others, key=lambda k: (cls.hits[k].cost, cls.hits[k].start))
-        t = np.arange(h.start, h.end + 1.0)
-        want = np.median([interpolate_rows(angles, corresponding_frames(h, cls.hits[k], t)) for k in others], 0)
-        np.testing.assert_allclose(s.targets, want, atol=1e-12)
-        assert s.source.index == s.details["consensus_of"][0] and s.confidence == 1.0
-    ref = min(members, key=lambda k: (cls.hits[k].cost, cls.hits[k].start))
-    bad = pose.clone()
-    r = cls.hits[ref]
-    bad[r.start: r.end + 1, 6:] += 0.5                     # the reference repetition tracked badly
-    paper = [s for s in allocate_priors(cls, db, FPS, bad, PAPER) if s.kind == "pose" and s.source.index == ref]
-    cons = {s.target_hit.index: s for s in allocate_priors(cls, db, FPS, bad, cfg) if s.kind == "pose"}
-    clean = {s.target_hit.index: s for s in specs}
-    assert paper and all(np.abs(s.targets - angles[s.start: s.end + 1]).mean() > 0.4 for s in paper)
-    for k in members:
-        if k != ref:
-            assert np.abs(cons[k].targets - clean[k].targets).max() < np.radians(5.0)
-    # two hits of a class keep the paper's rule
-    two = type(cls)(cls.class_names, cls.deltas, cls.starts, cls.delta_min, cls.delta_arg,
-                    [cls.hits[members[0]], cls.hits[members[-1]]], cls.labels, cls.tau, cls.fps, cls.frames30)
-    a = [s.to_dict() for s in allocate_priors(two, db, FPS, pose, cfg) if s.kind == "pose"]
-    b = [s.to_dict() for s in allocate_priors(two, db, FPS, pose, PAPER) if s.kind == "pose"]
-    assert a == b and len(a) == 1
-    with pytest.raises(ValueError, match="pose_reference"):
-        allocate_priors(cls, db, FPS, pose, {"allocation": {"pose_reference": "mean"}})
+    for bad in ("mean", "consensus"):
+        with pytest.raises(ValueError, match="pose_reference"):
+            allocate_priors(cls, db, FPS, pose, {"allocation": {"pose_reference": bad}})
 
 
 def test_database_pose_priors_are_the_mt_pose_table_along_each_hit(jog, db):

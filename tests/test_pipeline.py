@@ -194,8 +194,6 @@ def test_specs_signature_is_exact():
     assert specs_signature([foot], earlier, True) != specs_signature([foot], earlier)
     assert specs_signature([foot], earlier, True, 0.1) != specs_signature([foot], earlier, True)
     assert specs_signature([pose, foot]) != specs_signature([foot, pose])
-    assert specs_signature([foot], None, False, None, 0.1) != specs_signature([foot])     # how hypotheses are chosen
-    assert specs_signature([], None, False, None, 0.1) == specs_signature(None)          # ... acts only with priors
 
 
 def test_keep_better_earlier_keeps_the_earlier_pose_only_where_no_prior_acts(tiny):
@@ -270,11 +268,6 @@ def test_loop_options_are_validated(tiny, runs, tmp_path):
         run_pipeline(root / "data", tmp_path / "bad", iterations=1, track_cfg=track,
                      retrieval_cfg=load_config(None, "retrieval.toml"),
                      prior_cfg=apply_overrides(load_config(None, "priors.toml"), ['loop.image_margin="big"']),
-                     progress=False, tensorboard=False, initial=a)
-    with pytest.raises(ValueError, match="hypothesis_margin"):
-        run_pipeline(root / "data", tmp_path / "bad", iterations=1, track_cfg=track,
-                     retrieval_cfg=load_config(None, "retrieval.toml"),
-                     prior_cfg=apply_overrides(load_config(None, "priors.toml"), ["loop.hypothesis_margin=nan"]),
                      progress=False, tensorboard=False, initial=a)
     assert not (tmp_path / "bad").exists()
     for bad in ("loop.earlier_passes=0", "loop.earlier_passes=1.5"):
@@ -359,10 +352,10 @@ def test_tracked_hybrid_is_validated_and_recorded(tiny, runs, tmp_path):
     assert tracked_hybrid_overlap({"classify": {"tracked_hybrid": True}}) == 0.5
     assert tracked_hybrid_overlap({"classify": {"tracked_hybrid": True, "hybrid_max_overlap": 0}}) == 0.0
     assert tracked_hybrid_overlap({"classify": {"tracked_hybrid": False, "hybrid_max_overlap": 7}}) is None
-    for bad, key in (("classify.tracked_hybrid=1", "tracked_hybrid"),
-                     ("classify.hybrid_max_overlap=1.5", "hybrid_max_overlap")):
-        cfg = apply_overrides(load_config(None, "retrieval.toml"), [bad, "classify.tracked_hybrid=true"]
-                              if key == "hybrid_max_overlap" else [bad])
+    for bad, key in (({"tracked_hybrid": 1}, "tracked_hybrid"),
+                     ({"hybrid_max_overlap": 1.5, "tracked_hybrid": True}, "hybrid_max_overlap")):
+        cfg = load_config(None, "retrieval.toml")      # values --set would refuse, as a config file may hold them
+        cfg["classify"].update(bad)
         with pytest.raises(ValueError, match=key):
             run_pipeline(root / "data", tmp_path / "bad", iterations=1, track_cfg=track, retrieval_cfg=cfg,
                          prior_cfg=load_config(None, "priors.toml"), progress=False, tensorboard=False, initial=a)
@@ -404,9 +397,10 @@ def test_coverage_selection_is_validated_recorded_and_applied(tiny, runs, tmp_pa
     assert tracked_matching({"classify": {"tracked_full_min_coverage": -1}}).full_min_coverage is None
     recorded = json.loads((a / "iter1/classification.json").read_text())
     assert recorded["full_min_coverage"] == tracked_matching(load_config(None, "retrieval.toml")).full_min_coverage
-    for bad in (["classify.tracked_full_min_coverage=1.5"], ["classify.tracked_full_min_coverage=true"],
-                ["classify.tracked_full_min_coverage=0.5", "classify.tracked_hybrid=true"]):
-        cfg = apply_overrides(load_config(None, "retrieval.toml"), bad)
+    for bad in ({"tracked_full_min_coverage": 1.5}, {"tracked_full_min_coverage": True},
+                {"tracked_full_min_coverage": 0.5, "tracked_hybrid": True}):
+        cfg = load_config(None, "retrieval.toml")
+        cfg["classify"].update(bad)
         with pytest.raises(ValueError, match="tracked_full_min_coverage"):
             run_pipeline(root / "data", tmp_path / "bad", iterations=1, track_cfg=track, retrieval_cfg=cfg,
                          prior_cfg=load_config(None, "priors.toml"), progress=False, tensorboard=False, initial=a)
@@ -448,38 +442,22 @@ def test_oracle_floor_script(tiny, tmp_path):
     assert set(doc["oracle_solved"]["by_segment"]) <= {"walk", "balance"}
 
 
-def test_pass_config_keys_at_their_off_value_equal_a_config_without_them(tmp_path):
-    """A run from before ``[loop] hypothesis_margin`` / ``[modalities.foot_on_ground] contact_band`` existed
-    tracked as these keys do when off (negative), so its passes may be reused; on, they may not."""
+def test_pass_config_ignores_only_what_does_not_change_a_pass(tmp_path):
+    """check_same_pass_config: [confidence] of track.toml (reporting only) and [allocation] / [confidence] of
+    priors.toml (compared through the priors they allocate) may differ; a tracker or loop key may not."""
     from torchtrack.pipeline import check_same_pass_config
-    track = load_config(None, "track.toml")
-    priors = apply_overrides(load_config(None, "priors.toml"),
-                             ["modalities.foot_on_ground.contact_band=-1.0", "loop.hypothesis_margin=-1.0"])
-    old = json.loads(json.dumps(priors))
-    del old["loop"]["hypothesis_margin"], old["modalities"]["foot_on_ground"]["contact_band"]
+    track, priors = load_config(None, "track.toml"), load_config(None, "priors.toml")
     path = tmp_path / "metrics.json"
-    path.write_text(json.dumps({"config": {"track": track, "priors": old}, "timing": {"threads": 1}}))
+    path.write_text(json.dumps({"config": {"track": track, "priors": priors}, "timing": {"threads": 1}}))
     check_same_pass_config(path, track, priors, 3, threads=1)
-    for on in ("modalities.foot_on_ground.contact_band=0.0", "loop.hypothesis_margin=0.1"):
-        with pytest.raises(ValueError, match="config.priors"):
-            check_same_pass_config(path, track, apply_overrides(priors, [on]), 3, threads=1)
-
-
-def test_tracker_floor_keys_off_equal_a_config_without_them(tmp_path):
-    """A run from before the floor modality's [tracker] keys existed tracked as floor_weight = 0 does; with the
-    floor on, its passes may not be reused."""
-    from torchtrack.pipeline import check_same_pass_config
-    track = apply_overrides(load_config(None, "track.toml"), ["tracker.floor_weight=0.0"])
-    priors = load_config(None, "priors.toml")
-    old = json.loads(json.dumps(track))
-    for key in ("floor_weight", "floor_sigma", "floor_max_height", "floor_tolerance", "floor_height"):
-        del old["tracker"][key]
-    path = tmp_path / "metrics.json"
-    path.write_text(json.dumps({"config": {"track": old, "priors": priors}, "timing": {"threads": 1}}))
-    check_same_pass_config(path, track, priors, 3, threads=1)
-    for on in ("tracker.floor_weight=5.0", "tracker.leg_hypothesis_every=3"):
+    check_same_pass_config(path, apply_overrides(track, ["confidence.threshold=0.5"]),
+                           apply_overrides(priors, ["allocation.trim_frames=2", "confidence.tau_margin=true"]),
+                           3, threads=1)
+    for on in ("tracker.leg_hypothesis_every=3", "tracker.temporal_sigma_deg=5.0"):
         with pytest.raises(ValueError, match="config.track"):
             check_same_pass_config(path, apply_overrides(track, [on]), priors, 3, threads=1)
+    with pytest.raises(ValueError, match="config.priors"):
+        check_same_pass_config(path, track, apply_overrides(priors, ["loop.image_margin=0.2"]), 3, threads=1)
 
 
 def _script(name):

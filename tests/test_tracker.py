@@ -171,7 +171,7 @@ def test_track_command_writes_outputs_and_keeps_them_on_error(scene, tmp_path, c
     before = {p: p.read_bytes() for p in (run / "iter0").iterdir()} | {run / "metrics.json": (run / "metrics.json").read_bytes()}
     bad = ds / "images" / cams[1].name / "000002.png"
     bad.write_bytes(bad.read_bytes()[:200])            # header intact, data truncated
-    assert main(["track", str(ds), "--out", str(run), "--no-progress", *small]) == 2
+    assert main(["track", str(ds), "--out", str(run), "--no-progress", "--overwrite", *small]) == 2
     assert "000002.png" in capsys.readouterr().err
     after = {p: p.read_bytes() for p in (run / "iter0").iterdir()} | {run / "metrics.json": (run / "metrics.json").read_bytes()}
     assert after == before, "earlier outputs intact"
@@ -184,7 +184,7 @@ def test_track_command_writes_outputs_and_keeps_them_on_error(scene, tmp_path, c
 
 # ---------------------------------------------------------------------------------------------- temporal
 def test_temporal_term_pulls_only_toward_the_prediction_and_in_its_units():
-    from torchtrack.tracking.modalities.temporal import neutral_modality, temporal_modality
+    from torchtrack.tracking.modalities.temporal import temporal_modality
     from torchtrack.tracking.solver import levenberg_marquardt
 
     rig = Rig.load()
@@ -198,21 +198,13 @@ def test_temporal_term_pulls_only_toward_the_prediction_and_in_its_units():
     res = mod.residuals(pose)
     assert res.r.shape == (2, rig.n_params - 3) and res.J.shape == (2, rig.n_params - 3, rig.n_params)
     assert res.r[0].abs().max() == pytest.approx(2.0)           # 8° at σ = 4°
-    assert res.r[1].abs().max() < 1e-12, "translation is not constrained with sigma_m = 0"
+    assert res.r[1].abs().max() < 1e-12, "the root translation is not constrained"
     # a linear problem: one Gauss-Newton step lands on the prediction (translation untouched)
     est, _ = levenberg_marquardt(pose, [mod], 1, mode="gn")
     torch.testing.assert_close(est[:, 3:], target[:, 3:])
     torch.testing.assert_close(est[:, :3], pose[:, :3])
-    with_t = temporal_modality(names, sigma_deg=4.0, sigma_m=0.05)
-    with_t.set_target(target)
-    assert with_t.residuals(pose).r[1].abs().max() == pytest.approx(6.0)   # 0.3 m at σ = 5 cm
-    neutral = neutral_modality(names, {"left_hip_y": 10.0, "neck_y": 20.0})
-    r = neutral.residuals(pose).r
-    assert r.shape == (2, 2)
-    torch.testing.assert_close(r[:, 0], pose[:, names.index("neck_y")] / math.radians(20.0))   # parameter order
-    torch.testing.assert_close(r[:, 1], pose[:, names.index("left_hip_y")] / math.radians(10.0))
-    with pytest.raises(ValueError):
-        neutral_modality(names, {"root_rz": 10.0})
+    with pytest.raises(ValueError, match="sigma_deg"):
+        temporal_modality(names, sigma_deg=0.0)
 
 
 def test_tracker_sets_the_temporal_target_to_its_prediction(scene):
@@ -274,50 +266,6 @@ def test_mirrored_leg_copies_the_other_leg_and_the_better_hypothesis_is_kept(sce
     best, switched = tracker.try_leg_hypotheses(lost[None])
     s_best, s_lost = tracker.region.image_score(best), tracker.region.image_score(lost[None])
     assert switched == 1.0 and s_best[0] > s_lost[0]
-
-
-def test_choose_hypothesis_lets_the_priors_decide_only_where_the_images_are_ambiguous():
-    from torchtrack.tracking.tracker import choose_hypothesis
-
-    s = torch.full((5,), -100.0)                       # image scores: higher explains the images better
-    s_alt = torch.tensor([-95.0, -105.0, -80.0, -95.0, -130.0])
-    p = torch.tensor([5.0, 5.0, 5.0, 0.0, 9.0])        # the priors' cost at the current hypothesis ...
-    p_alt = torch.tensor([9.0, 1.0, 9.0, 0.0, 1.0])    # ... and at the alternative
-    assert choose_hypothesis(s, s_alt).tolist() == [True, False, True, True, False]      # the images alone
-    assert choose_hypothesis(s, s_alt, p, p_alt).tolist() == [True, False, True, True, False]  # no margin: same
-    # within 10 %: the lower prior cost decides (0, 1); beyond it the images do (2, 4); a tie falls back (3)
-    assert choose_hypothesis(s, s_alt, p, p_alt, 0.1).tolist() == [False, True, True, True, False]
-    assert choose_hypothesis(s, s_alt, p, p_alt, 0.5).tolist() == [False, True, False, True, True]
-    assert choose_hypothesis(s, s_alt, p, p_alt, 0.0).tolist() == [True, False, True, True, False]
-
-
-def test_a_prior_picks_the_leg_hypothesis_the_images_cannot_tell_apart(scene):
-    """With priors present, try_leg_hypotheses(prior_margin=m) takes the hypothesis the priors prefer where its
-    image score is within m of the tracked pose's, and keeps the images' choice beyond m or without m."""
-    from torchtrack.tracking.hypotheses import PointTargetModality
-
-    rig, pose = scene[0], scene[4]
-    tracker = started_tracker(scene, 2)
-    tracker.cfg.leg_hypotheses = ("uncrossed",)
-    names = list(rig.marker_names)
-    link_idx, local = rig.marker_binding()
-    legs = [names.index(n) for n in ("lknee", "rknee", "lankle", "rankle")]
-    swapped = [names.index(n) for n in ("rknee", "lknee", "rankle", "lankle")]
-    target = rig.markers(pose[None].double())[:, swapped]          # a (wrong) prior: each knee and ankle where
-    tracker.modalities.append(PointTargetModality(rig, link_idx[legs], local[legs], target, sigma=0.05))
-    alt, _ = tracker.solve(tracker.leg_hypothesis("uncrossed", pose[None]))   # the other leg's are
-    s_p, s_a = float(tracker.region.image_score(pose[None])), float(tracker.region.image_score(alt))
-    gap = (s_p - s_a) / max(abs(s_p), abs(s_a))
-    assert gap > 0, "the images prefer the true legs"
-    assert tracker.modality_cost(tracker.modalities[1:], alt)[0] < tracker.modality_cost(tracker.modalities[1:],
-                                                                                          pose[None])[0]
-    for margin, switched in ((None, 0.0), (0.5 * gap, 0.0), (2.0 * gap, 1.0)):
-        best, sw = tracker.try_leg_hypotheses(pose[None], margin)
-        assert sw == switched, margin
-        torch.testing.assert_close(best, alt if switched else pose[None])
-    tracker.modalities.pop()
-    # no prior present: the images decide whatever the margin
-    assert tracker.try_leg_hypotheses(pose[None], 2.0 * gap)[1] == 0.0
 
 
 def test_leg_hypotheses_are_validated():

@@ -94,7 +94,7 @@ def initialise(root: str | Path, cfg: dict, log=print, track_cfg: dict | None = 
             f"{len(source.cameras)} views")
         try:
             # single-threaded like ``track --threads 1``: torch's thread pool makes these many small operations
-            # several times slower on a small shared CPU (measured 20 s → 4 s for the demo on 2 busy cores)
+            # several times slower on a small shared CPU
             with intra_op_threads(1):
                 fit = fit_body(rig, pins, kp.sites, KEYPOINT_SITES, und, conf, fit_cfg)
         except ValueError as e:

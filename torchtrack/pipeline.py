@@ -7,15 +7,13 @@ the whole sequence again from the given first-frame pose with the specs active a
 solver as soft-constraint modalities (Sect. 4). Beyond the paper (``[loop]`` in configs/priors.toml), each
 re-track also scores the previous iteration's pose at every frame and keeps it where it explains the images
 better and costs no more on any active prior, or explains them better by more than ``image_margin`` of their
-energy whatever the priors say (``Tracker.keep_better``): without it a re-track lost, in stretches where no prior
-acts, what the previous pass had tracked well (S4-synth's balancing, 27 -> 80 mm at iteration 3), since the
-unconstrained tracker is sensitive to its state, and a re-aligned prior could drag the body into a pose the
-images reject (a 60° root-yaw error at 84 % less image energy, S4-synth frames 127–129). The classification of
-a tracked pass leaves the leg rows out of the MT cost (``[classify] tracked_ignore_features`` in
-configs/retrieval.toml): the tracked legs are the least reliable part of a track, and matching on them hid the
-gait that the arms and trunk still showed (one hit on the noisy S4-synth's initial step instead of 12); where the
-legs are good enough for the all-41-feature matching to find at least half as much (``tracked_full_min_coverage``),
-that matching is used, whose leg rows sharpen the alignments (``TrackedMatching``). Nothing here
+energy whatever the priors say (``Tracker.keep_better``): without it a re-track can lose, in stretches where no
+prior acts, what the previous pass had tracked well, since the unconstrained tracker is sensitive to its state,
+and a re-aligned prior could drag the body into a pose the images reject. The classification of a tracked pass
+leaves the leg rows out of the MT cost (``[classify] tracked_ignore_features`` in configs/retrieval.toml): the
+tracked legs are the least reliable part of a track, and matching on them hides the gait that the arms and trunk
+still show; the hybrid matching (``tracked_hybrid``) also matches on all 41 features and keeps those hits, whose
+leg rows sharpen the alignments where the legs are good enough (``TrackedMatching``). Nothing here
 reads ground truth except to *score* a pass
 (``gt_markers``), which never reaches the tracker, the classification or the priors.
 
@@ -28,7 +26,6 @@ from __future__ import annotations
 
 import shutil
 import copy
-import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -91,7 +88,7 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                gt_markers: Optional[torch.Tensor] = None, board=None, progress: bool = True,
                desc: str = "track", earlier: Optional[torch.Tensor] = None,
                earlier_at_priors: bool = False, earlier_margin: Optional[float] = None,
-               hypothesis_margin: Optional[float] = None, keypoints=None) -> PassResult:
+               keypoints=None) -> PassResult:
     """Track every frame of ``dataset`` from its given first-frame pose, with the priors in ``specs`` (a list of
     ``PriorSpec``; none for the initial step) added per frame as modalities.
 
@@ -110,15 +107,12 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
         earlier_margin: at frames where priors act, also keep the earlier pose where it explains the images
             better by more than this fraction of its image energy, whatever the priors say (``[loop]
             image_margin``; None = not).
-        hypothesis_margin: where priors act, a leg hypothesis whose image score lies within this fraction of the
-            tracked pose's is chosen by the priors' cost (``Tracker.try_leg_hypotheses``, ``[loop]
-            hypothesis_margin``; None = by the images alone, as in the initial step).
         keypoints: optional ``keypoints(t, rig) -> list of modalities``: the 2D keypoints of frame t as a
             modality where a recording has them (``keypoint_modalities``; off by default).
     """
     tcfg, rcfg, ccfg = configs
     tracker = Tracker(rig, dataset.cameras, tcfg, rcfg, ccfg)
-    own = list(tracker.modalities)                # region (+ the tracker's temporal / neutral terms if configured)
+    own = list(tracker.modalities)                # region (+ the tracker's temporal term if configured)
     T = dataset.n_frames
     poses, errors, counts, agree, pixels = [], [], np.zeros(T, dtype=np.int64), [], []
     result = PassResult(pose=torch.empty(0), markers=torch.empty(0), error_mm=None)
@@ -145,8 +139,7 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                 if earlier is not None and (earlier_at_priors or earlier_margin is not None or not mods):
                     cand = earlier[t][None] if earlier.dim() == 2 else earlier[:, t, None]
                 pose, info = tracker.step(images, candidates=cand, margin=earlier_margin,
-                                          dominance=earlier_at_priors or not mods,
-                                          hypothesis_margin=hypothesis_margin)
+                                          dominance=earlier_at_priors or not mods)
                 if earlier is not None:
                     result.taken.append(info.timing.get("candidate_taken", 0.0))
                 result.ms.append(info.ms)
@@ -203,12 +196,12 @@ def keypoint_modalities(dataset, rc: dict):
 
 
 def specs_signature(specs, earlier: Optional[torch.Tensor] = None, earlier_at_priors: bool = False,
-                    earlier_margin: Optional[float] = None, hypothesis_margin: Optional[float] = None) -> str:
+                    earlier_margin: Optional[float] = None) -> str:
     """An exact fingerprint of what a pass depends on besides the data: the list of ``PriorSpec`` (every field,
     arrays by their bytes) and, with ``[loop] keep_better_earlier``, the earlier poses it may keep and where.
     Two iterations with the same signature track with the same modalities and candidates at every frame, and
     tracking is deterministic, so the second can reuse the first one's pass. No priors and no earlier poses =
-    the initial step's signature (``hypothesis_margin`` acts only where priors do)."""
+    the initial step's signature."""
     import hashlib
 
     h = hashlib.sha256()
@@ -220,8 +213,6 @@ def specs_signature(specs, earlier: Optional[torch.Tensor] = None, earlier_at_pr
     if earlier is not None:
         h.update(f"earlier:{bool(earlier_at_priors)}:{earlier_margin!r}".encode())
         h.update(np.ascontiguousarray(earlier.detach().double().numpy()).tobytes())
-    if specs and hypothesis_margin is not None:
-        h.update(f"hypotheses:{hypothesis_margin!r}".encode())
     return h.hexdigest()
 
 
@@ -382,36 +373,13 @@ def load_pass(it_dir: Path, rig, gt_markers: Optional[torch.Tensor] = None, stop
     return res
 
 
-# configs/priors.toml keys added after runs that may still be reused, each off when negative (as those runs tracked)
-OFF_WHEN_NEGATIVE = (("loop", "hypothesis_margin"), ("modalities", "foot_on_ground", "contact_band"))
-# configs/track.toml [tracker] keys added after such runs: off when the first is 0 (then none of them is used)
-TRACKER_OFF_WHEN_ZERO = (("floor_weight", "floor_sigma", "floor_max_height", "floor_tolerance", "floor_height"),)
-
-
-def tracker_config_key(track_cfg: dict) -> dict:
-    """``track_cfg`` without the [tracker] keys of ``TRACKER_OFF_WHEN_ZERO`` that are off: the configuration a
-    run from before those keys existed tracked with."""
-    import copy
-
-    c = copy.deepcopy(track_cfg)
-    c.pop("confidence", None)             # reporting only: does not change what is tracked
-    tracker = c.get("tracker", {})
-    for first, *rest in TRACKER_OFF_WHEN_ZERO:
-        if not tracker.get(first, 0):
-            for key in (first, *rest):
-                tracker.pop(key, None)
-    return c
-
-
 def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iteration: int, threads: int = 1) -> None:
     """Raise an InputError unless the run whose metrics.json is ``path`` tracked its iterations 1..``iteration``
     with this tracker configuration, these priors/loop settings (``[loop] earlier_passes`` may differ where it
     offers the same passes up to that iteration: min(iteration, N) equal) and as many torch threads (another
-    count changes the order of floating-point sums, and a re-track amplifies that: demo-sized seed 7 at sigma 40,
-    iteration 3 39.4 mm with one thread, 56.8 with two). ``[allocation]`` and ``[confidence]`` may differ: they
-    act only through the priors, which ``check_same_priors`` compares; a key of ``OFF_WHEN_NEGATIVE`` that is off
-    (negative) equals a config from before the key existed, and so does one of ``TRACKER_OFF_WHEN_ZERO``."""
-    import copy
+    count changes the order of floating-point sums, which a re-track amplifies). ``[confidence]`` of
+    configs/track.toml (reporting only) and ``[allocation]`` / ``[confidence]`` of configs/priors.toml may differ:
+    the latter act only through the priors, which ``check_same_priors`` compares."""
     import json
 
     from torchtrack.core import InputError
@@ -428,18 +396,15 @@ def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iterati
     def passes(c):
         return min(iteration, int(c.get("loop", {}).get("earlier_passes", 1)))
 
-    def rest(c):                # without [allocation], [confidence], earlier_passes and the keys that are off
+    def tracked(c):             # configs/track.toml without [confidence]
+        return {k: v for k, v in c.items() if k != "confidence"}
+
+    def rest(c):                # configs/priors.toml without [allocation], [confidence] and earlier_passes
         c = copy.deepcopy({k: v for k, v in c.items() if k not in ("allocation", "confidence")})
         c.get("loop", {}).pop("earlier_passes", None)
-        for *sections, key in OFF_WHEN_NEGATIVE:
-            node = c
-            for sec in sections:
-                node = node.get(sec, {})
-            if key in node and not node[key] >= 0:
-                del node[key]
         return c
 
-    if tracker_config_key(cfg.get("track", {})) != tracker_config_key(track_cfg):
+    if tracked(cfg.get("track", {})) != tracked(track_cfg):
         raise InputError(str(path), "config.track", "differs from this run's: its passes cannot be reused")
     theirs = cfg.get("priors", {})
     if rest(theirs) != rest(prior_cfg) or passes(theirs) != passes(prior_cfg):
@@ -520,7 +485,6 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     if getattr(ds, "floor_height", None) is not None:       # the floor of a user's recording, not z = 0
         prior_cfg = copy.deepcopy(prior_cfg)
         prior_cfg["modalities"]["foot_on_ground"]["ground"] = float(ds.floor_height)
-        configs = (dataclasses.replace(configs[0], floor_height=float(ds.floor_height)), *configs[1:])
     first, stop = frames if frames is not None else (0, ds.n_frames)
     gt_markers, labels = None, None
     if (Path(dataset_dir) / GROUNDTRUTH_FILE).is_file():  # for scoring only: never reaches the tracker
@@ -536,7 +500,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     doc = {"dataset": str(Path(dataset_dir).resolve()), "iterations": [],
            "timing": {"threads": threads, "iterations": []},
            "config": {"track": track_cfg, "retrieval": retrieval_cfg, "priors": prior_cfg}}
-    keep_earlier, earlier_at_priors, earlier_margin, earlier_passes, hypothesis_margin = _loop_options(prior_cfg)
+    keep_earlier, earlier_at_priors, earlier_margin, earlier_passes = _loop_options(prior_cfg)
     if initial_upto:
         check_same_pass_config(Path(initial) / "metrics.json", track_cfg, prior_cfg, initial_upto, threads)
     previous, history = None, []          # history: the poses of every pass so far, oldest first
@@ -556,7 +520,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
             earlier = None
             if k > 0 and keep_earlier:            # (K, T, P): the last earlier_passes passes, newest first
                 earlier = torch.stack(history[::-1][:earlier_passes])
-            sig = specs_signature(specs, earlier, earlier_at_priors, earlier_margin, hypothesis_margin)
+            sig = specs_signature(specs, earlier, earlier_at_priors, earlier_margin)
             if 0 < k <= initial_upto:
                 src = Path(initial) / f"iter{k}"
                 try:
@@ -581,7 +545,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                     res = track_pass(view, rig, configs, specs=specs, prior_cfg=prior_cfg, gt_markers=gt_markers,
                                      board=board, progress=progress, desc=f"iter {k}", earlier=earlier,
                                      earlier_at_priors=earlier_at_priors, earlier_margin=earlier_margin,
-                                     hypothesis_margin=hypothesis_margin, keypoints=keypoints)
+                                     keypoints=keypoints)
                 finally:
                     board.close()
             passes.setdefault(sig, (k, res))
@@ -641,27 +605,25 @@ def _warn_lost(k: int, conf: dict, first: int, stop: int) -> None:
           f"({100 * conf['lost_share']:.0f} %, confidence < {conf['threshold']}): frames {spans}{more}")
 
 
-def _loop_options(prior_cfg: dict) -> tuple[bool, bool, Optional[float], int, Optional[float]]:
-    """(keep_better_earlier, earlier_at_prior_frames, image_margin or None, earlier_passes, hypothesis_margin or
-    None) of configs/priors.toml's ``[loop]`` (a missing key is off, a negative margin too, earlier_passes
-    defaults to 1; an unknown key is an error)."""
+def _loop_options(prior_cfg: dict) -> tuple[bool, bool, Optional[float], int]:
+    """(keep_better_earlier, earlier_at_prior_frames, image_margin or None, earlier_passes) of
+    configs/priors.toml's ``[loop]`` (a missing key is off, a negative margin too, earlier_passes defaults to 1;
+    an unknown key is an error)."""
     from torchtrack.core import InputError
 
-    keys = ("keep_better_earlier", "earlier_at_prior_frames", "image_margin", "earlier_passes", "hypothesis_margin")
+    keys = ("keep_better_earlier", "earlier_at_prior_frames", "image_margin", "earlier_passes")
     loop = dict(prior_cfg.get("loop", {}))
     unknown = sorted(set(loop) - set(keys))
     if unknown:
         raise InputError("configs/priors.toml", "loop", f"unknown keys {unknown}; expected some of {sorted(keys)}")
-    margins = []
-    for key in ("image_margin", "hypothesis_margin"):
-        m = loop.get(key, -1.0)
-        if isinstance(m, bool) or not isinstance(m, (int, float)) or m != m:
-            raise InputError("configs/priors.toml", f"loop.{key}", f"expected a number, got {m!r}")
-        margins.append(float(m) if m >= 0 else None)
+    m = loop.get("image_margin", -1.0)
+    if isinstance(m, bool) or not isinstance(m, (int, float)) or m != m:
+        raise InputError("configs/priors.toml", "loop.image_margin", f"expected a number, got {m!r}")
+    margin = float(m) if m >= 0 else None
     n = loop.get("earlier_passes", 1)
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise InputError("configs/priors.toml", "loop.earlier_passes", f"expected an integer >= 1, got {n!r}")
-    return bool(loop.get(keys[0], False)), bool(loop.get(keys[1], False)), margins[0], n, margins[1]
+    return bool(loop.get(keys[0], False)), bool(loop.get(keys[1], False)), margin, n
 
 
 class _FirstFrames:

@@ -20,12 +20,6 @@ Two kinds of priors come out of one classification of a tracked run:
   every hit h (the lowest-cost one and a class's only hit included) gets as target of frame t the table at
   u_h(t). A tracked repetition passes on its own tracking errors (the legs worst of all); the database's motion
   has none, only the difference in style between the training actor and the tracked one.
-- **Consensus pose priors** (ours, ``[allocation] pose_reference = "consensus"``): in a class with at least
-  three hits, every hit h (the lowest-cost one included) gets as target of frame t the element-wise median over
-  the class's *other* hits k of Θ(u_k⁻¹(u_h(t))). A low MT cost says the motion's relational features match, not
-  that every joint was tracked right (the tracked legs least of all), and one reference repetition passes its
-  own tracking errors on; the median of several repetitions rejects a repetition's outlying joints. A class
-  with two hits keeps the paper's rule.
 
 Confidence (beyond the paper, ``[confidence]`` in configs/priors.toml; 1 when switched off):
 
@@ -35,8 +29,8 @@ Confidence (beyond the paper, ``[confidence]`` in configs/priors.toml; 1 when sw
   a_h = exp(−½ (d_h/scale)²). A hit whose motion looks unlike the other repetitions of its class (a likely
   misclassification) is down-weighted; a class with one hit gets ``lone_agreement``.
 - tracking prior of hit h: c = c_τ(h)·a_h; pose prior of target h from reference r: c = c_τ(r)·a_r·c_τ(h)
-  (the reference must be credible; the target's own disagreement is what the prior corrects); a consensus
-  target takes the mean of c_τ·a over its source hits in place of c_τ(r)·a_r; a database target c = c_τ(h).
+  (the reference must be credible; the target's own disagreement is what the prior corrects); a database
+  target c = c_τ(h).
 
 The specs never depend on ground truth: only the classification of the tracked poses and those poses. This
 module may import retrieval; ``torchtrack.tracking`` never imports it — the pipeline hands a spec's
@@ -62,7 +56,7 @@ TRACKING_KINDS = ("foot_on_ground", "foot_to_front", "hand_to_front", "elbow_ben
 KINDS = TRACKING_KINDS + ("pose",)
 SIDES = ("left", "right", "both")
 
-POSE_REFERENCES = ("lowest", "consensus", "database")
+POSE_REFERENCES = ("lowest", "database")
 DEFAULT_CONFIG = {
     "allocation": {"kinds": list(KINDS), "trim_frames": 0, "pose_min_cost_ratio": 1.0,
                    "pose_reference": "database"},
@@ -321,38 +315,26 @@ def allocate_priors(classification: Classification, database, fps: float, poses,
 
     if "pose" in kinds and alloc["pose_reference"] == "database":
         specs += database_pose_priors(hits, templates, names, joints, conf, first_frame)
-    elif "pose" in kinds:
+    elif "pose" in kinds:                 # "lowest": the paper's rule
         ratio = float(alloc["pose_min_cost_ratio"])
-        consensus = alloc["pose_reference"] == "consensus"
         joint_names = tuple(names[i] for i in joints)
         for cls in dict.fromkeys(h.class_name for h in hits):
             members = sorted((k for k, h in enumerate(hits) if h.class_name == cls),
                              key=lambda k: (hits[k].cost, hits[k].start))
-            if len(members) < 2:
-                continue
-            for k in members:
+            r = members[0]
+            for k in members[1:]:
                 h = hits[k]
-                if consensus and len(members) >= 3:
-                    sources = [j for j in members if j != k]
-                elif k != members[0] and h.cost > ratio * hits[members[0]].cost:
-                    sources = [members[0]]
-                else:
+                if not h.cost > ratio * hits[r].cost:
                     continue
-                t = hit_frames(h).astype(np.float64)
-                src = [corresponding_frames(h, hits[j], t) for j in sources]
-                targets = np.median(np.stack([interpolate_rows(angles, f) for f in src]), axis=0)
-                c_ref = float(np.mean([conf[j]["tau_margin"] * conf[j]["agreement"] for j in sources]))
-                if len(sources) == 1:
-                    details = {"reference_tau_margin": conf[sources[0]]["tau_margin"],
-                               "reference_agreement": conf[sources[0]]["agreement"]}
-                else:
-                    details = {"consensus_of": sources, "reference_confidence": c_ref}
-                details["tau_margin"] = conf[k]["tau_margin"]
+                ref_frames = corresponding_frames(h, hits[r], hit_frames(h).astype(np.float64))
+                c_ref = conf[r]["tau_margin"] * conf[r]["agreement"]
+                details = {"reference_tau_margin": conf[r]["tau_margin"],
+                           "reference_agreement": conf[r]["agreement"], "tau_margin": conf[k]["tau_margin"]}
                 specs.append(PriorSpec(
                     "pose", "both", h.start + first_frame, h.end + first_frame, c_ref * conf[k]["tau_margin"],
-                    HitRef.of(sources[0], hits[sources[0]], first_frame), target_hit=HitRef.of(k, h, first_frame),
-                    details=details, targets=targets, reference_frames=src[0] + first_frame,
-                    joint_names=joint_names))
+                    HitRef.of(r, hits[r], first_frame), target_hit=HitRef.of(k, h, first_frame),
+                    details=details, targets=interpolate_rows(angles, ref_frames),
+                    reference_frames=ref_frames + first_frame, joint_names=joint_names))
     return specs
 
 

@@ -2,7 +2,7 @@
 
 The DTW recursions and the feature arithmetic run thousands of operations on tensors of a few thousand
 elements. On a small shared CPU, torch's intra-op thread pool makes each such operation wait for a second
-thread to be scheduled (measured here: 19 ms instead of 17 µs for a (56, 20, 3) min under load), so the
+thread to be scheduled, which under load takes far longer than the operation itself, so the
 retrieval entry points run single-threaded and restore the caller's setting afterwards.
 """
 

@@ -146,8 +146,8 @@ def split_pixels(labels: torch.Tensor, n_groups: int, bg_band_px: int) -> torch.
             & (p[:, 1:-1, 2:] == labels))
     out = torch.where(fg & same, labels, torch.full_like(labels, -1))
     # background band: within bg_band_px of the silhouette but outside it (and one pixel off it). The dilation
-    # runs on 8×8 blocks (a 2·band+1 max filter at full resolution cost ~170 ms per frame here), so the band
-    # is exact to within one block.
+    # runs on 8×8 blocks (a 2·band+1 max filter at full resolution is far slower), so the band is exact to
+    # within one block.
     N, H, W = labels.shape
     blk = 8
     m = fg[:, None].float()

@@ -12,9 +12,8 @@ Per frame t, for B independent problems at once:
    ``temporal_sigma_deg`` > 0 a temporal modality (``modalities/temporal.py``) pulls the pose toward the
    prediction of step 1 with σ degrees per joint angle: the dynamic model of a Kalman-style tracker, which
    holds a limb whose contours carry no information instead of letting it slide onto background edges.
-   ``neutral_joints`` get a weak term toward 0 (twists, hip adduction: silhouettes hardly observe them).
-   With ``floor_weight`` > 0 the floor modality (``modalities/floor.py``) keeps the lowest sole point near the
-   ground plane and every sole point out of it.
+   Every ``leg_hypothesis_every`` frames the leg hypotheses (``hypotheses.py``) are tracked too and the one that
+   explains the images best is kept.
 3. The colour models are updated from the tracked pose (temporal learning rate; ``colour.py``).
 
 The tracker never sees ground truth; the first frame's pose is given (HumanEva's protocol allows it).
@@ -30,32 +29,13 @@ import torch
 
 from torchtrack.tracking.colour import ColourConfig
 from torchtrack.tracking.hypotheses import mirrored_leg, uncrossed_legs
-from torchtrack.tracking.modalities.floor import FloorModality
 from torchtrack.tracking.modalities.region import RegionConfig, RegionModality
-from torchtrack.tracking.modalities.temporal import neutral_modality, temporal_modality
+from torchtrack.tracking.modalities.temporal import temporal_modality
 from torchtrack.tracking.modality import Modality
 from torchtrack.tracking.solver import evaluate_modalities, levenberg_marquardt, robust_cost
 
 
 LEG_HYPOTHESES = ("uncrossed", "mirror_left", "mirror_right")
-
-
-def choose_hypothesis(score: torch.Tensor, score_alt: torch.Tensor, prior: Optional[torch.Tensor] = None,
-                      prior_alt: Optional[torch.Tensor] = None, margin: Optional[float] = None) -> torch.Tensor:
-    """(B,) bool: True where the alternative hypothesis replaces the current one.
-
-    By the image alone, s_alt > s (``RegionModality.image_score``, higher = better). With the costs (B,) of the
-    other modalities (the priors) at both and a ``margin`` ≥ 0: where the images are ambiguous,
-    |s_alt − s| ≤ margin·max(|s|, |s_alt|), the lower prior cost decides, and a tie (e.g. no prior row active)
-    falls back on the images; beyond the margin the images decide. A prior may decide where the images cannot
-    tell two leg configurations apart (Baak et al. 2009, Sect. 4), not overrule them.
-    """
-    better = score_alt > score
-    if margin is None or prior is None or prior_alt is None:
-        return better
-    ambiguous = (score_alt - score).abs() <= float(margin) * torch.maximum(score.abs(), score_alt.abs())
-    tie = (prior_alt - prior).abs() <= 1e-9 * torch.maximum(prior.abs(), prior_alt.abs()) + 1e-12
-    return torch.where(ambiguous & ~tie, prior_alt < prior, better)
 
 
 @dataclass
@@ -70,13 +50,8 @@ class TrackerConfig:
         tikhonov_rot, tikhonov_trans: diagonal on the update per radian² (angles) / per metre² (root
             translation), in cost units.
         step_tol, cost_tol: LM tolerances.
-        temporal_sigma_deg: σ of the temporal term toward the prediction, degrees (0 = no such term).
-        temporal_sigma_m: its σ on the root translation, metres (0 = translation free).
-        neutral_joints, neutral_sigma_deg: joint angles pulled toward 0 with σ degrees (weak anatomical term on
-            what silhouettes hardly observe; ``modalities/temporal.py``); 0 or empty = none.
-        floor_weight: weight of the floor modality (``modalities/floor.py``; 0 = none): the lowest sole point of
-            both feet at most ``floor_max_height`` above the plane z = ``floor_height``, no sole point more
-            than ``floor_tolerance`` below it, σ = ``floor_sigma`` metres per residual unit.
+        temporal_sigma_deg: σ of the temporal term toward the prediction, degrees per joint angle (0 = no such
+            term; the root translation is left free).
         leg_hypothesis_every: every this many frames also track the leg hypotheses and keep the one with the
             best region energy (``hypotheses.py``); 0 = never.
         leg_hypotheses: which: "uncrossed" (knees and ankles swapped), "mirror_left" / "mirror_right" (that leg
@@ -92,14 +67,6 @@ class TrackerConfig:
     step_tol: float = 1e-5
     cost_tol: float = 1e-6
     temporal_sigma_deg: float = 0.0
-    temporal_sigma_m: float = 0.0
-    neutral_joints: Sequence[str] = ()
-    neutral_sigma_deg: float = 0.0
-    floor_weight: float = 0.0
-    floor_sigma: float = 0.02
-    floor_max_height: float = 0.1
-    floor_tolerance: float = 0.03
-    floor_height: float = 0.0
     leg_hypothesis_every: int = 0
     leg_hypotheses: Sequence[str] = ("uncrossed",)
 
@@ -170,17 +137,8 @@ class Tracker:
         self.region = RegionModality(rig, cameras, region, colour, renderer=renderer)
         self.temporal = None
         if self.cfg.temporal_sigma_deg > 0:
-            self.temporal = temporal_modality(rig.param_names, self.cfg.temporal_sigma_deg, self.cfg.temporal_sigma_m)
-        self.neutral = None
-        if self.cfg.neutral_sigma_deg > 0 and self.cfg.neutral_joints:
-            self.neutral = neutral_modality(rig.param_names, {n: self.cfg.neutral_sigma_deg
-                                                              for n in self.cfg.neutral_joints})
-        self.floor = None
-        if self.cfg.floor_weight > 0:
-            self.floor = FloorModality(rig, sigma=self.cfg.floor_sigma, max_height=self.cfg.floor_max_height,
-                                       tolerance=self.cfg.floor_tolerance, height=self.cfg.floor_height,
-                                       weight=self.cfg.floor_weight)
-        own = [m for m in (self.temporal, self.neutral, self.floor) if m is not None]
+            self.temporal = temporal_modality(rig.param_names, self.cfg.temporal_sigma_deg)
+        own = [self.temporal] if self.temporal is not None else []
         self.modalities: list[Modality] = [self.region, *own, *modalities]
         self.callback = callback
         self.free_mask = free_mask
@@ -223,33 +181,18 @@ class Tracker:
             return uncrossed_legs(self.rig, pose, self.lower, self.upper)
         return mirrored_leg(self.rig, pose, kind.split("_")[1], self.lower, self.upper)
 
-    def try_leg_hypotheses(self, pose: torch.Tensor, prior_margin: Optional[float] = None
-                           ) -> tuple[torch.Tensor, float]:
+    def try_leg_hypotheses(self, pose: torch.Tensor) -> tuple[torch.Tensor, float]:
         """Track each configured leg hypothesis of ``pose`` (B, P) on the current images and keep, per problem,
-        the better one, each against the pose the ones before it left (``choose_hypothesis``): by
-        ``RegionModality.image_score``, or, with ``prior_margin`` (≥ 0) and other modalities present (the priors
-        active at this frame), by their summed cost where the two image scores lie within that fraction of each
-        other (``[loop] hypothesis_margin``). Returns the pose and the fraction of problems that switched."""
+        the one with the higher ``RegionModality.image_score``, each against the pose the ones before it left.
+        Returns the pose and the fraction of problems that switched."""
         best, score = pose, self.region.image_score(pose)
-        others = [m for m in self.modalities if m is not self.region] if prior_margin is not None else []
-        prior = self.modality_cost(others, best) if others else None
         for kind in self.cfg.leg_hypotheses:
             alt, _ = self.solve(self.leg_hypothesis(kind, pose))
             s = self.region.image_score(alt)
-            p_alt = self.modality_cost(others, alt) if others else None
-            better = choose_hypothesis(score, s, prior, p_alt, prior_margin)
+            better = s > score
             best = torch.where(better[:, None], alt, best)
             score = torch.where(better, s, score)
-            if others:
-                prior = torch.where(better, p_alt, prior)
         return best, float((best != pose).any(1).float().mean())
-
-    @staticmethod
-    def modality_cost(modalities, pose: torch.Tensor) -> torch.Tensor:
-        """(B,) float64: Σ over ``modalities`` of their robust cost at ``pose`` (B, P) (what the solver
-        minimises, weights included)."""
-        total, _ = robust_cost(evaluate_modalities(modalities, pose.double(), with_jacobian=False), modalities)
-        return total
 
     def predict(self) -> torch.Tensor:
         """Constant-velocity prediction (B, P) from the last two poses."""
@@ -264,7 +207,7 @@ class Tracker:
                     dominance: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """Per problem, the candidate (B, P) instead of the tracked ``pose`` (B, P) where it explains the current
         images better (``RegionModality.image_score``) *and* no other modality of the tracker (the priors
-        active at this frame, a temporal or neutral term) costs more at it: the candidate is at least as good on
+        active at this frame, a temporal term) costs more at it: the candidate is at least as good on
         every term of the energy, so no weighting between the image and the priors is needed.
 
         ``margin`` (optional, ≥ 0): the candidate is also taken where it explains the images better by more
@@ -290,16 +233,14 @@ class Tracker:
         return torch.where(better[:, None], cand, pose), better
 
     def step(self, images: torch.Tensor, candidates: Optional[torch.Tensor] = None,
-             margin: Optional[float] = None, dominance: bool = True, hypothesis_margin: Optional[float] = None
-             ) -> tuple[torch.Tensor, FrameInfo]:
+             margin: Optional[float] = None, dominance: bool = True) -> tuple[torch.Tensor, FrameInfo]:
         """Track the next frame from its images (B, C, H, W, 3) uint8; returns the pose (B, P) and a FrameInfo.
 
         ``candidates`` (B, P) or (K, B, P), optional: poses of this frame from elsewhere (the loop passes the
         earlier iterations' poses, ``pipeline.track_pass``); each replaces the tracked pose where it is better on
         the images and no worse on every other modality (``dominance``), or better on the images by more than
         ``margin`` (``keep_better``; FrameInfo.timing["candidate_taken"]). K candidates are offered in turn, each
-        against the pose the ones before it left. ``hypothesis_margin``: the leg hypotheses' ``prior_margin``
-        (``try_leg_hypotheses``; None = chosen by the images alone)."""
+        against the pose the ones before it left."""
         t0 = time.perf_counter()
         self.region.set_images(images)
         pose = self.predict()
@@ -310,7 +251,7 @@ class Tracker:
         every = self.cfg.leg_hypothesis_every
         th = time.perf_counter()
         if every > 0 and self.frame % every == 0:
-            pose, switched = self.try_leg_hypotheses(pose, hypothesis_margin)
+            pose, switched = self.try_leg_hypotheses(pose)
             self.switches += switched
         info.timing["hypothesis_ms"] = 1000 * (time.perf_counter() - th)
         if candidates is not None:

@@ -1,29 +1,22 @@
-"""Gaussian terms on the pose parameters: a temporal (dynamic-model) term toward the frame's prediction and a
-weak anatomical term toward the neutral pose for the parameters silhouettes hardly observe.
+"""A Gaussian term on the pose parameters: the temporal (dynamic-model) term toward the frame's prediction.
 
-Both are the residual rows of a diagonal Gaussian (the solver's soft-constraint form, M3T):
+It is the residual rows of a diagonal Gaussian (the solver's soft-constraint form, M3T):
 
     r_j = (χ_j − χ*_j) / σ_j,        J = diag(1/σ_j) on the selected parameters j,
 
 - ``temporal_modality``: χ* = the frame's constant-velocity prediction χ̂ (``Tracker.predict``), σ_j =
-  ``sigma_deg`` for every angle (``sigma_m`` for the root translation, or left free): the motion model of a
-  Kalman-style tracker. Where the contours of a limb carry no information — in S4-synth the floor tiles carry
-  the trousers' and shoes' colours — it holds the limb on its predicted path instead of letting it slide onto
-  tile edges; against ~10³ contour lines a σ of a few degrees is negligible for a well-observed limb.
-- ``neutral_modality``: χ* = 0 (the rig's neutral pose) for a few named joints, e.g. the hip ab/adduction and
-  twists (hip_x, hip_y) and the neck twist: twists about a limb's own axis change its silhouette hardly at
-  all, and a symmetric leg silhouette is explained as well by both legs adducted across each other (crossed
-  legs, each hip leading to the other foot) as by the true parallel legs. A wide σ (10–20°) leaves normal
-  gait and balancing poses nearly free and only breaks those ties.
+  ``sigma_deg`` for every joint angle and the root rotation, the root translation left free: the motion model
+  of a Kalman-style tracker. Where the contours of a limb carry no information (floor tiles of the trousers'
+  or shoes' colours, say) it holds the limb on its predicted path instead of letting it slide onto tile edges;
+  against ~10³ contour lines a σ of a few degrees is negligible for a well-observed limb.
 
-Neither is a motion-class prior (Baak et al. Sect. 4): they know nothing of the motion but its last velocity
-and the anatomy's neutral pose.
+It is not a motion-class prior (Baak et al. Sect. 4): it knows nothing of the motion but its last velocity.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Mapping, Sequence
+from typing import Sequence
 
 import torch
 
@@ -76,31 +69,12 @@ class GaussianPoseModality(Modality):
         return Residuals(r=r, J=J, name=self.name, group=1)
 
 
-def temporal_modality(param_names: Sequence[str], sigma_deg: float, sigma_m: float = 0.0,
-                      name: str = "temporal") -> GaussianPoseModality:
-    """All angles at ``sigma_deg`` degrees, the root translation at ``sigma_m`` metres (≤ 0: free); the target
+def temporal_modality(param_names: Sequence[str], sigma_deg: float, name: str = "temporal") -> GaussianPoseModality:
+    """All angles (the root rotation included) at ``sigma_deg`` degrees, the root translation free; the target
     is set to the prediction each frame."""
     if not sigma_deg > 0:
         raise ValueError(f"{name}: sigma_deg must be positive, got {sigma_deg}")
     trans = torch.tensor([n.startswith("root_t") for n in param_names])
-    sig_t = float(sigma_m) if sigma_m > 0 else math.inf
-    sigma = torch.where(trans, torch.tensor(sig_t, dtype=torch.float64),
+    sigma = torch.where(trans, torch.tensor(math.inf, dtype=torch.float64),
                         torch.tensor(math.radians(sigma_deg), dtype=torch.float64))
     return GaussianPoseModality(param_names, sigma, name=name)
-
-
-def neutral_modality(param_names: Sequence[str], sigma_deg: Mapping[str, float],
-                     name: str = "neutral") -> GaussianPoseModality:
-    """The named joint angles toward 0 with σ in degrees, e.g. {"left_hip_y": 15, "neck_y": 15}."""
-    names = list(param_names)
-    unknown = sorted(set(sigma_deg) - set(names))
-    if unknown:
-        raise ValueError(f"{name}: unknown parameters {unknown}")
-    if any(n.startswith("root_") for n in sigma_deg):
-        raise ValueError(f"{name}: the root is not a joint angle")
-    sigma = torch.full((len(names),), math.inf, dtype=torch.float64)
-    for n, s in sigma_deg.items():
-        if not float(s) > 0:
-            raise ValueError(f"{name}: sigma of {n} must be positive, got {s}")
-        sigma[names.index(n)] = math.radians(float(s))
-    return GaussianPoseModality(names, sigma, name=name)
