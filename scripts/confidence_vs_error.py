@@ -5,7 +5,9 @@
     python scripts/confidence_vs_error.py RUN [RUN ...] [--iteration K] [--out confidence_vs_error.json]
         [--plot confidence_vs_error.png]
 
-Reads RUN/metrics.json (the per-frame error and the confidence of each iteration) and writes JSON.
+Reads RUN/metrics.json (the per-frame error) and RUN/iter<K>/agreement.npz (what the tracker recorded), computes
+the confidence and the lost stretches as ``track`` does (``tracking/confidence.py``, ``[confidence]`` of
+configs/track.toml unless ``--threshold`` / ``--min-frames``), and writes JSON.
 """
 
 from __future__ import annotations
@@ -16,24 +18,29 @@ from pathlib import Path
 
 import numpy as np
 
+from torchtrack.core import load_config
+from torchtrack.tracking.confidence import ConfidenceConfig, summarize_confidence
+
 
 def spearman(x: np.ndarray, y: np.ndarray) -> float:
     rx, ry = np.argsort(np.argsort(x)), np.argsort(np.argsort(y))
     return float(np.corrcoef(rx, ry)[0, 1])
 
 
-def study(run: Path, iteration: int | None, bad_mm: float) -> dict:
+def study(run: Path, iteration: int | None, bad_mm: float, cfg: ConfidenceConfig) -> dict:
     doc = json.loads((run / "metrics.json").read_text())
     rows = {r["iteration"]: r for r in doc["iterations"]}
-    confs = {c["iteration"]: c for c in doc.get("confidence", [])}
-    k = iteration if iteration is not None else max(set(rows) & set(confs))
+    k = iteration if iteration is not None else max(rows)
     err = np.asarray(rows[k]["per_frame_mm"], dtype=np.float64)
     first = rows[k].get("frames", [0, len(err)])[0]
-    c = np.asarray(confs[k]["per_frame"], dtype=np.float64)[first:first + len(err)]
-    lost = np.zeros(len(c) + first, dtype=bool)
-    for a, b in (x["frames"] for x in confs[k]["lost"]):
+    with np.load(run / f"iter{k}" / "agreement.npz") as z:      # as recorded by the tracker
+        conf = summarize_confidence(z["agreement"], z["pixels"], [str(n) for n in z["link_names"]], cfg)
+    c = np.asarray(conf["per_frame"], dtype=np.float64)
+    lost = np.zeros(len(c), dtype=bool)
+    for a, b in (x["frames"] for x in conf["lost"]):
         lost[a:b + 1] = True
-    lost = lost[first:first + len(err)]
+    c, lost = c[first:first + len(err)], lost[first:first + len(err)]
+    confs = {k: conf}
     bad = err > bad_mm
     return {"run": str(run), "iteration": k, "frames": int(len(err)), "pearson": float(np.corrcoef(c, err)[0, 1]),
             "spearman": spearman(c, err), "bad_mm": bad_mm, "bad_frames": int(bad.sum()),
@@ -50,10 +57,15 @@ def main() -> int:
     ap.add_argument("runs", nargs="+", type=Path)
     ap.add_argument("--iteration", type=int, default=None, help="default: the last iteration with both")
     ap.add_argument("--bad-mm", type=float, default=100.0)
+    ap.add_argument("--threshold", type=float, default=None, help="default: [confidence] of configs/track.toml")
+    ap.add_argument("--min-frames", type=int, default=None, help="default: [confidence] of configs/track.toml")
     ap.add_argument("--out", type=Path, default=Path("confidence_vs_error.json"))
     ap.add_argument("--plot", type=Path, default=None)
     args = ap.parse_args()
-    res = [study(r, args.iteration, args.bad_mm) for r in args.runs]
+    defaults = load_config(None, "track.toml").get("confidence", {})
+    cfg = ConfidenceConfig(threshold=args.threshold if args.threshold is not None else defaults["threshold"],
+                           min_frames=args.min_frames if args.min_frames is not None else defaults["min_frames"])
+    res = [study(r, args.iteration, args.bad_mm, cfg) for r in args.runs]
     for r in res:
         print(f"{r['run']} iter {r['iteration']}: pearson {r['pearson']:+.2f}, spearman {r['spearman']:+.2f}; "
               f"frames > {r['bad_mm']:.0f} mm: {r['bad_frames']}, caught {r['bad_caught']}; good frames flagged "

@@ -17,7 +17,7 @@ It also counts frames where one foot is told both "on ground" and "moves to fron
 the specs the truth violates most, with their source hit and the true motion label there. Ground truth is read
 only to score; nothing here feeds the tracker.
 
-    .venv/bin/python scripts/prior_truth.py data/s4_n40 runs/exp7/s4n40_cov --out runs/exp8/prior_truth.json
+    .venv/bin/python scripts/prior_truth.py data/s4_n40 runs/s4_n40 --out runs/s4_n40/prior_truth.json
 """
 
 from __future__ import annotations

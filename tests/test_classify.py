@@ -11,8 +11,8 @@ import torch
 from torchtrack.cli import main
 from torchtrack.core import InputError, load_config
 from torchtrack.retrieval.classify import (
-    Hit, classify_features, combine_classifications, compute_mt_cost, contact_lifts, covered_frames, frame_labels,
-    frame_overlap, select_by_coverage, starting_foot_ok,
+    Hit, classify_features, combine_classifications, compute_mt_cost, contact_lifts, frame_labels, frame_overlap,
+    starting_foot_ok,
 )
 from torchtrack.retrieval.database import (
     CLASS_NAMES, find_lifts, generate_clip, load_database, select_units, two_step_units,
@@ -209,27 +209,22 @@ def test_classify_command_outputs(tmp_path, rig, clips):
         assert (tmp_path / "out" / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert doc["ignored_features"] == [] and doc["hybrid_max_overlap"] is None
     # --tracked: as the loop classifies a tracked pass (the config's ignored rows; by default the hybrid, which on
-    # mocap keeps the all-feature hits; the coverage selection, which on mocap picks the all-feature matching; or
-    # the reduced matching alone)
+    # mocap keeps the all-feature hits, or the reduced matching alone)
     cfg = load_config(None, "retrieval.toml")["classify"]
     ignore = cfg["tracked_ignore_features"]
     default_hybrid = cfg["hybrid_max_overlap"] if cfg["tracked_hybrid"] else None
-    default_cov = cfg["tracked_full_min_coverage"] if cfg["tracked_full_min_coverage"] >= 0 else None
 
-    def opts(hybrid, cov):
-        return ["--set", f"classify.tracked_hybrid={str(hybrid).lower()}",
-                "--set", f"classify.tracked_full_min_coverage={cov}"]
+    def opts(hybrid):
+        return ["--set", f"classify.tracked_hybrid={str(hybrid).lower()}"]
 
-    # the default's hits: mixed (hybrid), all-feature (coverage selection on mocap) or reduced only
-    default_ignored = None if default_hybrid is not None else [] if default_cov is not None else ignore
-    for extra, hybrid, cov, ignored in (([], default_hybrid, default_cov, default_ignored),
-                                        (opts(False, 0.5), None, 0.5, []),
-                                        (opts(False, -1), None, None, ignore),
-                                        (opts(True, -1), 0.5, None, None)):
+    # the default's hits: mixed (hybrid) or reduced only
+    default_ignored = None if default_hybrid is not None else ignore
+    for extra, hybrid, ignored in (([], default_hybrid, default_ignored),
+                                   (opts(False), None, ignore),
+                                   (opts(True), cfg["hybrid_max_overlap"], None)):
         assert main(["classify", src, "--out", str(tmp_path / "tr"), "--tracked", "--no-figures", *extra]) == 0
         tr = json.loads((tmp_path / "tr.json").read_text())
         assert tr["ignored_features"] == ignore and tr["hybrid_max_overlap"] == hybrid and tr["hits"]
-        assert tr["full_min_coverage"] == cov
         if ignored is not None:
             assert all(h["ignored_features"] == ignored for h in tr["hits"])
         else:
@@ -314,33 +309,6 @@ def test_hybrid_keeps_all_feature_hits_and_fills_in_with_reduced_ones(rig, db, c
     other = classify_features(db.templates, spoiled[:, : T // 2], 60.0, 0.07)
     with pytest.raises(ValueError, match="same sequence"):
         combine_classifications(other, reduced, 0.5)
-
-
-def test_coverage_selection_keeps_the_full_matching_only_where_the_legs_allow(rig, db, clips):
-    F = features(rig, clips["walk"])
-    legs = [15, 16, 20, 21, 25, 26, 40, 41]
-    T = F.shape[1]
-    rows = [f - 1 for f in legs]
-    clean_full = classify_features(db.templates, F, 60.0, 0.07)
-    clean_reduced = classify_features(db.templates, F, 60.0, 0.07, ignore=legs)
-    a, b = covered_frames(clean_full.hits, T), covered_frames(clean_reduced.hits, T)
-    assert a > 0.8 * b > 0                                    # good legs: the full matching finds the motion
-    assert select_by_coverage(clean_full, clean_reduced, 0.5) is clean_full
-    spoiled = F.clone()
-    spoiled[rows, T // 4:] = ~spoiled[rows, T // 4:]          # the legs of three quarters tracked wrong
-    full = classify_features(db.templates, spoiled, 60.0, 0.07)
-    reduced = classify_features(db.templates, spoiled, 60.0, 0.07, ignore=legs)
-    a, b = covered_frames(full.hits, T), covered_frames(reduced.hits, T)
-    assert a < 0.5 * b                                        # ... bad legs hide most of it
-    assert select_by_coverage(full, reduced, 0.5) is reduced
-    assert select_by_coverage(full, reduced, a / b) is full   # the bound is inclusive
-    assert select_by_coverage(full, reduced, 0.0) is full
-    assert covered_frames([], T) == 0 and covered_frames(reduced.hits, T) == int((reduced.labels >= 0).sum())
-    with pytest.raises(ValueError, match="min_coverage"):
-        select_by_coverage(full, reduced, -0.1)
-    other = classify_features(db.templates, spoiled[:, : T // 2], 60.0, 0.07)
-    with pytest.raises(ValueError, match="same sequence"):
-        select_by_coverage(other, reduced, 0.5)
 
 
 def test_frame_labels_prefer_the_lowest_cost_hit():

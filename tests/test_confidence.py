@@ -6,8 +6,9 @@ import pytest
 import torch
 
 from torchtrack.tracking.colour import ColourConfig
-from torchtrack.tracking.confidence import (ConfidenceConfig, confidence_at, frame_confidence, low_runs,
-                                            relative_agreement, summarize_confidence, weakest_links)
+from torchtrack.tracking.confidence import (REFERENCE_FRAMES, ConfidenceConfig, confidence_at, frame_confidence,
+                                            low_runs, reference_agreement, relative_agreement, summarize_confidence,
+                                            weakest_links)
 from torchtrack.tracking.modalities.region import RegionModality
 from torchtrack.tracking.tracker import Tracker
 
@@ -20,17 +21,23 @@ def scene():
     return make_scene()
 
 
-def test_frame_confidence_is_the_area_weighted_share_explained_as_at_frame_0():
-    a = np.array([[0.9, 0.8, 0.6], [0.9, 0.4, 0.6], [0.99, 0.8, 0.0]])
-    n = np.array([[100, 300, 600], [1, 1, 1], [5, 5, 5]], dtype=float)
+def test_frame_confidence_is_the_area_weighted_share_explained_as_at_the_start():
+    ref = np.array([0.9, 0.8, 0.6])
+    n0 = np.array([100, 300, 600], dtype=float)
+    a = np.vstack([[0.99, 0.99, 0.99],                    # frame 0: models fitted to it, not the reference
+                   np.tile(ref, (REFERENCE_FRAMES, 1)),   # frames 1..10: the reference
+                   [0.9, 0.4, 0.6],                       # link 1 at half its reference agreement
+                   [0.99, 0.8, 0.0]])                     # better than the reference counts 1; link 2 lost
+    n = np.vstack([n0, np.ones((REFERENCE_FRAMES + 2, 3))])
+    np.testing.assert_allclose(reference_agreement(a), ref)
+    np.testing.assert_allclose(reference_agreement(a[:1]), a[0])          # only frame 0 so far
     c = frame_confidence(a, n)
-    # frame 1: link 1 at half its frame-0 agreement, weights 0.1, 0.3, 0.6 of frame 0's pixels
-    assert c[0] == pytest.approx(1.0)
-    assert c[1] == pytest.approx(0.1 + 0.3 * 0.5 + 0.6)
-    # frame 2: better than at frame 0 counts as 1, not more; link 2 lost
-    assert c[2] == pytest.approx(0.1 + 0.3)
-    assert confidence_at(a[1], a[0], n[0]) == pytest.approx(c[1])
-    np.testing.assert_allclose(relative_agreement(a, a[0])[1], [1.0, 0.5, 1.0])
+    assert c[1] == pytest.approx(1.0) and c[0] == pytest.approx(1.0)
+    # weights 0.1, 0.3, 0.6: frame 0's pixel shares
+    assert c[-2] == pytest.approx(0.1 + 0.3 * 0.5 + 0.6)
+    assert c[-1] == pytest.approx(0.1 + 0.3)
+    assert confidence_at(a[-2], ref, n0) == pytest.approx(c[-2])
+    np.testing.assert_allclose(relative_agreement(a, ref)[-2], [1.0, 0.5, 1.0])
     with pytest.raises(ValueError):
         frame_confidence(a, n[:, :2])
 
@@ -46,12 +53,12 @@ def test_summary_names_the_weakest_links_of_a_lost_stretch():
     T, L = 20, 4
     a = np.full((T, L), 0.9)
     n = np.full((T, L), 50.0)
-    a[10:15, 2] = 0.1                    # link 2 leaves the person for five frames
+    a[12:17, 2] = 0.1                    # link 2 leaves the person for five frames
     s = summarize_confidence(a, n, ["a", "b", "c", "d"], ConfidenceConfig(threshold=0.9, min_frames=3))
-    assert s["lost"] == [{"frames": [10, 14], "min_confidence": pytest.approx(0.75 + 0.25 / 9),
+    assert s["lost"] == [{"frames": [12, 16], "min_confidence": pytest.approx(0.75 + 0.25 / 9),
                           "weakest_links": ["c", "a", "b"]}]
     assert s["lost_frames"] == 5 and s["lost_share"] == pytest.approx(0.25)
-    assert weakest_links(a, ["a", "b", "c", "d"], np.arange(10, 15), k=1) == ["c"]
+    assert weakest_links(a, ["a", "b", "c", "d"], np.arange(12, 17), k=1) == ["c"]
     assert len(s["per_frame"]) == T and s["min"] < s["mean"] < 1
 
 

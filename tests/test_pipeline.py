@@ -380,44 +380,19 @@ def test_tracked_hybrid_is_validated_and_recorded(tiny, runs, tmp_path):
     assert len(both.hits) >= max(len(full.hits), 1)
 
 
-def test_coverage_selection_is_validated_recorded_and_applied(tiny, runs, tmp_path):
-    """[classify] tracked_full_min_coverage: the all-41-feature matching of the true poses (good legs) is chosen
-    at any bound it meets, the reduced one above it; bad values and the hybrid together are named errors."""
-    from torchtrack.pipeline import TrackedMatching, classify_poses, tracked_ignore_features, tracked_matching
-    from torchtrack.retrieval.classify import covered_frames
-    from torchtrack.retrieval.database import load_database
-    from torchtrack.rig import Rig
+def test_tracked_matching_is_read_and_recorded(runs):
+    """[classify] of configs/retrieval.toml -> TrackedMatching (missing keys = off); classification.json records
+    the default's settings."""
+    from torchtrack.pipeline import TrackedMatching, tracked_matching
 
-    root, track = tiny
     (_, a), _ = runs
-    ignore = tuple(tracked_ignore_features(load_config(None, "retrieval.toml")))
     assert tracked_matching({"classify": {}}) == TrackedMatching()
-    m = tracked_matching({"classify": {"tracked_ignore_features": list(ignore), "tracked_full_min_coverage": 0.5}})
-    assert m == TrackedMatching(ignore, None, 0.5)
-    assert tracked_matching({"classify": {"tracked_full_min_coverage": -1}}).full_min_coverage is None
+    cfg = {"classify": {"tracked_ignore_features": [16, 15], "tracked_hybrid": True, "hybrid_max_overlap": 0.25}}
+    assert tracked_matching(cfg) == TrackedMatching((15, 16), 0.25)
+    assert TrackedMatching((15, 16), 0.25).to_dict() == {"ignored_features": [15, 16], "hybrid_max_overlap": 0.25}
+    default = tracked_matching(load_config(None, "retrieval.toml"))
     recorded = json.loads((a / "iter1/classification.json").read_text())
-    assert recorded["full_min_coverage"] == tracked_matching(load_config(None, "retrieval.toml")).full_min_coverage
-    for bad in ({"tracked_full_min_coverage": 1.5}, {"tracked_full_min_coverage": True},
-                {"tracked_full_min_coverage": 0.5, "tracked_hybrid": True}):
-        cfg = load_config(None, "retrieval.toml")
-        cfg["classify"].update(bad)
-        with pytest.raises(ValueError, match="tracked_full_min_coverage"):
-            run_pipeline(root / "data", tmp_path / "bad", iterations=1, track_cfg=track, retrieval_cfg=cfg,
-                         prior_cfg=load_config(None, "priors.toml"), progress=False, tensorboard=False, initial=a)
-        assert not (tmp_path / "bad" / "iter1").exists()
-    rig, db = Rig.load(), load_database()
-    with np.load(root / "data" / "groundtruth.npz") as z:
-        pose, fps = torch.as_tensor(z["pose"]), float(z["fps"])
-    full = classify_poses(rig, pose, fps, db, 0.07)
-    reduced = classify_poses(rig, pose, fps, db, 0.07, TrackedMatching(ignore))
-    T = pose.shape[0]
-    ratio = covered_frames(full.hits, T) / max(covered_frames(reduced.hits, T), 1)
-    assert full.hits and ratio > 0
-    key = lambda c: [(h.class_name, h.start, h.end, h.ignored) for h in c.hits]      # noqa: E731
-    assert key(classify_poses(rig, pose, fps, db, 0.07, TrackedMatching(ignore, None, ratio))) == key(full)
-    if ratio < 1:
-        above = classify_poses(rig, pose, fps, db, 0.07, TrackedMatching(ignore, None, min(1.0, ratio + 1e-3)))
-        assert key(above) == key(reduced)
+    assert {k: recorded[k] for k in default.to_dict()} == default.to_dict()
 
 
 def test_oracle_floor_script(tiny, tmp_path):

@@ -38,9 +38,9 @@ from tqdm import tqdm
 from torchtrack.core import atomic_save_npz
 from torchtrack.priors import active_specs, allocate_priors, save_priors
 from torchtrack.report.metrics import per_frame_error_mm
-from torchtrack.tracking.confidence import ConfidenceConfig, confidence_at, summarize_confidence
-from torchtrack.retrieval.classify import (Classification, classify_features, combine_classifications,
-                                           select_by_coverage)
+from torchtrack.tracking.confidence import (ConfidenceConfig, confidence_at, reference_agreement,
+                                            summarize_confidence)
+from torchtrack.retrieval.classify import Classification, classify_features, combine_classifications
 from torchtrack.retrieval.features import compute_features_from_poses
 from torchtrack.retrieval.io import write_classification
 from torchtrack.retrieval.priors import transfer_all_priors
@@ -154,7 +154,7 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                 post = {"err_mm": f"{err:.0f}", "mean_mm": f"{np.mean(errors):.1f}"}
             if board is not None and info is not None:
                 board.frame(t, info, errors[-1] if errors else None,
-                            confidence=float(confidence_at(agree[-1], agree[0], pixels[0])))
+                            confidence=float(confidence_at(agree[-1], reference_agreement(agree), pixels[0])))
             if drawer is not None and board.wants_image(t):
                 board.overlay(t, drawer.draw(t, pose[0].double().numpy()))
             bar.set_postfix(post, refresh=False)
@@ -220,52 +220,32 @@ def specs_signature(specs, earlier: Optional[torch.Tensor] = None, earlier_at_pr
 class TrackedMatching:
     """How a *tracked* pass is matched to the MTs (configs/retrieval.toml ``[classify]``, ``tracked_matching``):
     ignore: 1-based features left out of the MT cost (``tracked_ignore_features``); hybrid_overlap: with ignore,
-    also match on all 41 features and combine (``tracked_hybrid``, ``combine_classifications``); full_min_coverage:
-    with ignore, also match on all 41 features and use that where its hits cover at least this fraction of the
-    reduced matching's frames (``tracked_full_min_coverage``, ``select_by_coverage``). None = off."""
+    also match on all 41 features and combine (``tracked_hybrid``, ``combine_classifications``); None = off."""
     ignore: tuple[int, ...] = ()
     hybrid_overlap: Optional[float] = None
-    full_min_coverage: Optional[float] = None
 
     def to_dict(self) -> dict:
         """The settings as classification.json records them."""
-        return {"ignored_features": list(self.ignore), "hybrid_max_overlap": self.hybrid_overlap,
-                "full_min_coverage": self.full_min_coverage}
+        return {"ignored_features": list(self.ignore), "hybrid_max_overlap": self.hybrid_overlap}
 
 
 def classify_poses(rig, pose: torch.Tensor, fps: float, database, tau: float,
                    matching: TrackedMatching = TrackedMatching()) -> Classification:
     """MT classification (retrieval.md §5) of tracked poses (T, P) through the nominal rig's points, matched as
-    ``matching`` says: without its ``ignore`` features, or (hybrid) both ways with the hits combined, or
-    (coverage selection) on all 41 features where those hits cover enough of what the reduced matching covers.
-    Each hit records the features it was matched without (``Hit.ignored``)."""
+    ``matching`` says: without its ``ignore`` features, or (hybrid) both ways with the hits combined. Each hit
+    records the features it was matched without (``Hit.ignored``)."""
     with intra_op_threads(1):
         features = compute_features_from_poses(rig, pose.double()[None], fps)[0]
     reduced = classify_features(database.templates, features, fps, tau, matching.ignore)
-    if not matching.ignore or (matching.hybrid_overlap is None and matching.full_min_coverage is None):
+    if not matching.ignore or matching.hybrid_overlap is None:
         return reduced
     full = classify_features(database.templates, features, fps, tau)
-    if matching.hybrid_overlap is not None:
-        return combine_classifications(full, reduced, matching.hybrid_overlap)
-    return select_by_coverage(full, reduced, matching.full_min_coverage)
+    return combine_classifications(full, reduced, matching.hybrid_overlap)
 
 
 def tracked_matching(retrieval_cfg: dict) -> TrackedMatching:
     """The ``TrackedMatching`` of configs/retrieval.toml's ``[classify]``, validated (missing keys = off)."""
-    from torchtrack.core import InputError
-
-    c = retrieval_cfg.get("classify", {})
-    ignore = tuple(tracked_ignore_features(retrieval_cfg))
-    hybrid = tracked_hybrid_overlap(retrieval_cfg)
-    v = c.get("tracked_full_min_coverage", -1.0)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or float(v) > 1.0 or v != v:
-        raise InputError("configs/retrieval.toml", "classify.tracked_full_min_coverage",
-                         f"expected a fraction in [0, 1] or a negative number (off), got {v!r}")
-    coverage = float(v) if v >= 0 else None
-    if hybrid is not None and coverage is not None:
-        raise InputError("configs/retrieval.toml", "classify.tracked_full_min_coverage",
-                         "cannot be used together with classify.tracked_hybrid = true (set one of them off)")
-    return TrackedMatching(ignore, hybrid, coverage)
+    return TrackedMatching(tuple(tracked_ignore_features(retrieval_cfg)), tracked_hybrid_overlap(retrieval_cfg))
 
 
 def tracked_ignore_features(retrieval_cfg: dict) -> list[int]:

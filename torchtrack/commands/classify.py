@@ -6,8 +6,8 @@ INPUT is a ``groundtruth.npz`` (or its data-set folder) or a tracking run's ``po
 per-frame labels, the MT priors transferred along each hit), STEM.npz (Δ_p, Δ^min, Δ^arg), STEM_fig9.png
 (Δ^min with the hits, like the paper's Fig. 9) and STEM_fig4.png (a quantized MT with its priors, Fig. 4).
 ``--tracked`` classifies as the loop of ``torchtrack track --iterations`` classifies a tracked pass
-(``[classify] tracked_ignore_features`` left out of the cost, and ``tracked_hybrid`` or
-``tracked_full_min_coverage``); the default matches on all 41 features, as for mocap."""
+(``[classify] tracked_ignore_features`` left out of the cost, and ``tracked_hybrid``); the default matches on
+all 41 features, as for mocap."""
 
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value")
     p.add_argument("--tracked", action="store_true",
                    help="classify as the loop does a tracked pass: without [classify] tracked_ignore_features "
-                        "(and with tracked_hybrid or tracked_full_min_coverage when on)")
+                        "(and with tracked_hybrid when on)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNGs")
 
 

@@ -48,8 +48,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "score frames A..B-1")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value")
     p.add_argument("--threads", type=int, default=1,
-                   help="torch CPU threads (default 1: on the shared 2-core machine one thread measured "
-                        "several times faster than two for these small kernels)")
+                   help="torch CPU threads (default 1: the kernels are small, so more threads mostly add "
+                        "overhead)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-tb", action="store_true", help="no TensorBoard logs")
     p.add_argument("--tb-image-every", type=int, default=25, metavar="N",

@@ -197,24 +197,6 @@ def combine_classifications(primary: Classification, secondary: Classification,
                           secondary.fps, secondary.frames30)
 
 
-def covered_frames(hits: list[Hit], n_frames: int) -> int:
-    """Number of the T capture frames that some hit covers."""
-    return int((frame_labels(hits, n_frames) >= 0).sum())
-
-
-def select_by_coverage(full: Classification, reduced: Classification, min_coverage: float) -> Classification:
-    """Coverage selection (ours): ``full`` (e.g. matched on all 41 features) where its hits cover at least
-    ``min_coverage`` (0-1) times the capture frames that ``reduced``'s hits (e.g. without the leg rows) cover,
-    else ``reduced``. Where the tracked legs still let the full MT cost find most of the motion, their rows
-    sharpen each alignment (and so the foot priors); where they hide it (noisy legs), the reduced cost sees
-    the gait in the arms and trunk. Returns one of the two classifications unchanged."""
-    _check_same_sequence(full, reduced, "select_by_coverage")
-    if not 0.0 <= min_coverage <= 1.0:
-        raise ValueError(f"select_by_coverage: min_coverage must lie in [0, 1], got {min_coverage}")
-    T = len(full.labels)
-    return full if covered_frames(full.hits, T) >= min_coverage * covered_frames(reduced.hits, T) else reduced
-
-
 def classify_points(templates: list[MotionTemplate], points: torch.Tensor, fps: float, tau: float,
                     up: int = 2) -> Classification:
     """Classify one motion given as points (T, 24, 3) (see ``features.POINT_NAMES``)."""

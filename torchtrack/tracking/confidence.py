@@ -3,15 +3,16 @@
 The tracker records, per frame and body link, the *silhouette agreement* a_l(t): the mean posterior p_f of the
 pixels the link covers at the tracked pose, under the colour models learned up to the previous frame
 (``RegionModality.link_agreement``, ``FrameInfo.agreement``). A limb on the person covers pixels of its own
-colours (a_l near its frame-0 value, where the first pose is given); a limb that slid onto the background or
-onto another limb covers pixels the models give to the background, and a_l drops.
+colours; a limb that slid onto the background or onto another limb covers pixels the models give to the
+background, and a_l drops. The reference is the start of the track, where the first pose is given:
 
-    r_l(t) = a_l(t) / a_l(0)                         relative agreement, (T, L)
-    c(t)   = Σ_l w_l min(r_l(t), 1) / Σ_l w_l         confidence of the frame, w_l = frame-0 pixels of link l
+    ā_l    = median of a_l(t) over frames 1..REFERENCE_FRAMES  (frame 0's models are fitted to frame 0 itself)
+    r_l(t) = min(a_l(t) / ā_l, 1)                               relative agreement, (T, L)
+    c(t)   = Σ_l w_l r_l(t),  w_l = link l's share of frame 0's silhouette pixels
 
-so c = 1 where every link is as well explained as at the start, and c drops with the share of the body
-(by area) that left the person. A track is flagged as *likely lost* where c stays below ``threshold`` for at
-least ``min_frames`` frames (``[confidence]`` in configs/track.toml).
+so c = 1 where every link is explained as well as at the start, and c drops with the share of the body (by
+area) that left the person. A track is flagged as *likely lost* where c stays below ``threshold`` for at least
+``min_frames`` frames (``[confidence]`` in configs/track.toml).
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+REFERENCE_FRAMES = 10
 
 
 @dataclass
@@ -31,13 +34,20 @@ class ConfidenceConfig:
         min_frames: shortest run of low-confidence frames that counts as lost.
     """
 
-    threshold: float = 0.8
+    threshold: float = 0.95
     min_frames: int = 3
 
 
+def reference_agreement(agreement: np.ndarray) -> np.ndarray:
+    """ā_l of the module docstring from the agreement rows (T, L) recorded so far (frame 0 first): the median
+    over frames 1..REFERENCE_FRAMES, frame 0's row while there is no other. Returns (L,)."""
+    a = np.asarray(agreement, dtype=np.float64)
+    return a[0] if a.shape[0] < 2 else np.median(a[1:REFERENCE_FRAMES + 1], axis=0)
+
+
 def relative_agreement(agreement: np.ndarray, reference: np.ndarray) -> np.ndarray:
-    """r_l(t) = a_l(t) / a_l(0): agreement (T, L) over reference (L,) (the frame-0 row). Links without
-    frame-0 pixels get 1. Returns (T, L)."""
+    """r_l(t) before the clip at 1: agreement (T, L) over reference (L,). Links without reference agreement
+    get 1. Returns (T, L)."""
     a = np.asarray(agreement, dtype=np.float64)
     ref = np.asarray(reference, dtype=np.float64)
     ok = ref > 0
@@ -45,8 +55,8 @@ def relative_agreement(agreement: np.ndarray, reference: np.ndarray) -> np.ndarr
 
 
 def confidence_at(agreement: np.ndarray, reference: np.ndarray, pixels0: np.ndarray) -> np.ndarray:
-    """c(t) of the module docstring for agreement rows (..., L) against the frame-0 agreement (L,) and pixel
-    counts (L,). Returns (...) in [0, 1]."""
+    """c(t) of the module docstring for agreement rows (..., L) against the reference agreement (L,) and frame
+    0's pixel counts (L,). Returns (...) in [0, 1]."""
     r = np.minimum(relative_agreement(np.atleast_2d(agreement), reference), 1.0)
     w = np.asarray(pixels0, dtype=np.float64)
     c = np.clip(r @ (w / max(float(w.sum()), 1.0)), 0.0, 1.0)
@@ -60,12 +70,12 @@ def frame_confidence(agreement: np.ndarray, pixels: np.ndarray) -> np.ndarray:
     n = np.asarray(pixels, dtype=np.float64)
     if a.ndim != 2 or a.shape != n.shape or a.shape[0] == 0:
         raise ValueError(f"agreement and pixels must be (T, L) alike, got {a.shape} and {n.shape}")
-    return confidence_at(a, a[0], n[0])
+    return confidence_at(a, reference_agreement(a), n[0])
 
 
 def weakest_links(agreement: np.ndarray, names: list[str], frames: np.ndarray, k: int = 3) -> list[str]:
     """The ``k`` links of lowest mean relative agreement over ``frames`` (e.g. a lost run), weakest first."""
-    r = relative_agreement(agreement, np.asarray(agreement)[0])[np.asarray(frames)]
+    r = relative_agreement(agreement, reference_agreement(agreement))[np.asarray(frames)]
     order = np.argsort(r.mean(0))
     return [names[i] for i in order[:k]]
 
