@@ -84,7 +84,7 @@ def main() -> int:
             a0.set_ylabel("mm")
             b = a0.twinx()
             b.plot(t, r["_c"], lw=0.8, color="tab:blue", label="confidence")
-            b.set_ylim(0, 1.05)
+            b.set_ylim(max(0.0, min(r["_c"].min(), r["threshold"]) - 0.02), 1.005)
             b.axhline(r["threshold"], color="tab:blue", ls=":", lw=0.8)
             a0.set_title(f"{Path(r['run']).name} iteration {r['iteration']}")
             a0.legend(loc="upper left", fontsize=7)

@@ -191,7 +191,8 @@ def plot_confidence(doc: dict, path: str | Path, labels: Optional[Sequence[str]]
     for a, b in (x["frames"] for x in confs[-1]["lost"]):
         ax.axvspan(a, b + 1, color="0.8", alpha=0.6, lw=0, zorder=0)
     ax.axhline(confs[-1]["threshold"], color="0.3", ls=":", lw=0.8)
-    ax.set_ylim(0, 1.05)
+    low = min(min(c["min"] for c in confs), confs[-1]["threshold"])
+    ax.set_ylim(max(0.0, low - 0.2 * (1 - low) - 0.01), 1.005)
     ax.set_xlabel("frame")
     ax.set_ylabel("confidence")
     ax.legend(fontsize=8, loc="lower left")
