@@ -6,8 +6,9 @@
 3. Print the paper's Table 1 for the run and write its figures (per-frame error, Δ^min with hits, priors,
    pose overlays) under OUT/run/report/.
 4. The real four-camera recording in examples/pose2sim_demo/: fit the first pose and the subject's body to the
-   first frames' keypoints, track it (the initial step), and draw the tracked mesh over every view
-   (OUT/pose2sim_demo/sheet_iter0.png).
+   first frames' keypoints, track it (the initial step), draw the tracked mesh over every view
+   (OUT/pose2sim_demo/sheet_iter0.png) and write its report without ground truth (the confidence per frame,
+   the classification, the overlay sheet: OUT/pose2sim_demo/report/).
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ def main() -> int:
         ["init", str(recording)],
         ["track", str(recording), "--out", str(rec_run), "--overwrite"],
         ["sheet", str(recording), "--run", str(rec_run)],
+        ["report", str(rec_run)],
     ]
     for step in steps:
         print(f"\n$ torchtrack {' '.join(step)}", flush=True)
@@ -48,7 +50,7 @@ def main() -> int:
         if rc:
             return rc
     print(f"\ndemo done in {time.perf_counter() - t0:.0f} s: look at {out / 'contact_sheet.png'}, "
-          f"{run / 'report'}/ and {rec_run / 'sheet_iter0.png'}; TensorBoard: tensorboard --logdir {run / 'tb'}")
+          f"{run / 'report'}/, {rec_run / 'sheet_iter0.png'} and {rec_run / 'report'}/; TensorBoard: tensorboard --logdir {run / 'tb'}")
     return 0
 
 
