@@ -12,7 +12,7 @@ What changes with respect to the source (the bone lengths and the tree do not):
 - knees and elbows stay one revolute joint about local z (limits -π..0 and 0..π);
 - pybullet-only capsules become cylinders + spheres in the visual geometry; no collision geometry.
 
-The sidecar JSON holds what URDF cannot: the named points (retrieval.md §1 + the 15 HumanEva markers), the
+The sidecar JSON holds what URDF cannot: the named points (docs/retrieval.md §1 + the 15 HumanEva markers), the
 per-link surface shapes the Python mesh is built from, their appearance groups, and the sole grids.
 
 Run: ``.venv/bin/python scripts/make_rig_urdf.py`` (rewrites both files; deterministic).

@@ -3,7 +3,7 @@
 At every ``--every``-th frame the tracker is started *at the true pose* (colour models from the true split) and
 solved on that frame's images, as the tracker would from a perfect prediction; the floor is the HumanEva error
 of the result. It also reports the error of the true joint angles through the nominal rig (the subject's limb
-proportions differ from the tracked rig's, benchmark.md). This uses ground truth as the tracker's input and is
+proportions differ from the tracked rig's, docs/benchmark.md §2). This uses ground truth as the tracker's input and is
 a diagnostic only: it says how low an iteration's error could go if the priors led the tracker to the true pose
 at every frame, e.g. whether 0.6 x the initial step's error is within reach.
 

@@ -1,4 +1,4 @@
-"""Classification coverage of S4-synth's ground truth, without rendering (retrieval.md §5).
+"""Classification coverage of S4-synth's ground truth, without rendering (docs/retrieval.md §5).
 
 Rebuilds the ground-truth motion of an S4-synth data set exactly as ``torchtrack synth`` does (the subject from
 ``seed``, the motion from ``seed + 1``: ``synth.generate.make_subject``, ``synth.sequence.build_s4_motion``) but

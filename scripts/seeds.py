@@ -5,7 +5,7 @@
 
 For each seed: ``torchtrack synth`` (the seed changes the room's colours and textures, the subject's limb
 proportions and clothing displacement, and the noise; synth refuses a seed whose measured difficulty falls
-outside benchmark.md's ranges, which is recorded as such), then ``torchtrack track --iterations N``. The summary
+outside docs/benchmark.md's ranges, which is recorded as such), then ``torchtrack track --iterations N``. The summary
 (OUT/seeds.json) holds per seed (seeds whose data set synth refuses are recorded as such and skipped, until
 ``--want`` seeds were tracked) the mean / σ / max mm of every iteration, the ratio of the last iteration's mean
 to the initial step's, and the classification's hits of the last iteration (class, frames, cost) with the

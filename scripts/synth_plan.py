@@ -1,6 +1,6 @@
 """S4-synth's difficulty plan per seed, without rendering a frame: which room draw and focal length
 ``torchtrack synth`` takes for a seed, and the colour overlap and subject height it predicts for them
-(benchmark.md's ranges are met by construction: ``synth.generate.prepare_scene``).
+(docs/benchmark.md §4's ranges are met by construction: ``synth.generate.prepare_scene``).
 
     python scripts/synth_plan.py --seeds 0,1,2,3 [--out plan.json]
 

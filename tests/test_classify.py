@@ -1,4 +1,4 @@
-"""MT classification end to end (retrieval.md §§4–6): the template database, the classify command, prior
+"""MT classification end to end (docs/retrieval.md §§4–6): the template database, the classify command, prior
 transfer; on DeepMimic training cycles through the real rig."""
 
 import json
@@ -121,7 +121,7 @@ def test_walk_and_jog_are_classified(rig, db, clips):
 
 
 def test_units_of_both_feet_are_found(rig, db, clips):
-    """retrieval.md §5's half-open start zone [s - ⌈0.1L⌉, s + ⌈0.5L⌉): on a cyclic walk or jog, the next
+    """docs/retrieval.md §5's half-open start zone [s - ⌈0.1L⌉, s + ⌈0.5L⌉): on a cyclic walk or jog, the next
     two-step unit of the other foot starts half a unit after a hit, exactly on the upper end of its start zone.
     A closed zone drops every such unit (only one foot's hits, ~94 % of the frames covered)."""
     for kind, names in (("walk", ("walk2StepsL", "walk2StepsR")), ("jog", ("jog2StepsL", "jog2StepsR"))):

@@ -1,4 +1,4 @@
-"""Subsequence DTW (retrieval.md §5) against librosa, backtracking, Δ^min/Δ^arg and hit selection."""
+"""Subsequence DTW (docs/retrieval.md §5) against librosa, backtracking, Δ^min/Δ^arg and hit selection."""
 
 import math
 
@@ -100,9 +100,9 @@ def test_hit_selection_rules():
 
 
 def test_start_zone_is_half_open():
-    """retrieval.md §5: the start zone of a hit (s, L) is [s - ⌈0.1L⌉, s + ⌈0.5L⌉): a unit starting exactly on
-    its upper end (the next two-step unit of the other foot) is a hit; one starting a column earlier, or on the
-    zone's lower end, is not."""
+    """docs/retrieval.md §5: the start zone of a hit (s, L) is [s - ⌈0.1L⌉, s + ⌈0.5L⌉): a unit starting
+    exactly on its upper end (the next two-step unit of the other foot) is a hit; one starting a column earlier,
+    or on the zone's lower end, is not."""
     L = 60
     delta = torch.full((L,), 1.0, dtype=torch.float64)
     starts = torch.arange(L) - 9

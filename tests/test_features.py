@@ -1,4 +1,4 @@
-"""Relational features (retrieval.md §§1–3) on a hand-posed stick figure: z up, x forward, right side at -y."""
+"""Relational features (docs/retrieval.md §§1–3) on a hand-posed stick figure: z up, x forward, right side at -y."""
 
 import math
 

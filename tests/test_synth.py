@@ -47,7 +47,7 @@ def test_sequence_structure(s4_motion):
     pose = motion.pose.float()
     speed = (pose[1:, :2] - pose[:-1, :2]).norm(dim=-1) * cfg["fps"]
     walk, jog = speed[labels[1:] == "walk"].mean(), speed[labels[1:] == "jog"].mean()
-    assert 0.6 < walk < 1.5 and 2.0 < jog < 3.0  # benchmark.md: jogging at 2-3 m/s
+    assert 0.6 < walk < 1.5 and 2.0 < jog < 3.0  # docs/benchmark.md §3: jogging at 2-3 m/s
     # the locomotion follows the ellipse (root within 25 cm of it: gait sway only)
     a, b = cfg["path"]["semi_major"], cfg["path"]["semi_minor"]
     loco = torch.from_numpy(np.isin(labels, ["walk", "walk2jog", "jog"]))

@@ -1,4 +1,4 @@
-"""Motion templates (retrieval.md §4, §6): learning, re-balancing, quantization, mirroring, priors."""
+"""Motion templates (docs/retrieval.md §4, §6): learning, re-balancing, quantization, mirroring, priors."""
 
 import pytest
 import torch

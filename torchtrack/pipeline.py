@@ -1,7 +1,7 @@
 """The iterative loop of Baak et al. 2009 (Sects. 3 and 4): track → classify → allocate priors → re-track.
 
 Iteration 0 is the initial step (region-based tracking without priors). Each later iteration k classifies
-the poses of iteration k−1 with the motion templates (subsequence DTW, retrieval.md §5), allocates the MT priors
+the poses of iteration k−1 with the motion templates (subsequence DTW, docs/retrieval.md §5), allocates the MT priors
 of the hits as constraint specs (tracking priors along the DTW paths, MT-mediated pose priors; §6) and tracks
 the whole sequence again from the given first-frame pose with the specs active at each frame added to the
 solver as soft-constraint modalities (Sect. 4). Beyond the paper (``[loop]`` in configs/priors.toml), each
@@ -231,7 +231,7 @@ class TrackedMatching:
 
 def classify_poses(rig, pose: torch.Tensor, fps: float, database, tau: float,
                    matching: TrackedMatching = TrackedMatching()) -> Classification:
-    """MT classification (retrieval.md §5) of tracked poses (T, P) through the nominal rig's points, matched as
+    """MT classification (docs/retrieval.md §5) of tracked poses (T, P) through the nominal rig's points, matched as
     ``matching`` says: without its ``ignore`` features, or (hybrid) both ways with the hits combined. Each hit
     records the features it was matched without (``Hit.ignored``)."""
     with intra_op_threads(1):

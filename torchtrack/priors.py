@@ -1,5 +1,5 @@
 """Prior allocation: retrieval hits → constraint specs as plain data (Baak et al. 2009, Sects. 3.3 and 4;
-retrieval.md §6).
+docs/retrieval.md §6).
 
 Two kinds of priors come out of one classification of a tracked run:
 

@@ -1,4 +1,4 @@
-"""Classify a motion with the motion templates (retrieval.md §5; Baak et al. 2009, Sect. 3.2).
+"""Classify a motion with the motion templates (docs/retrieval.md §5; Baak et al. 2009, Sect. 3.2).
 
 INPUT is a ``groundtruth.npz`` (or its data-set folder) or a tracking run's ``poses.npz``: ``pose (T, P)``,
 ``param_names``, ``fps`` (and a run's ``frames``: hit frames are then data-set frame numbers). Features are computed from the poses through the nominal rig. Writes, for

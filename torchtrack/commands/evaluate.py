@@ -1,5 +1,5 @@
 """Score a tracking run against a data set's ground truth with the HumanEva protocol: per frame the mean over
-the 15 markers of the Euclidean distance (mm), then mean / std / max over frames (benchmark.md). Also the
+the 15 markers of the Euclidean distance (mm), then mean / std / max over frames (docs/benchmark.md §7). Also the
 error per segment (walk, walk2jog, jog, balance) and per marker, to see where the tracker fails. Scores the run's
 last iteration unless ``--iteration``."""
 

@@ -1,7 +1,7 @@
-"""Generate the S4-synth benchmark data set (benchmark.md): images/<camera>/<frame>.png, cameras.json,
+"""Generate the S4-synth benchmark data set (docs/benchmark.md): images/<camera>/<frame>.png, cameras.json,
 groundtruth.npz, init_pose.json (frame 0 only: what a tracker may be given) and scene.json (the full config,
 seed, the plan with its predicted difficulty figures, and the measured ones). Deterministic for a seed; written
-to a temporary folder and renamed at the end. The difficulty ranges of benchmark.md are met by construction,
+to a temporary folder and renamed at the end. The difficulty ranges of docs/benchmark.md §4 are met by construction,
 before rendering (synth/generate.py, plan_scene): refused then, on the benchmark's layout only; a measured
 figure outside its range is a warning."""
 

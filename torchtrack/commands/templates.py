@@ -1,4 +1,5 @@
-"""Build or inspect the motion-template database (benchmark.md "template database"; retrieval.md §4, §6).
+"""Build or inspect the motion-template database (docs/benchmark.md §8, "template database"; docs/retrieval.md
+§4, §6).
 
 ``templates build --out FILE`` generates varied training clips from the DeepMimic training cycles only
 (humanoid3d_walk, humanoid3d_run slowed to jogging), cuts two-step units at the foot lifts, learns one MT per

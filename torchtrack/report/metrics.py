@@ -1,4 +1,4 @@
-"""HumanEva error of tracked markers against ground truth (Sigal, Balan & Black, IJCV 2010; benchmark.md).
+"""HumanEva error of tracked markers against ground truth (Sigal, Balan & Black, IJCV 2010; docs/benchmark.md §7).
 
 Per frame t, D_t = (1/M) Σ_m ‖m̂_t,m − m_t,m‖ in millimetres (M = 15 virtual markers at joint centres and limb
 ends, absolute world positions); the sequence is scored by the mean, the standard deviation (population, over

@@ -1,5 +1,5 @@
 """Retrieval: relational features, motion templates, subsequence DTW, classification, MT priors
-(Baak et al. 2009, Sects. 3.1-3.3; spec ../shared/spec/retrieval.md).
+(Baak et al. 2009, Sects. 3.1-3.3; reference: docs/retrieval.md).
 
 - ``features``: the 41 Boolean features (B, T, 24, 3) -> (B, 41, T), hysteresis, 30 Hz sub-sampling.
 - ``templates``: MT learning (warping, averaging, re-balancing), quantization, mirroring, MT priors.

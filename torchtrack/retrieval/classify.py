@@ -1,4 +1,4 @@
-"""MT-based local classification (retrieval.md §5; Baak et al. 2009, Sect. 3.2, Eqs. 5–7).
+"""MT-based local classification (docs/retrieval.md §5; Baak et al. 2009, Sect. 3.2, Eqs. 5–7).
 
 Given a template database (one quantized MT per class) and a feature sequence, compute the MT cost matrices
 c^Q (Eq. 5 with the toolbox's length normalisation), the distance functions Δ_p = D_p[n_p - 1, :] by subsequence
@@ -72,7 +72,7 @@ def frame_ranges_for(n_frames: int, fps: float) -> tuple[np.ndarray, np.ndarray]
 
 
 def check_ignored_features(ignore: Sequence[int], where: str = "ignore") -> list[int]:
-    """Validated 1-based feature numbers (retrieval.md §3) to leave out of the MT cost: sorted, unique ints in
+    """Validated 1-based feature numbers (docs/retrieval.md §3) to leave out of the MT cost: sorted, unique ints in
     [1, 41]; raises ValueError naming ``where`` otherwise."""
     out = []
     for f in ignore:

@@ -1,4 +1,4 @@
-"""The motion-template database (benchmark.md "template database"; retrieval.md §4 "training units").
+"""The motion-template database (docs/benchmark.md §8 "template database"; docs/retrieval.md §4 "training units").
 
 Six classes — walk2StepsL/R, jog2StepsL/R, walk2jogL/R — learned from two-step units cut out of varied
 training clips generated ONLY from the DeepMimic training cycles ``humanoid3d_walk`` and ``humanoid3d_run``

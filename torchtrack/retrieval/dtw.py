@@ -1,4 +1,4 @@
-"""Dynamic time warping in torch: the subsequence DTW of MT matching (retrieval.md §5) and the plain global DTW
+"""Dynamic time warping in torch: the subsequence DTW of MT matching (docs/retrieval.md §5) and the plain global DTW
 of MT learning (§4), with backtracking, Δ^min / Δ^arg (Baak et al. 2009, Eqs. 6, 7) and hit selection.
 
 Axis convention everywhere: cost (..., n, L) with n = template (query) columns on axis -2 and L = sequence
@@ -116,13 +116,13 @@ class RawHit:
 
 def select_hits(delta: torch.Tensor, starts: torch.Tensor, tau: float,
                 classes: torch.Tensor | None = None) -> list[RawHit]:
-    """Hit selection of retrieval.md §5 (the toolbox's essential local minima), exactly:
+    """Hit selection of docs/retrieval.md §5 (the toolbox's essential local minima), exactly:
 
     repeat while min Δ <= τ: e = argmin Δ; s = start of the best path ending at e; L = e-s+1; if s lies in the
     start zone of an earlier hit record nothing, else record (s, e, class, cost) and mark the start zone
     [s-⌈0.1L⌉, s+⌈0.5L⌉); in both cases set Δ = ∞ on [e-⌈0.5L⌉, e+⌈0.1L⌉] (closed).
 
-    The start zone is half-open (retrieval.md §5): the next two-step unit of the other foot starts half a unit
+    The start zone is half-open (docs/retrieval.md §5): the next two-step unit of the other foot starts half a unit
     later, exactly on the zone's upper end s+⌈0.5L⌉, and a closed zone dropped it.
 
     Args:

@@ -1,7 +1,7 @@
 """Relational features (Müller, Röder, Clausen 2005; Müller & Röder 2006; Baak et al. 2009): 41 Boolean
 functions of 24 body points per frame, with smoothing and lenient/strict hysteresis.
 
-Spec: ``../shared/spec/retrieval.md`` §§1–3. Features are numbered 1..41 as in the table of §3 (right side
+Reference: ``docs/retrieval.md`` §§1–3. Features are numbered 1..41 as in the table of §3 (right side
 first in each pair); the row index of the ``(B, 41, T)`` output is ``number - 1``.
 
 Pipeline (each step is a public function that returns its intermediates):
@@ -351,7 +351,7 @@ def compute_features_from_poses(rig, pose: torch.Tensor, fps: float) -> torch.Te
     """Features of pose sequences via the rig (z-up world). pose (B, T, P) -> (B, 41, T) bool, capture rate."""
     names = tuple(rig.feature_point_names)
     if names != POINT_NAMES:
-        raise ValueError(f"rig.feature_point_names {names} differ from the 24 points of retrieval.md §1")
+        raise ValueError(f"rig.feature_point_names {names} differ from the 24 points of docs/retrieval.md §1")
     with torch.no_grad():
         pts = rig.points(pose, list(names))
     return compute_relational_features(pts, fps, up=2)

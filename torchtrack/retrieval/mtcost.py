@@ -1,5 +1,5 @@
 """The quantized-MT value convention and §5's local cost between a quantized MT and a feature sequence
-(retrieval.md §§4–5; Baak et al. 2009, Eq. 5).
+(docs/retrieval.md §§4–5; Baak et al. 2009, Eq. 5).
 
 Both MT learning (``templates.learn_pose_table`` aligns training units to the MT on this cost) and classification
 (``classify.compute_delta_functions``) use it; it lives here, below both, so that neither imports the other for it.

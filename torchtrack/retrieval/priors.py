@@ -1,4 +1,4 @@
-"""Tracking priors from MT priors (retrieval.md §6; Baak et al. 2009, Sect. 3.3): a hit's DTW path aligns template
+"""Tracking priors from MT priors (docs/retrieval.md §6; Baak et al. 2009, Sect. 3.3): a hit's DTW path aligns template
 columns with sequence frames, so a marked MT region (feature row, template columns) becomes a capture-frame
 range of the classified sequence, e.g. "frames 812–840: left foot on ground".
 

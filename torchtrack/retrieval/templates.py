@@ -1,4 +1,4 @@
-"""Motion templates (Müller & Röder, SCA 2006; retrieval.md §4): learning by iterated DTW warping and weighted
+"""Motion templates (Müller & Röder, SCA 2006; docs/retrieval.md §4): learning by iterated DTW warping and weighted
 averaging with length re-balancing, quantization into {0, 1, *}, left/right mirroring, expansion for matching,
 the automatic marking of MT priors (§6), the MT's pose table (ours: the training units' joint angles carried onto
 the template columns, ``learn_pose_table``), and (de)serialisation of a template database.

@@ -76,7 +76,7 @@ class Rig:
         lower, upper: (P,) joint limits (±inf for the root).
         link_names: (L,) every frame of the chain (including the root's and spherical joints' intermediate
             links); ``link_transforms`` returns them in this order.
-        feature_point_names: the 24 points of retrieval.md §1.  marker_names: the 15 HumanEva markers.
+        feature_point_names: the 24 points of docs/retrieval.md §1.  marker_names: the 15 HumanEva markers.
         point_names: every named point (feature points and markers).
         urdf_path, table_path: where the rig was loaded from.
     """

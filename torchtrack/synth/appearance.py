@@ -1,5 +1,6 @@
 """Appearance of the S4-synth scene: the procedural textured room behind the subject, clothing colours, image noise, and the
-clothing-like surface displacement of the rendered subject (benchmark.md, "Appearance", "Model mismatch")."""
+clothing-like surface displacement of the rendered subject (docs/benchmark.md §2: "Room", "Subject and model
+mismatch", "Noise variant")."""
 
 from __future__ import annotations
 
@@ -109,7 +110,8 @@ def cloth_displacement(vertices_local: torch.Tensor, vertex_link: torch.Tensor, 
 
 
 def add_noise(img: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
-    """I.i.d. Gaussian noise of std ``sigma`` on 0-255 intensities, clipped, uint8 (benchmark.md noise variant)."""
+    """I.i.d. Gaussian noise of std ``sigma`` on 0-255 intensities, clipped, uint8 (docs/benchmark.md §2, noise
+    variant)."""
     if sigma <= 0:
         return img
     return np.clip(img.astype(np.float32) + rng.normal(0, sigma, img.shape).astype(np.float32), 0, 255).round().astype(np.uint8)

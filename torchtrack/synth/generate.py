@@ -1,7 +1,7 @@
-"""Generate an S4-synth data set (benchmark.md): render the mismatched subject driven by the S4 motion from
+"""Generate an S4-synth data set (docs/benchmark.md): render the mismatched subject driven by the S4 motion from
 four calibrated cameras over textured backgrounds, and write images, calibration, ground truth, the
 first-frame pose and the scene description (with its difficulty figures: planned before rendering so that they
-lie in benchmark.md's ranges, ``plan_scene``, and measured after it)."""
+lie in docs/benchmark.md §4's ranges, ``plan_scene``, and measured after it)."""
 
 from __future__ import annotations
 
@@ -46,7 +46,7 @@ SCALED_LINKS = ["right_hip", "right_knee", "left_hip", "left_knee", "right_shoul
 
 
 def make_subject(nominal: Rig, cfg: dict, rng: np.random.Generator) -> Subject:
-    """The model mismatch of benchmark.md: limb proportions within ±proportion_pct and a 1–2 cm clothing
+    """The model mismatch of docs/benchmark.md §2: limb proportions within ±proportion_pct and a 1–2 cm clothing
     displacement. Left and right limbs are scaled independently, as a real actor's differ from a scan."""
     pct = cfg["mismatch"]["proportion_pct"] / 100.0
     scales = {name: float(1.0 + rng.uniform(-pct, pct)) for name in SCALED_LINKS}
@@ -60,7 +60,8 @@ def make_subject(nominal: Rig, cfg: dict, rng: np.random.Generator) -> Subject:
 
 
 def make_cameras(cfg: dict, rng: np.random.Generator) -> list[Camera]:
-    """Cameras at the corners of the capture volume, about 2-2.5 m high, looking at its centre (benchmark.md)."""
+    """Cameras at the corners of the capture volume, about 2-2.5 m high, looking at its centre (docs/benchmark.md
+    §2)."""
     c = cfg["cameras"]
     n = int(c["count"])
     if n < 1:
@@ -94,7 +95,7 @@ def make_backgrounds(cfg: dict, cams: list[Camera], room_seed: int, stride: int 
                                               np.random.default_rng(room_seed), stride) for c in cams])
 
 
-# The layout that benchmark.md fixes and whose difficulty ranges synth meets by construction: 4 cameras and the
+# The layout that docs/benchmark.md fixes and whose difficulty ranges synth meets by construction: 4 cameras and the
 # full 1257-frame sequence. Other layouts (other camera counts, other segments) record and warn.
 BENCHMARK_SEGMENTS = "walk:400,walk2jog:30,jog:370,balance:457"
 BENCHMARK_CAMERAS = 4
@@ -103,7 +104,7 @@ PLAN_STRIDE = 4       # the candidate rooms are ray-cast at every 4th pixel in e
 
 
 def is_benchmark_layout(cfg: dict) -> bool:
-    """Whether ``cfg`` asks for the benchmark's layout (4 cameras, the full sequence of benchmark.md)."""
+    """Whether ``cfg`` asks for the benchmark's layout (4 cameras, the full sequence of docs/benchmark.md §3)."""
     return (int(cfg["cameras"]["count"]) == BENCHMARK_CAMERAS
             and parse_segments(cfg["segments"]) == parse_segments(BENCHMARK_SEGMENTS))
 
@@ -131,14 +132,14 @@ def _median(x: torch.Tensor) -> float:
 def plan_scene(cfg: dict, subject: Subject, cams: list[Camera], room_seed: int, renderer: Renderer,
                pose: torch.Tensor, enforce: bool) -> tuple[list[Camera], int, dict, list[str]]:
     """Choose the free parameters of a scene so that its difficulty figures lie in the [checks] ranges, before
-    any frame of the data set is rendered (benchmark.md pins colour overlap, subject height, self-occlusion).
+    any frame of the data set is rendered (docs/benchmark.md §4 pins colour overlap, subject height, self-occlusion).
 
     ``pose`` (T, P) is the sequence the figures are planned on (the benchmark's), measured at every
     ``checks.measure_every``-th frame as the post-render measurement does.
 
     - Subject height: the clothed subject's vertices at those frames are projected into the cameras
       (``metrics.projected_height_spans``); if the median span lies outside the height range shrunk by
-      ``checks.prediction_margin``, the focal length (which benchmark.md leaves free) is scaled to bring it to
+      ``checks.prediction_margin``, the focal length (which docs/benchmark.md leaves free) is scaled to bring it to
       the nearest end of that shrunk range; otherwise the cameras are kept as drawn.
     - Colour overlap: the subject's colour histograms come from a subject-only pass of the renderer at
       ``PLAN_FRAMES`` of those frames (no background, nothing written; it also gives the self-occlusion at those
@@ -317,7 +318,7 @@ def prepare_scene(cfg: dict) -> PreparedScene:
 def synthesize(out: str | Path, cfg: dict, progress: bool = True, overwrite: bool = False) -> dict:
     """Write an S4-synth data set to ``out`` (atomically: a temporary folder renamed at the end).
 
-    The difficulty figures of benchmark.md are met by construction: ``prepare_scene`` plans the room and the
+    The difficulty figures of docs/benchmark.md §4 are met by construction: ``prepare_scene`` plans the room and the
     focal length before any frame is rendered (and refuses then, on the benchmark's layout only, a config for
     which no choice meets the ranges). After rendering the figures are measured and recorded in scene.json
     ("difficulty", beside the plan's "predicted"); one outside its range is a warning (``scene["warnings"]``),
@@ -411,7 +412,7 @@ def _measure(r, rgb, verts, normals, cams, centers, h_fg, h_bg, spans, occl, bin
 
 
 def difficulty_warnings(cfg: dict, d: dict, benchmark: bool) -> list[str]:
-    """One line per measured difficulty figure outside its [checks] range (benchmark.md)."""
+    """One line per measured difficulty figure outside its [checks] range (docs/benchmark.md §4)."""
     ck = cfg["checks"]
     where = "" if benchmark else " (not the benchmark's layout: recorded, not enforced)"
     out = []

@@ -1,4 +1,4 @@
-"""Difficulty figures of S4-synth that benchmark.md pins: colour overlap between subject and background,
+"""Difficulty figures of S4-synth that docs/benchmark.md §4 pins: colour overlap between subject and background,
 subject size in the image, and self-occlusion."""
 
 from __future__ import annotations

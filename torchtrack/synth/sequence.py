@@ -1,8 +1,8 @@
-"""The S4-synth motion (benchmark.md, "the sequence"): walking on an ellipse, a walk-to-jog change, jogging on
+"""The S4-synth motion (docs/benchmark.md §3): walking on an ellipse, a walk-to-jog change, jogging on
 the same ellipse, slowing to a stand, then balancing on one foot and then the other.
 
 Walking and jogging come from real motion capture (the `walker/` clips and the slowed `humanoid3d_run`,
-data.md); they are stitched in a common frame, bent onto the ellipse, and the procedural balancing (in no
+docs/benchmark.md §3); they are stitched in a common frame, bent onto the ellipse, and the procedural balancing (in no
 template class) is appended in world coordinates with the stance foot pinned to the ground.
 """
 
@@ -127,7 +127,7 @@ def ground_contacts(rig: Rig, pose: torch.Tensor, fps: float, max_speed: float =
     Motion capture driven through another body floats: the clips' floor is normalised once per clip with the
     nominal rig, a subject with 3 % shorter legs then hovers by that much, and the jog's smaller amplitudes
     lift its stance foot while it is planted (S4-synth v1, seed 0: the lowest sole point 9-30 mm above the floor
-    while walking, 23-91 mm while jogging; benchmark.md's actor walks on the floor, and the foot-on-ground
+    while walking, 23-91 mm while jogging; docs/benchmark.md §3's actor walks on the floor, and the foot-on-ground
     prior, Eq. 8, assumes so). A foot is *planted* at frames where its sole centre moves horizontally at most
     ``max_speed`` m/s; the root offset is the height of the lowest sole point of the lowest planted foot there,
     linearly interpolated across frames with no planted foot (a jog's flight keeps its height above the stances

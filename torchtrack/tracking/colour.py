@@ -1,8 +1,8 @@
 """Colour models of the region modality: per-camera foreground densities per appearance group and one
 background density, estimated from inside / outside the projected mesh and kept over time.
 
-This is the p1 / p2 of the seed tracker's region energy (Schmaltz, Rosenhahn, Brox et al. 2007; tracking.md
-§1) in the form SRT3D / M3T use it (tracking.md §2): joint colour histograms (``bins`` per channel, so
+This is the p1 / p2 of the seed tracker's region energy (Schmaltz, Rosenhahn, Brox et al. 2007)
+in the form SRT3D / M3T (Stoiber et al.) use it: joint colour histograms (``bins`` per channel, so
 ``bins³`` cells), updated with a temporal learning rate
 
     h_t = (1 − α) h_{t−1} + α ĥ_t,                 α = 1 at the first frame (initialisation),
@@ -18,7 +18,7 @@ background in row G and, with ``n_links`` = L > 0, the local background of link 
 one-pixel border dropped: it mixes colours); background pixels from a band of ``bg_band_px`` pixels around
 the silhouette (RBOT's observation that local statistics beat global ones), never from background images.
 
-Local background models (``local_bg``; RBOT's temporally consistent local histograms, tracking.md §2, in
+Local background models (``local_bg``; RBOT's temporally consistent local histograms (Tjaden et al. 2018), in
 the per-part form M3T's multi-body setting suggests): besides the band-wide background row, every body link l
 gets a background row of its own, estimated from the band pixels whose nearest link (Chebyshev distance at
 8×8-block resolution) is l. The floor's blue/black checker then dominates the background next to the legs,

@@ -1,4 +1,4 @@
-"""Retrieved motion priors as soft constraints (Baak et al. 2009, Sect. 4; retrieval.md §6).
+"""Retrieved motion priors as soft constraints (Baak et al. 2009, Sect. 4; docs/retrieval.md §6).
 
 Each prior is a ``Modality``: extra residual rows of the same least-squares problem as the image evidence, with a
 configured weight — to the solver it is indistinguishable from an image modality (M3T's soft constraints). A
@@ -130,7 +130,7 @@ class FootOnGroundModality(Modality):
         return Residuals(r=r.reshape(B, -1) / self.sigma, J=J, name=self.name, group=3)
 
 
-# points of the feature definitions (retrieval.md §3): F1/2 hands, F40/41 feet, plane (neck, rhip, lhip)
+# points of the feature definitions (docs/retrieval.md §3): F1/2 hands, F40/41 feet, plane (neck, rhip, lhip)
 LIMB_POINTS = {("hand", "right"): "rwrist", ("hand", "left"): "lwrist",
                ("foot", "right"): "rankle", ("foot", "left"): "lankle"}
 TORSO_POINTS = ("neck", "rhip", "lhip")
@@ -138,7 +138,7 @@ TORSO_POINTS = ("neck", "rhip", "lhip")
 
 def forward_normal(neck: torch.Tensor, rhip: torch.Tensor, lhip: torch.Tensor) -> torch.Tensor:
     """Forward normal of the torso plane (neck, rhip, lhip), unit((neck − lhip) × (rhip − lhip)): (..., 3) each
-    → (..., 3). Points forward (retrieval.md §3 notes; +x for the rig's rest pose)."""
+    → (..., 3). Points forward (docs/retrieval.md §3 notes; +x for the rig's rest pose)."""
     n = torch.linalg.cross(neck - lhip, rhip - lhip, dim=-1)
     return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 

@@ -4,9 +4,10 @@
 One correspondence update (``update_correspondences``) at the current pose χ, for B problems × C views:
 
 1. Render triangle ids and depth; map triangles to body links (label image) and appearance groups.
-2. Contour pixels of link k (tracking.md §3): a pixel of k with a 4-neighbour not of k; kept when that
-   neighbour is background or a clearly farther link (depth + ``depth_margin``) of another appearance group,
-   dropped when any neighbour of another link is nearer or ambiguous (that edge belongs to the occluder).
+2. Contour pixels of link k (after M3T's per-link region and depth test): a pixel of k with a 4-neighbour not
+   of k; kept when that neighbour is background or a clearly farther link (depth + ``depth_margin``) of another
+   appearance group, dropped when any neighbour of another link is nearer or ambiguous (that edge belongs to the
+   occluder).
    At most ``lines_per_link`` per link and view (a deterministic pseudo-random pick), giving a fixed slot
    layout (C, L, lines_per_link) shared by the batch, so that ``rig.jacobian`` runs once for all problems.
 3. Normal n (outward, unit) = −∇(G_σ ∗ 1[label = k]) at the pixel: the gradient of the smoothed own-link mask,
@@ -335,7 +336,7 @@ class RegionModality(Modality):
 
     def image_score(self, pose: torch.Tensor) -> torch.Tensor:
         """Region energy of the split at ``pose`` (B, P), higher = better: Σ over the projected silhouettes of
-        log p_f / (1 − p_f) (the seed tracker's −E up to a pose-independent constant; tracking.md §1), p_f of
+        log p_f / (1 − p_f) (the seed tracker's −E up to a pose-independent constant; Schmaltz et al. 2007), p_f of
         each pixel's group against the background next to its link, clipped like the line posteriors. Pixels
         outside the quantised window count 0. Returns (B,) float64."""
         tri, _, y0, x0, _ = self.render(pose)
