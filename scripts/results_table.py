@@ -2,7 +2,7 @@
 σ / max error (mm) of the initial step, iteration 1 and the last iteration, the last-to-initial ratio, and the
 mean per segment (walk, walk2jog, jog, balance) of the initial step and the last iteration.
 
-    python scripts/results_table.py RUN [RUN ...] [--names A,B,...] [--out table.json]
+    python scripts/results_table.py RUN [RUN ...] [--names "A;B;..."] [--out table.json]
 
 Reads RUN/metrics.json only (``torchtrack track`` writes it).
 """
@@ -51,10 +51,10 @@ def markdown(rows: list[dict]) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", type=Path)
-    ap.add_argument("--names", default=None, help="comma-separated (default: the folder names)")
+    ap.add_argument("--names", default=None, help="semicolon-separated (default: the folder names)")
     ap.add_argument("--out", type=Path, default=None, help="also write the rows as JSON")
     args = ap.parse_args()
-    names = args.names.split(",") if args.names else [r.name for r in args.runs]
+    names = args.names.split(";") if args.names else [r.name for r in args.runs]
     if len(names) != len(args.runs):
         raise SystemExit("--names: one name per run")
     rows = [row(r, n) for r, n in zip(args.runs, names)]
