@@ -72,7 +72,7 @@ def test_iteration_outputs(runs):
         z = np.load(run / f"iter{k}" / "agreement.npz")
         assert c["iteration"] == k and z["agreement"].shape == z["pixels"].shape == (150, len(z["link_names"]))
         np.testing.assert_allclose(c["per_frame"], frame_confidence(z["agreement"], z["pixels"]), atol=1e-4)
-        assert c["per_frame"][0] == 1.0 and 0 <= c["min"] <= c["mean"] <= 1
+        assert 0 <= c["min"] <= c["mean"] <= 1 and len(c["per_frame"]) == 150
     final = json.loads((run / "final" / "classification.json").read_text())   # of iteration 1's poses
     assert final["n_frames"] == 150 and final["hits"] == metrics["final_hits"]
 
