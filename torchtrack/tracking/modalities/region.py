@@ -334,34 +334,12 @@ class RegionModality(Modality):
             depths.append(out["depth"])
         return torch.cat(tris), torch.cat(depths), y0, x0, verts
 
-    def image_score(self, pose: torch.Tensor) -> torch.Tensor:
-        """Region energy of the split at ``pose`` (B, P), higher = better: Σ over the projected silhouettes of
-        log p_f / (1 − p_f) (the seed tracker's −E up to a pose-independent constant; Schmaltz et al. 2007), p_f of
-        each pixel's group against the background next to its link, clipped like the line posteriors. Pixels
-        outside the quantised window count 0. Returns (B,) float64."""
+    def silhouette_posteriors(self, pose: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Every rendered silhouette pixel at ``pose`` (B, P) inside the quantised window: its problem b, camera c,
+        body link (compact index) and p_f, its group's posterior against the background next to its link,
+        clipped like the line posteriors. Returns four (M,) tensors (p_f float32)."""
         tri, _, y0, x0, _ = self.render(pose)
-        B, C = pose.shape[0], len(self.cams)
-        bc, v, u = (tri >= 0).nonzero(as_tuple=True)
-        t = tri[bc, v, u]
-        b, c = bc // C, bc % C
-        cell = self.cells[b, c, v + y0[bc], u + x0[bc]]
-        inside = cell >= 0
-        b, c, t, cell = b[inside], c[inside], t[inside], cell[inside]
-        hist = self.colour.hist
-        hf = hist[b, c, self.face_group[t], cell]
-        hb = hist[b, c, self.colour.bg_row(self.face_link[t]), cell]
-        eps = self.cfg.posterior_clip
-        pf = (hf / (hf + hb)).clamp(eps, 1 - eps).double()
-        return torch.zeros(B, dtype=torch.float64).index_add_(0, b, torch.log(pf) - torch.log1p(-pf))
-
-    def link_agreement(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """How well each link's projected silhouette at ``pose`` (B, P) is explained by the colour models: the
-        mean over its pixels of p_f, its group's posterior against the background next to it (as in
-        ``image_score``). A limb that slid onto the background covers pixels of background colour and scores
-        low; a well-placed one scores near the frame-0 value. Returns the means (B, C, L) (0 where a link has no
-        pixel in a view) and the pixel counts (B, C, L) float; L = the body links (``self.link_names``)."""
-        tri, _, y0, x0, _ = self.render(pose)
-        B, C, L = pose.shape[0], len(self.cams), len(self.link_names)
+        C = len(self.cams)
         bc, v, u = (tri >= 0).nonzero(as_tuple=True)
         t = tri[bc, v, u]
         b, c = bc // C, bc % C
@@ -373,7 +351,23 @@ class RegionModality(Modality):
         hf = hist[b, c, self.face_group[t], cell]
         hb = hist[b, c, self.colour.bg_row(link), cell]
         eps = self.cfg.posterior_clip
-        pf = (hf / (hf + hb).clamp_min(1e-30)).clamp(eps, 1 - eps)
+        return b, c, link, (hf / (hf + hb)).clamp(eps, 1 - eps)
+
+    def image_score(self, pose: torch.Tensor) -> torch.Tensor:
+        """Region energy of the split at ``pose`` (B, P), higher = better: Σ over the projected silhouettes of
+        log p_f / (1 − p_f) (the seed tracker's −E up to a pose-independent constant; Schmaltz et al. 2007;
+        ``silhouette_posteriors``). Pixels outside the quantised window count 0. Returns (B,) float64."""
+        b, _, _, pf = self.silhouette_posteriors(pose)
+        pf = pf.double()
+        return torch.zeros(pose.shape[0], dtype=torch.float64).index_add_(0, b, torch.log(pf) - torch.log1p(-pf))
+
+    def link_agreement(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """How well each link's projected silhouette at ``pose`` (B, P) is explained by the colour models: the
+        mean over its pixels of p_f (``silhouette_posteriors``). A limb that slid onto the background covers
+        pixels of background colour and scores low. Returns the means (B, C, L) (0 where a link has no pixel in
+        a view) and the pixel counts (B, C, L) float; L = the body links (``self.link_names``)."""
+        B, C, L = pose.shape[0], len(self.cams), len(self.link_names)
+        b, c, link, pf = self.silhouette_posteriors(pose)
         key = (b * C + c) * L + link
         total = torch.zeros(B * C * L).index_add_(0, key, pf.float())
         count = torch.zeros(B * C * L).index_add_(0, key, torch.ones_like(pf, dtype=torch.float32))
