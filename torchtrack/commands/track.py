@@ -167,23 +167,17 @@ def _after_failure(out, aside) -> None:
 
 
 def shortest_template(templates=None):
-    """(name, columns at 30 Hz) of the shortest motion template of a database JSON (None: the default one), as
-    the classification matches it (columns expanded by their weights); None where the file cannot be read (the
-    loop's ``load_database`` then says why). Reads only the weights, without building the templates."""
-    import json
-    from pathlib import Path
+    """(name, columns at 30 Hz) of the shortest motion template of a database (None: the default one), as the
+    classification matches it (``MotionTemplate.expanded``); None where the database cannot be read (the loop's
+    ``load_database`` then says why)."""
+    from torchtrack.core import InputError
+    from torchtrack.retrieval.database import load_database
 
-    from torchtrack.retrieval import database
-
-    path = templates or getattr(database, "DEFAULT_PATH", None)      # what load_database(None) reads
-    if path is None:
-        return None
     try:
-        doc = json.loads(Path(path).read_text(encoding="utf-8"))
-        lengths = {t["name"]: sum(max(1, int(abs(float(w)) + 0.5)) for w in t["weights"]) for t in doc["templates"]}
-    except (OSError, ValueError, KeyError, TypeError):
+        db = load_database(templates)
+    except InputError:
         return None
-    return min(lengths.items(), key=lambda kv: kv[1]) if lengths else None
+    return min(((t.name, int(t.expanded()[0].shape[1])) for t in db.templates), key=lambda kv: kv[1])
 
 
 def short_sequence_warning(n_frames: int, fps: float, templates=None):
