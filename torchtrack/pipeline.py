@@ -38,7 +38,7 @@ from tqdm import tqdm
 from torchtrack.core import atomic_save_npz
 from torchtrack.priors import active_specs, allocate_priors, save_priors
 from torchtrack.report.metrics import per_frame_error_mm
-from torchtrack.tracking.confidence import (ConfidenceConfig, confidence_at, reference_agreement,
+from torchtrack.tracking.confidence import (REFERENCE_FRAMES, ConfidenceConfig, confidence_at, reference_agreement,
                                             summarize_confidence)
 from torchtrack.retrieval.classify import Classification, classify_features, combine_classifications
 from torchtrack.retrieval.features import compute_features_from_poses
@@ -153,8 +153,9 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                 errors.append(err)
                 post = {"err_mm": f"{err:.0f}", "mean_mm": f"{np.mean(errors):.1f}"}
             if board is not None and info is not None:
+                ref = reference_agreement(agree[:REFERENCE_FRAMES + 1])      # fixed once frame 10 is tracked
                 board.frame(t, info, errors[-1] if errors else None,
-                            confidence=float(confidence_at(agree[-1], reference_agreement(agree), pixels[0])))
+                            confidence=float(confidence_at(agree[-1], ref, pixels[0])))
             if drawer is not None and board.wants_image(t):
                 board.overlay(t, drawer.draw(t, pose[0].double().numpy()))
             bar.set_postfix(post, refresh=False)
