@@ -1,13 +1,21 @@
-"""Benchmark the tracker: median ms per frame, LM iterations per frame and peak memory for B = 1 and B = 8
-problems (4 views, 656×490), each B in a fresh subprocess so that its peak RSS is its own.
+"""Benchmark the initial step: ms per frame (mean, median, p95), the split by stage, a profile, LM iterations
+and peak memory, for this checkout and, timed in the same run on the same frames, an earlier commit.
 
-    .venv/bin/python scripts/bench_tracking.py --out bench_tracking.json [--dataset data/s4] [--frames 13]
+    .venv/bin/python scripts/bench_tracking.py --data DATA --baseline REF --out bench_tracking.json \
+        [--frames 200] [--rounds 2] [--threads 2] [--batch 8] [--recording examples/pose2sim_demo] [--scaling]
 
-Without --dataset the scene is the rig mesh rendered over textured backgrounds walking 2 cm per frame with
-swinging legs (the same kind of scene as tests/test_tracker.py, at full resolution). With --dataset the first
-frames of that data set are tracked (its init pose; B copies of the sequence). The first two tracked frames
-are warm-up and not timed. Memory is the subprocess's peak RSS (tracemalloc is not used: it slows the tracked
-frames down).
+DATA is an S4-synth data set (``torchtrack synth --out DATA``: seed 0, no noise). Frames 1..frames−1 are
+tracked from frame 0's pose (B = 1; the first two tracked frames are warm-up and not timed; the mean includes
+the leg-hypothesis frames, every ``tracker.leg_hypothesis_every``-th). This machine's speed drifts by up to
+2.5× within minutes, so the ratio is the one that counts: REF (a commit, e.g. the code before a speed change)
+is checked out into a temporary ``git worktree`` and the two are run alternately, ``--rounds`` times each,
+the order swapped every round; the reported ratio is the median over rounds of baseline mean / this mean.
+
+Each run is a fresh subprocess (its peak RSS is its own) that reads each frame when it tracks it. Further
+runs of this checkout only: ``--batch B`` (B copies of the sequence in one batched solve, fewer frames),
+``--recording DIR`` (a user's recording at its working scale with configs/recording.toml's tracker settings),
+``--scaling`` (the rendered rig scene of ``scene`` with 1, 2, 4, 8 views at 656×490 and 4 views at 0.5×, 1×,
+2× that size). ``--profile-frames`` frames of both versions run under cProfile for the top functions.
 """
 
 from __future__ import annotations
@@ -18,12 +26,21 @@ import math
 import os
 import platform
 import resource
+import shutil
+import statistics
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
-def scene(width=656, height=490, frames=12):
+# ---------------------------------------------------------------------------------------------- the worker
+def scene(n_views=4, width=656, height=490, frames=12):
+    """The rig mesh walking 2 cm per frame with swinging legs over textured backgrounds, seen by ``n_views``
+    cameras on a ring (the kind of scene of tests/test_tracker.py): (rig, cameras, pose0, frame(t))."""
     import torch
 
     from torchtrack.camera import look_at
@@ -31,16 +48,17 @@ def scene(width=656, height=490, frames=12):
     from torchtrack.rig import Rig
 
     rig = Rig.load()
-    f = 860.0
+    f = 860.0 * width / 656
     K = torch.tensor([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]], dtype=torch.float64)
     cams = [look_at(torch.tensor([6.5 * math.cos(a), 5.5 * math.sin(a), 2.3], dtype=torch.float64),
                     torch.tensor([0.0, 0.0, 0.9], dtype=torch.float64), K=K, width=width, height=height, name=f"C{i}")
-            for i, a in enumerate(math.pi / 4 + math.pi / 2 * k for k in range(4))]
+            for i, a in enumerate(math.pi / 4 + 2 * math.pi / n_views * k for k in range(n_views))]
     g = torch.Generator().manual_seed(0)
     pal = torch.tensor([[0.55, 0.52, 0.48], [0.35, 0.40, 0.30], [0.65, 0.60, 0.50], [0.22, 0.26, 0.38],
                         [0.70, 0.70, 0.72], [0.55, 0.25, 0.20]])
-    idx = torch.randint(0, len(pal), (4, height // 16 + 1, width // 16 + 1), generator=g)
-    bg = pal[idx].repeat_interleave(16, 1).repeat_interleave(16, 2)[:, :height, :width]
+    tile = max(1, round(16 * width / 656))
+    idx = torch.randint(0, len(pal), (n_views, height // tile + 1, width // tile + 1), generator=g)
+    bg = pal[idx].repeat_interleave(tile, 1).repeat_interleave(tile, 2)[:, :height, :width]
     bg = ((bg + 0.05 * torch.randn(bg.shape, generator=g)).clamp(0, 1) * 255).round().to(torch.uint8)
     colours = {"skin": [0.80, 0.62, 0.50], "shirt": [0.55, 0.25, 0.20], "trousers": [0.22, 0.26, 0.38],
                "shoes": [0.15, 0.13, 0.12]}
@@ -48,8 +66,8 @@ def scene(width=656, height=490, frames=12):
     cols = torch.tensor([colours[gname] for gname in m.group_names])[m.vertex_group]
     names = list(rig.param_names)
     r = Renderer(width, height)
-    poses, images = [], []
-    for t in range(frames):
+
+    def pose(t):
         p = torch.zeros(rig.n_params)
         p[names.index("root_tz")] = 0.9
         p[names.index("root_tx")] = 0.02 * t
@@ -57,55 +75,99 @@ def scene(width=656, height=490, frames=12):
         p[names.index("left_hip_z")] = 0.4 * math.sin(0.3 * t)
         p[names.index("right_hip_z")] = -0.4 * math.sin(0.3 * t)
         p[names.index("left_knee")] = -0.3 - 0.3 * math.sin(0.3 * t) ** 2
-        poses.append(p)
-        images.append(r.render(rig.mesh_vertices(p), m.faces, cams, colors=cols, background=bg, outputs=("rgb",))["rgb"])
+        return p
+
+    images = [r.render(rig.mesh_vertices(pose(t)), m.faces, cams, colors=cols, background=bg,
+                       outputs=("rgb",))["rgb"] for t in range(frames)]
     r.release()
-    return rig, cams, poses[0], images
+    return rig, cams, pose(0), images.__getitem__, None
 
 
-def bench_one(batch: int, frames: int, dataset: str | None, threads: int) -> dict:
+def source(spec: dict):
+    """(rig, cameras, pose0, frame(t) -> (C, H, W, 3) uint8, tracker-config overrides or None) of a run spec."""
+    if spec["kind"] == "scene":
+        return scene(spec["views"], round(656 * spec["scale"]), round(490 * spec["scale"]), spec["frames"])
+    from torchtrack.core import load_config
+    from torchtrack.pipeline import open_input
+
+    rec_cfg = load_config(None, "recording.toml") if spec["kind"] == "recording" else None
+    ds, rig = open_input(spec["path"], rec_cfg, log=lambda *a, **k: None)
+    return rig, ds.cameras, ds.init_pose, ds.frames, (rec_cfg or {}).get("track")
+
+
+def run_worker(spec: dict) -> dict:
     import torch
 
     from torchtrack.core import load_config
-    from torchtrack.rig import Rig
     from torchtrack.tracking.tracker import Tracker, config_from_dict
 
-    torch.set_num_threads(threads)
-    if dataset:
-        from torchtrack.data import load_dataset
-        rig = Rig.load()
-        ds = load_dataset(dataset, param_names=rig.param_names)
-        cams, pose0 = ds.cameras, ds.init_pose
-        images = [ds.frames(t) for t in range(frames)]
-        ds.close()
-    else:
-        rig, cams, pose0, images = scene(frames=frames)
-    tc, rc, cc = config_from_dict(load_config(None, "track.toml"))
-    tracker = Tracker(rig, cams, tc, rc, cc)
-    tracker.start(pose0[None].repeat(batch, 1), images[0][None].repeat(batch, 1, 1, 1, 1))
+    torch.set_num_threads(spec["threads"])
+    rig, cams, pose0, frame, extra = source(spec)
+    cfg = load_config(None, "track.toml")
+    if extra:
+        from torchtrack.core import merge_config
+        cfg = merge_config(cfg, extra, "configs/recording.toml [track]")
+    tracker = Tracker(rig, cams, *config_from_dict(cfg))
+    B = spec["B"]
+    batch = (lambda t: frame(t)[None].repeat(B, 1, 1, 1, 1))
+    tracker.start(pose0[None].repeat(B, 1), batch(0))
+    prof = None
+    if spec.get("profile"):
+        import cProfile
+        prof = cProfile.Profile()
     ms, iters, stages = [], [], []
-    for t in range(1, frames):
-        _, info = tracker.step(images[t][None].repeat(batch, 1, 1, 1, 1))
+    for t in range(1, spec["frames"]):
+        images = batch(t)
+        if prof is not None and t == 3:
+            prof.enable()
+        _, info = tracker.step(images)
         if t > 2:
             ms.append(info.ms)
             iters.append(float(info.lm_iterations.float().mean()))
             stages.append(info.timing)
-    ms.sort()
-    mean = sum(ms) / len(ms)
-    return {"B": batch, "frames_timed": len(ms), "median_ms_per_frame": ms[len(ms) // 2],
-            "median_ms_per_frame_per_problem": ms[len(ms) // 2] / batch,
-            # the mean includes the leg-hypothesis frames (every tracker.leg_hypothesis_every-th), the median not
-            "mean_ms_per_frame": mean, "mean_ms_per_frame_per_problem": mean / batch,
-            "lm_iterations_per_frame": sum(iters) / len(iters),
-            "stage_ms_mean": {k: sum(s[k] for s in stages) / len(stages) for k in stages[0]},
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-            "threads": threads}
+    out = {"B": B, "frames_timed": len(ms), "ms": ms, "lm_iterations_per_frame": statistics.mean(iters),
+           "stage_ms_mean": {k: statistics.mean(s.get(k, 0.0) for s in stages) for k in stages[0]},
+           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+           "images": f"{len(cams)} views {cams[0].width}x{cams[0].height}"}
+    if prof is not None:
+        import pstats
+        prof.disable()
+        st = pstats.Stats(prof)
+        rows = sorted(st.stats.items(), key=lambda kv: -kv[1][2])[:spec.get("profile_rows", 20)]
+        n = len(ms)
+        out["profile"] = [{"function": f"{Path(k[0]).name}:{k[1]}({k[2]})", "calls_per_frame": v[1] / n,
+                           "own_ms_per_frame": 1000 * v[2] / n, "cumulative_ms_per_frame": 1000 * v[3] / n}
+                          for k, v in rows]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- the driver
+def summary(res: dict) -> dict:
+    ms = sorted(res.pop("ms"))
+    per = res["B"]
+    res.update({"mean_ms_per_frame": statistics.mean(ms), "median_ms_per_frame": statistics.median(ms),
+                "p95_ms_per_frame": ms[min(len(ms) - 1, math.ceil(0.95 * len(ms)) - 1)],
+                "max_ms_per_frame": ms[-1]})
+    res["mean_ms_per_frame_per_problem"] = res["mean_ms_per_frame"] / per
+    return res
+
+
+def run(tree: Path, spec: dict) -> dict:
+    """One worker on the source tree ``tree`` (this checkout or the baseline's worktree)."""
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    t0 = time.time()
+    proc = subprocess.run([sys.executable, __file__, "--_worker", json.dumps(spec)], env=env, capture_output=True,
+                          text=True, cwd=tree)
+    if proc.returncode != 0:
+        raise RuntimeError(f"benchmark worker failed ({tree}, {spec}):\n{proc.stderr[-3000:]}")
+    res = summary(json.loads(proc.stdout.strip().splitlines()[-1]))
+    res["wall_s"] = time.time() - t0
+    return res
 
 
 def reference_ms(repeats: int = 5) -> float:
     """Milliseconds of a fixed single-thread workload (20 float32 256×256 matrix products and a 1e6-element
-    sort), the best of ``repeats``: how fast the host is right now, since this VM's speed drifts ~2.5× between
-    runs; divide a frame time by it to compare runs."""
+    sort), the best of ``repeats``: how fast the host is right now."""
     import torch
 
     torch.set_num_threads(1)
@@ -121,38 +183,111 @@ def reference_ms(repeats: int = 5) -> float:
     return 1000 * best
 
 
+def worktree(ref: str) -> Path:
+    """A detached ``git worktree`` of ``ref`` in a temporary folder (removed by ``drop_worktree``)."""
+    path = Path(tempfile.mkdtemp(prefix="torchtrack-baseline-"))
+    shutil.rmtree(path)
+    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), ref], check=True,
+                   capture_output=True, text=True)
+    return path
+
+
+def drop_worktree(path: Path) -> None:
+    subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(path)], capture_output=True)
+    shutil.rmtree(path, ignore_errors=True)
+
+
+def line(name: str, r: dict) -> str:
+    return (f"{name}: {r['mean_ms_per_frame']:.0f} ms/frame mean, {r['median_ms_per_frame']:.0f} median, "
+            f"{r['p95_ms_per_frame']:.0f} p95 ({r['mean_ms_per_frame_per_problem']:.0f} per problem at B={r['B']}), "
+            f"{r['lm_iterations_per_frame']:.1f} LM iterations/frame, peak RSS {r['peak_rss_mb']:.0f} MB, "
+            f"{r['images']} ({r['wall_s']:.0f} s)")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", help="S4-synth data set folder (torchtrack synth --out DATA)")
     ap.add_argument("--out", default="bench_tracking.json")
-    ap.add_argument("--dataset", default=None)
-    ap.add_argument("--frames", type=int, default=13)   # 10 timed frames, 2 of them leg-hypothesis frames
-    ap.add_argument("--batches", default="1,8")
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--_one", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--frames", type=int, default=200, help="frames 0..frames-1 of DATA (B = 1)")
+    ap.add_argument("--baseline", default=None, help="a commit to time against (git worktree), e.g. main~5")
+    ap.add_argument("--rounds", type=int, default=2, help="alternating runs of this checkout and the baseline")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads")
+    ap.add_argument("--batch", type=int, default=0, help="also B copies in one batched solve (0 = no)")
+    ap.add_argument("--batch-frames", type=int, default=40)
+    ap.add_argument("--recording", default=None, help="also a recording folder at its working scale")
+    ap.add_argument("--recording-frames", type=int, default=60)
+    ap.add_argument("--scaling", action="store_true", help="also 1/2/4/8 views and 0.5x/1x/2x resolution")
+    ap.add_argument("--scaling-frames", type=int, default=23)
+    ap.add_argument("--profile-frames", type=int, default=40, help="cProfile this many frames (0 = no profile)")
+    ap.add_argument("--_worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
-    if args._one is not None:
-        print(json.dumps(bench_one(args._one, args.frames, args.dataset, args.threads)))
+    if args._worker is not None:
+        print(json.dumps(run_worker(json.loads(args._worker))))
         return 0
-    ref_before = reference_ms()
-    results = []
-    for b in (int(x) for x in args.batches.split(",")):
-        cmd = [sys.executable, __file__, "--_one", str(b), "--frames", str(args.frames), "--threads", str(args.threads)]
-        if args.dataset:
-            cmd += ["--dataset", args.dataset]
-        t0 = time.time()
-        out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-        results.append(json.loads(out.strip().splitlines()[-1]))
-        print(f"B={b}: {results[-1]['median_ms_per_frame']:.0f} ms/frame median, "
-              f"{results[-1]['mean_ms_per_frame']:.0f} mean "
-              f"({results[-1]['median_ms_per_frame_per_problem']:.0f} per problem), "
-              f"{results[-1]['lm_iterations_per_frame']:.1f} LM iterations/frame, "
-              f"peak RSS {results[-1]['peak_rss_mb']:.0f} MB ({time.time() - t0:.0f} s)")
-    report = {"machine": {"cpu_count": os.cpu_count(), "load_avg_1min": os.getloadavg()[0],
-                          "python": platform.python_version(), "reference_ms_before": ref_before,
-                          "reference_ms_after": reference_ms()},
-              "images": "4 views 656x490", "source": args.dataset or "rendered rig scene", "results": results}
-    with open(args.out, "w") as f:
-        json.dump(report, f, indent=2)
+    if args.data is None and args.recording is None and not args.scaling:
+        ap.error("nothing to time: give --data, --recording or --scaling")
+    trees = {"current": ROOT}
+    base = worktree(args.baseline) if args.baseline else None
+    if base is not None:
+        trees["baseline"] = base
+    report = {"machine": {"cpu_count": os.cpu_count(), "python": platform.python_version(),
+                          "load_avg_1min_start": os.getloadavg()[0], "reference_ms_start": reference_ms()},
+              "threads": args.threads, "baseline": args.baseline, "runs": {}}
+    try:
+        if args.data:
+            spec = {"kind": "dataset", "path": str(Path(args.data).resolve()), "frames": args.frames, "B": 1,
+                    "threads": args.threads}
+            rounds = []
+            for k in range(args.rounds):
+                order = list(trees) if k % 2 == 0 else list(trees)[::-1]
+                got = {}
+                for name in order:
+                    got[name] = run(trees[name], spec)
+                    print(line(f"round {k + 1} {name}", got[name]), flush=True)
+                rounds.append(got)
+            report["runs"]["s4_b1"] = {"spec": spec, "rounds": rounds}
+            if base is not None:
+                ratios = [r["baseline"]["mean_ms_per_frame"] / r["current"]["mean_ms_per_frame"] for r in rounds]
+                med = [r["baseline"]["median_ms_per_frame"] / r["current"]["median_ms_per_frame"] for r in rounds]
+                report["speedup_mean"] = {"median": statistics.median(ratios), "per_round": ratios}
+                report["speedup_median_frame"] = {"median": statistics.median(med), "per_round": med}
+                print(f"speed-up (baseline / this, mean ms per frame): {statistics.median(ratios):.2f}x "
+                      f"(rounds: {', '.join(f'{x:.2f}' for x in ratios)})", flush=True)
+            if args.profile_frames:
+                pspec = dict(spec, frames=args.profile_frames + 3, profile=True)
+                report["profile"] = {name: run(tree, pspec) for name, tree in trees.items()}
+        if args.batch:
+            bspec = {"kind": "dataset", "path": str(Path(args.data).resolve()), "frames": args.batch_frames,
+                     "B": args.batch, "threads": args.threads}
+            report["runs"]["s4_batch"] = {"spec": bspec, "results": {}}
+            for name, tree in trees.items():
+                r = run(tree, bspec)
+                report["runs"]["s4_batch"]["results"][name] = r
+                print(line(f"B={args.batch} {name}", r), flush=True)
+        if args.recording:
+            rspec = {"kind": "recording", "path": str(Path(args.recording).resolve()), "frames": args.recording_frames,
+                     "B": 1, "threads": args.threads}
+            report["runs"]["recording"] = {"spec": rspec, "results": {}}
+            for name, tree in trees.items():
+                r = run(tree, rspec)
+                report["runs"]["recording"]["results"][name] = r
+                print(line(f"recording {name}", r), flush=True)
+        if args.scaling:
+            rows = []
+            for views, scale in ((1, 1.0), (2, 1.0), (4, 1.0), (8, 1.0), (4, 0.5), (4, 2.0)):
+                sspec = {"kind": "scene", "views": views, "scale": scale, "frames": args.scaling_frames, "B": 1,
+                         "threads": args.threads}
+                r = run(ROOT, sspec)
+                rows.append({"views": views, "scale": scale, **r})
+                print(line(f"scene {views} views x{scale}", r), flush=True)
+            report["runs"]["scaling"] = rows
+    finally:
+        if base is not None:
+            drop_worktree(base)
+    report["machine"].update({"load_avg_1min_end": os.getloadavg()[0], "reference_ms_end": reference_ms()})
+    tmp = Path(args.out).with_name(Path(args.out).name + ".tmp")
+    tmp.write_text(json.dumps(report, indent=2))
+    tmp.replace(args.out)
     print(f"wrote {args.out}")
     return 0
 

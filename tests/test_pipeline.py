@@ -475,3 +475,25 @@ def test_spread_script_pieces(tiny, tmp_path):
     png = mod.plot_spread({"data": str(data), "jitter_deg": 0.01, "jitter_mm": 0.1, "samples": samples},
                           tmp_path / "spread.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and not list(tmp_path.glob("*.tmp.png"))
+
+
+def test_read_ahead_yields_every_frame_in_order_and_raises_where_reading_fails():
+    from torchtrack.pipeline import read_ahead
+
+    class Frames:
+        def __init__(self):
+            self.calls = []
+
+        def frames(self, t):
+            self.calls.append(t)
+            if t == 3:
+                raise ValueError("frame 3 is missing")
+            return torch.full((1,), t)
+
+    ds = Frames()
+    assert [int(x) for x in read_ahead(ds, 3)] == [0, 1, 2] and ds.calls == [0, 1, 2]
+    it = read_ahead(Frames(), 5)
+    assert [int(next(it)) for _ in range(3)] == [0, 1, 2]
+    with pytest.raises(ValueError, match="frame 3"):
+        next(it)
+    assert list(read_ahead(Frames(), 0)) == []

@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from torchtrack.tracking.colour import ColourConfig, ColourModel, nearest_link, quantise_images
+from torchtrack.tracking.colour import ColourConfig, ColourModel, dilate3, nearest_link, quantise_images
 from torchtrack.tracking.modalities.region import RegionConfig, RegionModality, contour_pixels
 
 from scenes import W, make_scene
@@ -194,3 +194,33 @@ def test_full_residual_norm_is_scaled_point_to_line_distance(scene):
     mod.cfg.residual = "normal"
     r1 = mod.residuals(pose[None]).r[0][v]
     torch.testing.assert_close(r1, c.scale[0][v] * (d * c.e[0][v]).sum(-1), atol=1e-3, rtol=1e-3)
+
+
+def test_dilate3_is_a_3x3_max_filter():
+    gen = torch.Generator().manual_seed(0)
+    m = torch.rand(3, 23, 31, generator=gen) > 0.95
+    m[0, 0, 0] = m[1, -1, -1] = True                               # corners: outside counts as False
+    ref = torch.nn.functional.max_pool2d(m[:, None].float(), 3, 1, 1)[:, 0] > 0
+    assert torch.equal(dilate3(m), ref)
+
+
+def test_renders_of_a_frame_are_reused_for_the_same_pose_and_margin(scene):
+    """The tracked pose is scored, checked and split for the colours from one render: a second ``render`` at
+    the same pose and margin returns the kept one, another pose or margin renders anew, and new images drop
+    what was kept."""
+    rig, cams, renderer, bg, pose, img = scene
+    mod = RegionModality(rig, cams, small_region_config(), ColourConfig(bg_band_px=12), renderer=renderer)
+    mod.set_images(img[None])
+    a = mod.render(pose[None], 5)
+    assert mod.render(pose[None].clone(), 5) is a
+    moved = pose.clone()
+    moved[0] += 0.01
+    b = mod.render(moved[None], 5)
+    assert b is not a and mod.render(pose[None], 7) is not a
+    assert mod.render(pose[None], 5) is a                          # still kept after two other renders
+    fresh = RegionModality(rig, cams, small_region_config(), ColourConfig(bg_band_px=12), renderer=renderer)
+    fresh.set_images(img[None])
+    for x, y in zip(a[:4], fresh.render(pose[None], 5)[:4]):
+        assert torch.equal(x, y)
+    mod.set_images(img[None])
+    assert mod.render(pose[None], 5) is not a

@@ -221,3 +221,28 @@ def test_render_validation(renderer, figure):
         renderer.render(verts, faces, cams, background=torch.zeros(1, H, W, 3, dtype=torch.uint8))
     with pytest.raises(InputError, match="vertices"):
         renderer.render(verts * float("nan"), faces, cams)
+
+
+def test_back_face_culling_keeps_every_visible_triangle(figure, renderer):
+    """On a closed, outward mesh seen from outside, drawing only the camera-facing triangles gives the same
+    silhouette, depth and triangle ids (as the mesh's own indices), windowed too; an inward-wound copy of the
+    same mesh loses its visible faces, which shows that the culling acts."""
+    _, verts, faces = figure
+    cams = cameras()
+    full = renderer.render(verts, faces, cams, outputs=("depth", "tri_id"))
+    culled = renderer.render(verts, faces, cams, outputs=("depth", "tri_id"), cull_back_faces=True)
+    same = (full["tri_id"] == culled["tri_id"]).float().mean().item()
+    assert same > 0.999, same                        # a few edge-on triangles at silhouette ties may differ
+    fg = full["tri_id"] >= 0
+    assert torch.equal(fg, culled["tri_id"] >= 0) or (fg != (culled["tri_id"] >= 0)).float().mean() < 1e-3
+    assert torch.allclose(full["depth"][fg & (culled["tri_id"] == full["tri_id"])],
+                          culled["depth"][fg & (culled["tri_id"] == full["tri_id"])])
+    window = (torch.tensor([30, 20]), torch.tensor([10, 25]), 100, 80)
+    win = renderer.render(verts, faces, cams, outputs=("tri_id",), window=window, cull_back_faces=True)["tri_id"]
+    for c in range(2):
+        x0, y0 = int(window[0][c]), int(window[1][c])
+        crop = culled["tri_id"][c, y0:y0 + 80, x0:x0 + 100]
+        assert (win[c] == crop).float().mean() > 0.999
+    inward = renderer.render(verts, faces[:, [0, 2, 1]], cams, outputs=("tri_id",), cull_back_faces=True)
+    seen = inward["tri_id"][fg]
+    assert (seen < 0).float().mean() < 0.5 and (seen != full["tri_id"][fg]).float().mean() > 0.9

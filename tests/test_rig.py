@@ -162,6 +162,33 @@ def test_jacobian_matches_autograd(rig64):
     assert (J[:, lw, :, PARAM_NAMES.index("right_knee")] == 0).all()
 
 
+def test_forward_kinematics_matches_pytorch_kinematics(rig64, rig):
+    """``link_transforms`` (pointer jumping over the tree) against pytorch-kinematics' level-by-level FK."""
+    gen = torch.Generator().manual_seed(3)
+    for r, tol in ((rig64, 1e-12), (rig, 2e-6)):
+        pose = random_pose(r, 4, gen)
+        ref = r._chain(pose.dtype).forward_kinematics_tensor(pose[:, r._to_chain]).transpose(0, 1)
+        T = r.link_transforms(pose)
+        assert T.shape == (4, len(r.link_names), 4, 4) and T.dtype == pose.dtype
+        assert (T - ref).abs().max() < tol
+        assert torch.allclose(r.link_transforms(pose[1]), T[1])                      # unbatched
+    pose = random_pose(rig64, 1, gen).requires_grad_(True)
+    rig64.link_transforms(pose)[0, -1, :3, 3].sum().backward()                        # differentiable
+    assert pose.grad is not None and torch.isfinite(pose.grad).all() and pose.grad.abs().sum() > 0
+
+
+def test_directional_jacobian_is_the_projected_jacobian(rig64):
+    gen = torch.Generator().manual_seed(4)
+    pose = random_pose(rig64, 2, gen)
+    li, loc = rig64.point_binding(list(rig64.point_names))
+    e = torch.randn(2, li.shape[0], 3, generator=gen, dtype=torch.float64)
+    X, J = rig64.jacobian(pose, li, loc)
+    X2, Je = rig64.directional_jacobian(pose, li, loc, e)
+    assert Je.shape == (2, li.shape[0], 34)
+    assert torch.equal(X, X2)
+    assert torch.allclose(Je, torch.einsum("bnk,bnkp->bnp", e, J), atol=1e-12)
+
+
 def test_mesh(rig):
     m = rig.mesh
     V = m.vertices.shape[0]

@@ -27,6 +27,7 @@ from __future__ import annotations
 import shutil
 import copy
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
@@ -84,6 +85,17 @@ def prior_modalities(specs, frame: int, rig, tracker: Tracker, prior_cfg: dict, 
     return mods
 
 
+def read_ahead(dataset, n: int):
+    """``dataset.frames(t)`` for t < n, each read (decoded, converted) in a worker thread while the caller works
+    on the one before: image decoding releases the GIL, so on two cores it costs the tracker nothing."""
+    with ThreadPoolExecutor(1) as pool:
+        pending = pool.submit(dataset.frames, 0) if n > 0 else None
+        for t in range(n):
+            images = pending.result()
+            pending = pool.submit(dataset.frames, t + 1) if t + 1 < n else None
+            yield images
+
+
 def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[dict] = None,
                gt_markers: Optional[torch.Tensor] = None, board=None, progress: bool = True,
                desc: str = "track", earlier: Optional[torch.Tensor] = None,
@@ -121,9 +133,11 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
     if board is not None and getattr(board, "image_every", 0) > 0 and getattr(board, "writer", None) is not None:
         from torchtrack.report.overlay import FrameDrawer
         drawer = FrameDrawer(dataset, rig)                      # TensorBoard overlay images every N frames
+    # the next frame is read while this one is tracked, unless the overlay drawer reads the data set too
+    frames = read_ahead(dataset, T) if drawer is None else (dataset.frames(t) for t in range(T))
     try:
-        for t in range(T):
-            images = dataset.frames(t)[None]                          # (1, C, H, W, 3)
+        for t, images in enumerate(frames):
+            images = images[None]                                      # (1, C, H, W, 3)
             if t == 0:
                 pose = tracker.start(dataset.init_pose[None], images)
                 info = None
@@ -162,6 +176,7 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
             bar.update(1)
     finally:
         bar.close()
+        frames.close()
         if drawer is not None:
             drawer.close()
     result.pose = torch.stack(poses)

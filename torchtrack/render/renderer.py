@@ -65,6 +65,7 @@ in vec3 v_pos;
 layout(location = LOC_RGB) out vec4 f_rgb;
 #endif
 #ifdef WANT_TRI
+uniform int id_offset;     // index of the draw's first triangle in the uploaded triangle list
 layout(location = LOC_TRI) out int f_tri;
 #endif
 #ifdef WANT_DEPTH
@@ -79,7 +80,7 @@ void main() {
     f_rgb = vec4(clamp(v_color * shade, 0.0, 1.0), 1.0);
 #endif
 #ifdef WANT_TRI
-    f_tri = gl_PrimitiveID + 1;    // 0 = background (the clear value), read back as id - 1
+    f_tri = gl_PrimitiveID + id_offset + 1;    // 0 = background (the clear value), read back as id - 1
 #endif
 #ifdef WANT_DEPTH
     f_depth = v_z;
@@ -154,7 +155,8 @@ class Renderer:
     def render(self, vertices: torch.Tensor, faces: torch.Tensor, cameras: CameraSet | Sequence[Camera] | Camera,
                colors: torch.Tensor | None = None, background: torch.Tensor | None = None,
                normals: torch.Tensor | None = None, outputs: Sequence[str] = OUTPUTS,
-               window: tuple[torch.Tensor, torch.Tensor, int, int] | None = None) -> dict[str, torch.Tensor]:
+               window: tuple[torch.Tensor, torch.Tensor, int, int] | None = None,
+               cull_back_faces: bool = False) -> dict[str, torch.Tensor]:
         """Render the mesh into every camera, or only into one window of each.
 
         Args:
@@ -168,6 +170,10 @@ class Renderer:
                 v ∈ [y0, y0 + h) of view c (one window size for all views, inside the image). The outputs are
                 then (C, h, w) crops, pixel for pixel equal to the same crops of the full render, at a fraction
                 of the rasterisation and read-back cost (the tracker's windows around the silhouettes).
+            cull_back_faces: draw into each view only the triangles that face its camera, (X_c − v0)·n > 0 with
+                n = (v1 − v0) × (v2 − v0) (counter-clockwise = outward, as trimesh builds them). For a closed,
+                outward-oriented mesh seen from outside this changes no pixel and halves the triangles the
+                rasteriser processes; an open or inward mesh loses its back faces.
         Returns: dict with the requested of
             rgb (C, H, W, 3) uint8, mask (C, H, W) bool, depth (C, H, W) float32 z_cam in metres (+inf on
             background), tri_id (C, H, W) int32 (−1 on background). Row = v, column = u. With ``window``,
@@ -203,6 +209,16 @@ class Renderer:
                                                          f"{tuple(getattr(background, 'shape', ()))}")
         kinds = tuple(k for k, flag in (("rgb", want_rgb), ("tri", want_tri), ("depth", want_depth)) if flag)
 
+        draws = [(0, faces.shape[0])] * C                    # (first triangle, count) per view
+        face_ids = None                                      # uploaded triangle -> mesh triangle (culled)
+        if cull_back_faces:
+            v0, v1, v2 = vertices[faces].unbind(1)
+            n = torch.linalg.cross(v1 - v0, v2 - v0, dim=-1)                            # (F, 3)
+            front = (n @ cams.centers.to(n.dtype).T - (n * v0).sum(-1, keepdim=True)).T > 0   # (C, F)
+            counts = front.sum(1).tolist()
+            draws = [(sum(counts[:c]), counts[c]) for c in range(C)]
+            face_ids = front.nonzero()[:, 1]                 # view-major, as the draws take them
+            faces = faces[face_ids]
         self._upload(vertices, faces, normals if want_rgb else None, colors if want_rgb else None)
         prog = self._program(kinds)
         vao = self._vao(kinds, prog)
@@ -215,6 +231,7 @@ class Renderer:
             n = min(self.max_views, C - start)
             fbo = self._framebuffer(kinds, min(C, self.max_views))
             fbo.use()
+            fbo.scissor = None if window is None else (0, 0, w, n * h)     # clear only what is read back
             fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
             if want_rgb and background is not None:
                 # The background goes straight into the colour attachment (alpha 0 = not the mesh).
@@ -227,11 +244,15 @@ class Renderer:
                 fbo.viewport = (-x0s[c], i * h - y0s[c], W, H)
                 fbo.scissor = (0, i * h, w, h)
                 prog["mvp"].write(mvp[c].T.contiguous().numpy().tobytes())
+                if want_tri:
+                    prog["id_offset"].value = draws[c][0]
                 if want_depth:
                     prog["z_row"].value = tuple(z_row[c].tolist())
                 if want_rgb:
                     prog["cam_center"].value = tuple(cams.centers[c].tolist())
-                vao.render(moderngl.TRIANGLES, vertices=faces.shape[0] * 3)
+                first, count = draws[c]
+                if count:
+                    vao.render(moderngl.TRIANGLES, vertices=count * 3, first=first * 3)
             fbo.scissor = None
             for a, k in enumerate(kinds):
                 comps, dtype = spec[k]
@@ -240,7 +261,10 @@ class Renderer:
         raw = {k: torch.from_numpy(v) for k, v in raw.items()}
 
         if want_tri:
-            tri = raw["tri"][..., 0].sub_(1)
+            if face_ids is None:
+                tri = raw["tri"][..., 0].sub_(1)
+            else:                                            # uploaded triangle + 1 -> the mesh's triangle
+                tri = torch.cat([face_ids.new_tensor([-1]), face_ids]).to(torch.int32)[raw["tri"][..., 0].long()]
             mask = tri >= 0
         elif want_rgb:
             mask = raw["rgb"][..., 3] > 0

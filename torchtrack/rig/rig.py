@@ -68,6 +68,63 @@ def _transform_points(T: torch.Tensor, link_idx: torch.Tensor, local: torch.Tens
     return (T[..., :3] * local.unsqueeze(-2)).sum(-1) + T[..., 3]
 
 
+class _TreeKinematics:
+    """Forward kinematics of a pytorch-kinematics chain by pointer jumping: every frame's transform relative
+    to an ancestor is composed with that ancestor's, which doubles the covered path length per step, so a
+    tree of depth D takes ⌈log₂ D⌉ batched 4×4 products over all frames (4 for the humanoid's 16 levels)
+    instead of one Python step per level. Same result as ``Chain.forward_kinematics_tensor``, several times
+    faster on the CPU for the small batches of the tracker.
+
+    Call with th (B, n_joints) in the chain's joint order; returns T_world_frame (B, F, 4, 4) in its frame
+    order, differentiable by autograd."""
+
+    def __init__(self, chain: pk.Chain):
+        self.static = chain._static_offsets.to(torch.float64).clone()                 # (F, 4, 4)
+        F_ = self.static.shape[0]
+        self.joint = chain._joint_indices_clamped.clone()                              # (F,) joint of frame
+        kind = chain.joint_type_indices
+        self.revolute, self.prismatic = kind == 1, kind == 2                           # (F,) bool
+        self.axis = chain.axes.to(torch.float64)[self.joint]                          # (F, 3)
+        self.axis = torch.where((self.revolute | self.prismatic)[:, None], self.axis, torch.zeros_like(self.axis))
+        parent = chain._direct_parent_idx.clone()
+        jump = torch.where(parent < 0, torch.full_like(parent, F_), parent)
+        jump = torch.cat([jump, torch.tensor([F_])])                                   # frame F: the identity
+        self.jumps = []
+        while bool((jump[:F_] != F_).any()):
+            self.jumps.append(jump)
+            jump = jump[jump]
+        ax = self.axis
+        zero = torch.zeros(F_, dtype=torch.float64)
+        self.cross = torch.stack([torch.stack([zero, -ax[:, 2], ax[:, 1]], -1),        # [a]x  (F, 3, 3)
+                                  torch.stack([ax[:, 2], zero, -ax[:, 0]], -1),
+                                  torch.stack([-ax[:, 1], ax[:, 0], zero], -1)], -2)
+        self.outer = ax[:, :, None] * ax[:, None, :]                                   # a aᵀ  (F, 3, 3)
+        self._cast: dict = {}
+
+    def _constants(self, dtype):
+        if dtype not in self._cast:
+            self._cast[dtype] = tuple(x.to(dtype) for x in (self.static, self.axis, self.cross, self.outer))
+        return self._cast[dtype]
+
+    def __call__(self, th: torch.Tensor) -> torch.Tensor:
+        static, axis, cross, outer = self._constants(th.dtype)
+        B, F_ = th.shape[0], static.shape[0]
+        q = th[:, self.joint]                                                          # (B, F)
+        angle = torch.where(self.revolute, q, torch.zeros_like(q))[..., None, None]
+        eye = torch.eye(3, dtype=th.dtype)
+        # Rodrigues: R = I + sin θ [a]x + (1 − cos θ)([a]x)² , ([a]x)² = a aᵀ − I  (identity for fixed frames)
+        R = eye + torch.sin(angle) * cross + (1 - torch.cos(angle)) * (outer - eye)
+        t = torch.where(self.prismatic, q, torch.zeros_like(q))[..., None] * axis      # (B, F, 3)
+        J = torch.zeros(B, F_, 4, 4, dtype=th.dtype)
+        J[..., :3, :3] = R
+        J[..., :3, 3] = t
+        J[..., 3, 3] = 1.0
+        A = torch.cat([static @ J, torch.eye(4, dtype=th.dtype).expand(B, 1, 4, 4)], 1)  # local, (B, F + 1, 4, 4)
+        for jump in self.jumps:
+            A = A[:, jump] @ A
+        return A[:, :F_]
+
+
 class Rig:
     """Kinematic humanoid; see the module docstring for the pose vector.
 
@@ -139,6 +196,7 @@ class Rig:
                 if f in frame_to_param:
                     mask[l, frame_to_param[f]] = True
         self._ancestor_mask = mask
+        self._fk = _TreeKinematics(chain)
 
         self._read_table(table)
         self._mesh: RigMesh | None = None
@@ -253,9 +311,8 @@ class Rig:
         """
         pose = self._check_pose(pose)
         batch = pose.shape[:-1]
-        th = pose.reshape(-1, self.n_params)[:, self._to_chain]
-        T = self._chain(pose.dtype).forward_kinematics_tensor(th)  # (L, B, 4, 4)
-        return T.transpose(0, 1).reshape(*batch, len(self.link_names), 4, 4)
+        T = self._fk(pose.reshape(-1, self.n_params)[:, self._to_chain])              # (B, L, 4, 4)
+        return T.reshape(*batch, len(self.link_names), 4, 4)
 
     def link_index(self, names: str | list[str]) -> torch.Tensor:
         """(N,) long indices into ``link_names``."""
@@ -322,24 +379,10 @@ class Rig:
         Returns:
             X: (B, N, 3), J: (B, N, 3, P) = dX/dpose.
         """
-        pose = self._check_pose(pose)
-        check_shape(pose, (None, self.n_params), "pose")
-        B = pose.shape[0]
-        if local.dim() == 2:
-            local = local.unsqueeze(0)
-        check_shape(local, (None, link_idx.shape[0], 3), "local")
-        T = self.link_transforms(pose).detach()              # (B, L, 4, 4)
-        X = _transform_points(T, link_idx, local)             # (B, N, 3)
-        Tj = T[:, self._joint_frame]                          # (B, P, 4, 4)
-        A = (Tj[..., :3, :3] @ self._joint_axis.to(T.dtype).unsqueeze(-1)).squeeze(-1)  # (B, P, 3) world axes
-        o = Tj[..., :3, 3]                                    # (B, P, 3) joint origins
+        X, M = self._points_and_columns(pose, link_idx, local)
+        B, N = X.shape[:2]
         # revolute: a × (X − o) = −[X]× a + o × a;  prismatic: a.  Per point, all P columns at once:
         # J_n (3, P) = [−[X_n]× | I] (3, 6) @ [A_rev; C] (6, P) -- one batched matmul writes J once.
-        prism = self._joint_prismatic.view(1, -1, 1)
-        C = torch.where(prism, A, torch.linalg.cross(o, A))   # (B, P, 3)
-        Ar = torch.where(prism, torch.zeros_like(A), A)      # (B, P, 3)
-        M = torch.cat([Ar, C], dim=2).transpose(1, 2)        # (B, 6, P)
-        N = X.shape[1]
         S = X.new_zeros(B, N, 3, 6)
         x, y, z = X.unbind(-1)                                # (B, N)
         S[..., 0, 1], S[..., 0, 2] = z, -y
@@ -349,6 +392,42 @@ class Rig:
         J = torch.bmm(S.view(B, N * 3, 6), M).view(B, N, 3, self.n_params)
         J.mul_(self._ancestor_mask[link_idx].to(J.dtype).unsqueeze(1))  # ancestors only
         return X, J
+
+    def directional_jacobian(self, pose: torch.Tensor, link_idx: torch.Tensor, local: torch.Tensor,
+                             direction: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The Jacobian of link-bound points along a direction per point, eᵀ ∂X/∂pose, without forming
+        ∂X/∂pose: for a revolute column eᵀ(a × (X − o)) = (X × e)·a + e·(o × a), so the row is
+        [X × e, e] (1, 6) @ [A_rev; C] (6, P) (``jacobian``'s factorisation), a third of its work.
+
+        Args:
+            pose: (B, P).  link_idx: (N,) long.  local: (B|1, N, 3) or (N, 3).  direction: (B, N, 3).
+        Returns:
+            X: (B, N, 3), J: (B, N, P) = eᵀ dX/dpose.
+        """
+        X, M = self._points_and_columns(pose, link_idx, local)
+        e = direction.to(X.dtype)
+        row = torch.cat([torch.linalg.cross(X, e, dim=-1), e], -1)                   # (B, N, 6)
+        J = torch.bmm(row, M)
+        J.mul_(self._ancestor_mask[link_idx].to(J.dtype))
+        return X, J
+
+    def _points_and_columns(self, pose: torch.Tensor, link_idx: torch.Tensor, local: torch.Tensor
+                            ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The points X (B, N, 3) and the joint columns [A_rev; C] (B, 6, P) of ``jacobian``."""
+        pose = self._check_pose(pose)
+        check_shape(pose, (None, self.n_params), "pose")
+        if local.dim() == 2:
+            local = local.unsqueeze(0)
+        check_shape(local, (None, link_idx.shape[0], 3), "local")
+        T = self.link_transforms(pose).detach()              # (B, L, 4, 4)
+        X = _transform_points(T, link_idx, local)             # (B, N, 3)
+        Tj = T[:, self._joint_frame]                          # (B, P, 4, 4)
+        A = (Tj[..., :3, :3] @ self._joint_axis.to(T.dtype).unsqueeze(-1)).squeeze(-1)  # (B, P, 3) world axes
+        o = Tj[..., :3, 3]                                    # (B, P, 3) joint origins
+        prism = self._joint_prismatic.view(1, -1, 1)
+        C = torch.where(prism, A, torch.linalg.cross(o, A))   # (B, P, 3)
+        Ar = torch.where(prism, torch.zeros_like(A), A)      # (B, P, 3)
+        return X, torch.cat([Ar, C], dim=2).transpose(1, 2)  # (B, 6, P)
 
     # --- surface ------------------------------------------------------------------------------------------
     @property

@@ -131,6 +131,15 @@ def _smooth3d(h: torch.Tensor, bins: int, sigma: float) -> torch.Tensor:
     return x.reshape(h.shape)
 
 
+def dilate3(mask: torch.Tensor) -> torch.Tensor:
+    """3×3 binary dilation of (N, H, W) bool masks (outside the image counts as False), as two separable
+    passes of shifted ORs: the same as a 3×3 max filter, several times cheaper than ``max_pool2d`` on floats."""
+    p = F.pad(mask, (1, 1, 0, 0))
+    rows = p[:, :, :-2] | p[:, :, 1:-1] | p[:, :, 2:]
+    p = F.pad(rows, (0, 0, 1, 1))
+    return p[:, :-2] | p[:, 1:-1] | p[:, 2:]
+
+
 def split_pixels(labels: torch.Tensor, n_groups: int, bg_band_px: int) -> torch.Tensor:
     """Which model each pixel feeds: group g (interior of its projection), G (background band) or −1 (none).
 
@@ -156,7 +165,7 @@ def split_pixels(labels: torch.Tensor, n_groups: int, bg_band_px: int) -> torch.
     r = -(-bg_band_px // blk)
     coarse = F.max_pool2d(coarse, 2 * r + 1, 1, r)
     near = coarse.repeat_interleave(blk, 2).repeat_interleave(blk, 3)[:, 0, :H, :W] > 0
-    off = F.max_pool2d(m, 3, 1, 1)[:, 0] == 0
+    off = ~dilate3(fg)
     return torch.where(near & off, torch.full_like(labels, n_groups), out)
 
 
@@ -172,14 +181,14 @@ def nearest_link(links: torch.Tensor, n_links: int, radius_px: int, blk: int = 8
     N, H, W = links.shape
     hb, wb = -(-H // blk), -(-W // blk)
     fgp = (links >= 0).nonzero()                                                   # (M, 3): n, v, u
-    occ = torch.zeros(N, n_links, hb * wb)
-    occ[fgp[:, 0], links[fgp[:, 0], fgp[:, 1], fgp[:, 2]], (fgp[:, 1] // blk) * wb + fgp[:, 2] // blk] = 1.0
-    occ = occ.reshape(N * n_links, 1, hb, wb)
+    occ = torch.zeros(N, n_links, hb * wb, dtype=torch.bool)
+    occ[fgp[:, 0], links[fgp[:, 0], fgp[:, 1], fgp[:, 2]], (fgp[:, 1] // blk) * wb + fgp[:, 2] // blk] = True
+    occ = occ.reshape(N * n_links, hb, wb)
     big = 1 << 20
-    dist = torch.where(occ > 0, 0, big)
+    dist = torch.where(occ, 0, big)
     for r in range(1, -(-radius_px // blk) + 1):
-        occ = F.max_pool2d(occ, 3, 1, 1)
-        dist = torch.where((occ > 0) & (dist == big), r, dist)
+        occ = dilate3(occ)
+        dist = torch.where(occ & (dist == big), r, dist)
     dist = dist.reshape(N, n_links, hb, wb)
     dmin, near = dist.min(1)                                                       # (N, hb, wb)
     near = torch.where(dmin < big, near, torch.full_like(near, -1))

@@ -62,6 +62,7 @@ from torchtrack.tracking.colour import ColourConfig, ColourModel, quantise_image
 from torchtrack.tracking.modality import Modality, Residuals
 
 INNER_CONTOURS = ("none", "other_group", "all")
+_RENDERS_KEPT = 4       # renders of one frame kept for reuse (``RegionModality.render``)
 RESIDUALS = ("normal", "full")
 
 
@@ -152,15 +153,16 @@ def contour_pixels(label: torch.Tensor, group: torch.Tensor, depth: torch.Tensor
     """Visible contour pixels of each link and the colour model on their outer side.
 
     Args:
-        label: (N, H, W) long body link of the visible surface, −1 on background.
-        group: (N, H, W) long appearance group of the visible surface (a link may carry several), −1 on background.
+        label: (N, H, W) integer body link of the visible surface, −1 on background.
+        group: (N, H, W) integer appearance group of the visible surface (a link may carry several), −1 on
+            background.
         depth: (N, H, W) z_cam (+inf on background).
         n_groups: G; model G is the background.
         depth_margin: metres a neighbouring link must be farther for an inner contour.
         inner: ``RegionConfig.inner_contours``.
     Returns:
-        is_contour (N, H, W) bool, outside_model (N, H, W) long (G = background, else the group of the farther
-        neighbouring link; meaningful where is_contour).
+        is_contour (N, H, W) bool, outside_model (N, H, W) of label's dtype (G = background, else the group of
+        the farther neighbouring link; meaningful where is_contour).
     """
     N, H, W = label.shape
     fg = label >= 0
@@ -245,6 +247,11 @@ class RegionModality(Modality):
         fv = mesh.faces[:, 0]
         self.face_link = compact[mesh.vertex_link[fv]]                              # (F,) compact link
         self.face_group = mesh.vertex_group[fv]                                     # (F,)
+        # the same with one more entry, −1, that a background id (−1) indexes: label images by one gather, in
+        # the narrowest integer type (the contour tests run over whole windows of them)
+        small = torch.int8 if max(len(self.body_links), len(mesh.group_names)) < 127 else torch.int32
+        self._face_link_bg = torch.cat([self.face_link, self.face_link.new_tensor([-1])]).to(small)
+        self._face_group_bg = torch.cat([self.face_group.long(), torch.tensor([-1])]).to(small)
         self.n_groups = len(mesh.group_names)
         L = len(self.body_links)
         self.link_names = [rig.link_names[i] for i in self.body_links.tolist()]
@@ -271,6 +278,7 @@ class RegionModality(Modality):
         self.corr: Optional[Correspondences] = None
         self.iteration = 0
         self.stats: dict = {}
+        self._renders: list = []              # the last few (pose, margin, render) of this frame (``render``)
 
     # ------------------------------------------------------------------ per frame
     def set_images(self, images: torch.Tensor) -> None:
@@ -281,6 +289,7 @@ class RegionModality(Modality):
                              f" got {images.dtype} {tuple(images.shape)}")
         self.images = images
         self.cells = None                     # quantised lazily around the silhouettes (``_ensure_cells``)
+        self._renders = []
 
     def _windows(self, verts: torch.Tensor, margin: int) -> tuple[torch.Tensor, torch.Tensor, int, int]:
         """One window size (h, w) for all B·C views that holds each view's projected mesh plus ``margin`` pixels.
@@ -321,24 +330,38 @@ class RegionModality(Modality):
         and quantise the frame's images on the first call.
 
         Returns tri_id (B·C, h, w) int64 (−1 background), depth (B·C, h, w), the window origins y0, x0 (B·C,),
-        and the world vertices (B, V, 3)."""
-        verts = self.rig.mesh_vertices(pose.detach().float())                      # (B, V, 3)
+        and the world vertices (B, V, 3); treat them as read-only: the last few renders of a frame are kept
+        and returned again for the same pose and margin (the tracked pose is scored, checked for agreement
+        and split for the colour update, all from one render)."""
+        pose = pose.detach().float()
+        for p, m, out in self._renders:
+            if m == margin and p.shape == pose.shape and torch.equal(p, pose):
+                return out
+        verts = self.rig.mesh_vertices(pose)                                        # (B, V, 3)
         self._ensure_cells(verts)
         C = len(self.cams)
         x0, y0, w, h = self._windows(verts, margin)
         tris, depths = [], []
         for b in range(pose.shape[0]):
             win = (x0[b * C:(b + 1) * C], y0[b * C:(b + 1) * C], w, h)
-            out = self.renderer.render(verts[b], self.faces, self.cams, outputs=("depth", "tri_id"), window=win)
+            out = self.renderer.render(verts[b], self.faces, self.cams, outputs=("depth", "tri_id"), window=win,
+                                       cull_back_faces=True)       # the rig mesh is closed and outward
             tris.append(out["tri_id"].long())
             depths.append(out["depth"])
-        return torch.cat(tris), torch.cat(depths), y0, x0, verts
+        out = (torch.cat(tris), torch.cat(depths), y0, x0, verts)
+        self._renders = [*self._renders[-(_RENDERS_KEPT - 1):], (pose.clone(), margin, out)]
+        return out
+
+    @property
+    def _split_margin(self) -> int:
+        """Window margin of the renders that score, check and split the tracked pose (the colour band's)."""
+        return self.colour.cfg.bg_band_px + 2
 
     def silhouette_posteriors(self, pose: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """Every rendered silhouette pixel at ``pose`` (B, P) inside the quantised window: its problem b, camera c,
         body link (compact index) and p_f, its group's posterior against the background next to its link,
         clipped like the line posteriors. Returns four (M,) tensors (p_f float32)."""
-        tri, _, y0, x0, _ = self.render(pose)
+        tri, _, y0, x0, _ = self.render(pose, self._split_margin)       # the window of ``update_colours``
         C = len(self.cams)
         bc, v, u = (tri >= 0).nonzero(as_tuple=True)
         t = tri[bc, v, u]
@@ -379,14 +402,13 @@ class RegionModality(Modality):
         if self.images is None:
             raise RuntimeError(f"{self.name}: set_images before update_colours")
         # the split only needs the silhouettes and their background band: render windows around them
-        tri_c, _, y0, x0, _ = self.render(pose, self.colour.cfg.bg_band_px + 2)
+        tri_c, _, y0, x0, _ = self.render(pose, self._split_margin)
         B, C, H, W = self.cells.shape
         h, w = tri_c.shape[1:]
         r = (y0[:, None] + torch.arange(h))[:, :, None]
         c = (x0[:, None] + torch.arange(w))[:, None, :]
         cells = self.cells.reshape(B * C, H, W)[torch.arange(B * C)[:, None, None], r, c]
-        groups = torch.where(tri_c >= 0, self.face_group[tri_c.clamp_min(0)], torch.full_like(tri_c, -1))
-        links = torch.where(tri_c >= 0, self.face_link[tri_c.clamp_min(0)], torch.full_like(tri_c, -1))
+        groups, links = self._face_group_bg[tri_c].long(), self._face_link_bg[tri_c].long()  # −1 on background
         self.colour.update(cells.reshape(B, C, h, w), groups.reshape(B, C, h, w), reset=reset,
                            links=links.reshape(B, C, h, w))
 
@@ -412,16 +434,15 @@ class RegionModality(Modality):
         # 1. everything below runs on per-view windows around the silhouettes (rendered so)
         tri, depth, y0, x0, verts = self.render(pose, cfg.normal_radius + 1)
         h, w = tri.shape[1:]
-        bgd = torch.full_like(tri, -1)
-        label = torch.where(tri >= 0, self.face_link[tri.clamp_min(0)], bgd)        # (BC, h, w)
-        group_img = torch.where(tri >= 0, self.face_group[tri.clamp_min(0)], bgd)
+        label = self._face_link_bg[tri]                                             # (BC, h, w), −1 = bg
+        group_img = self._face_group_bg[tri]
 
         # 2. contour pixels and their slots
         is_c, outside = contour_pixels(label, group_img, depth, self.n_groups, cfg.depth_margin, cfg.inner_contours)
         flat = is_c.reshape(-1).nonzero().squeeze(1)                                # (M,) into (BC, h, w)
         pix = flat % (h * w)
         bc = flat // (h * w)
-        lab = label.reshape(-1)[flat]
+        lab = label.reshape(-1)[flat].long()
         v, u = pix // w + y0[bc], pix % w + x0[bc]                                  # full-image pixel
         group = bc * L + lab                                                        # (b, c, l) key
         key = group * (1 << 31) + _hash(v * self.W + u)
@@ -434,8 +455,8 @@ class RegionModality(Modality):
         flat, pix, bc, lab, rank, u, v = (x[keep] for x in (flat, pix, bc, lab, rank, u, v))
         b_idx, c_idx = bc // C, bc % C
         slot = (c_idx * L + lab) * K + rank                                         # (M',) slot within problem
-        in_model = group_img.reshape(-1)[flat]
-        out_model = outside.reshape(-1)[flat]
+        in_model = group_img.reshape(-1)[flat].long()
+        out_model = outside.reshape(-1)[flat].long()
 
         # 3. normals: −∇(G_σ ∗ 1[label = own link]) at the pixel (window inside the crop, whose border is bg)
         r = cfg.normal_radius
@@ -580,17 +601,21 @@ class RegionModality(Modality):
         if c.local.shape[0] != B:
             raise ValueError(f"{self.name}: correspondences for B={c.local.shape[0]} problems, pose has B={B}")
         local = c.local.to(dt)
-        if with_jacobian:
+        n, m, e, s = c.n.to(dt), c.m.to(dt), c.e.to(dt), c.scale.to(dt)
+        w = c.weight.to(dt)
+        normal = self.cfg.residual == "normal"
+        JX = Je = None
+        if with_jacobian and normal:
+            X, Je = self.rig.directional_jacobian(pose, self.slot_rig_link, local, e)  # (B,N,3), (B,N,P) = eᵀ∂X
+        elif with_jacobian:
             X, JX = self.rig.jacobian(pose, self.slot_rig_link, local)             # (B,N,3), (B,N,3,P)
         else:
-            X, JX = self.rig.bound_points(pose, self.slot_rig_link, local), None
-        n, m, e, s = c.n.to(dt), c.m.to(dt), c.e.to(dt), c.scale.to(dt)
+            X = self.rig.bound_points(pose, self.slot_rig_link, local)
         rvec = torch.linalg.cross(X, n, dim=-1) - m                                 # Eq. 3, (B, N, 3)
-        w = c.weight.to(dt)
-        if self.cfg.residual == "normal":
+        if normal:
             a = torch.linalg.cross(e, n, dim=-1)
             r = s * (a * rvec).sum(-1)                                              # (B, N)
-            J = None if JX is None else s[..., None] * torch.einsum("bnk,bnkp->bnp", e, JX)
+            J = None if Je is None else s[..., None] * Je
             return Residuals(r=r, J=J, w=w, name=self.name, group=1)
         r = (s[..., None] * rvec).reshape(B, -1)
         J = None
