@@ -85,6 +85,31 @@ def prior_modalities(specs, frame: int, rig, tracker: Tracker, prior_cfg: dict, 
     return mods
 
 
+def pose_model_modality(prior_cfg: dict, rig):
+    """The class-agnostic pose prior of ``[pose_model]`` in configs/priors.toml as a function of the image
+    modality it defers to (``make(image) -> PoseModelModality``), or None where it is off."""
+    from torchtrack.core import InputError
+    from torchtrack.motion.posemodel import PoseModelConfig, build_pose_model, pose_model_config
+    from torchtrack.tracking.modalities.posemodel import PoseModelModality
+
+    sec = dict(prior_cfg.get("pose_model", {}))
+    known = {"enabled", "weight", "loss", "loss_scale", "information_scale", *PoseModelConfig.__dataclass_fields__}
+    unknown = sorted(set(sec) - known)
+    if unknown:
+        raise InputError("configs/priors.toml", f"pose_model.{unknown[0]}",
+                         f"unknown key; expected some of {sorted(known)}")
+    if not sec.get("enabled", False):
+        return None
+    gmm = build_pose_model(pose_model_config(sec))
+
+    def make(image):
+        return PoseModelModality(gmm, rig.n_params, image=image,
+                                 information_scale=float(sec.get("information_scale", 0.0)),
+                                 weight=float(sec.get("weight", 1.0)), loss=sec.get("loss", "l2"),
+                                 loss_scale=float(sec.get("loss_scale", 1.0)))
+    return make
+
+
 def read_ahead(dataset, n: int):
     """``dataset.frames(t)`` for t < n, each read (decoded, converted) in a worker thread while the caller works
     on the one before: image decoding releases the GIL, so on two cores it costs the tracker nothing."""
@@ -100,7 +125,7 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                gt_markers: Optional[torch.Tensor] = None, board=None, progress: bool = True,
                desc: str = "track", earlier: Optional[torch.Tensor] = None,
                earlier_at_priors: bool = False, earlier_margin: Optional[float] = None,
-               keypoints=None) -> PassResult:
+               keypoints=None, pose_model=None) -> PassResult:
     """Track every frame of ``dataset`` from its given first-frame pose, with the priors in ``specs`` (a list of
     ``PriorSpec``; none for the initial step) added per frame as modalities.
 
@@ -121,10 +146,14 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
             image_margin``; None = not).
         keypoints: optional ``keypoints(t, rig) -> list of modalities``: the 2D keypoints of frame t as a
             modality where a recording has them (``keypoint_modalities``; off by default).
+        pose_model: optional ``make(image) -> PoseModelModality`` (``pose_model_modality``): the class-agnostic
+            pose prior, added at every frame where no prior of ``specs`` acts, deferring to this pass's region
+            modality (``[pose_model]`` of configs/priors.toml).
     """
     tcfg, rcfg, ccfg = configs
     tracker = Tracker(rig, dataset.cameras, tcfg, rcfg, ccfg)
     own = list(tracker.modalities)                # region (+ the tracker's temporal term if configured)
+    pose_prior = pose_model(tracker.region) if pose_model is not None else None
     T = dataset.n_frames
     poses, errors, counts, agree, pixels = [], [], np.zeros(T, dtype=np.int64), [], []
     result = PassResult(pose=torch.empty(0), markers=torch.empty(0), error_mm=None)
@@ -146,9 +175,10 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
             else:
                 mods = prior_modalities(specs, t, rig, tracker, prior_cfg, dataset.fps) if specs else []
                 counts[t] = len(mods)
-                if keypoints is not None:
-                    mods += keypoints(t, rig)
-                tracker.modalities = [*own, *mods]
+                extra = list(keypoints(t, rig)) if keypoints is not None else []
+                if pose_prior is not None and not mods:
+                    extra.append(pose_prior)
+                tracker.modalities = [*own, *mods, *extra]
                 cand = None
                 if earlier is not None and (earlier_at_priors or earlier_margin is not None or not mods):
                     cand = earlier[t][None] if earlier.dim() == 2 else earlier[:, t, None]
@@ -497,6 +527,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
            "timing": {"threads": threads, "iterations": []},
            "config": {"track": track_cfg, "retrieval": retrieval_cfg, "priors": prior_cfg}}
     keep_earlier, earlier_at_priors, earlier_margin, earlier_passes = _loop_options(prior_cfg)
+    pose_model = pose_model_modality(prior_cfg, rig)
     if initial_upto:
         check_same_pass_config(Path(initial) / "metrics.json", track_cfg, prior_cfg, initial_upto, threads)
     previous, history = None, []          # history: the poses of every pass so far, oldest first
@@ -541,7 +572,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                     res = track_pass(view, rig, configs, specs=specs, prior_cfg=prior_cfg, gt_markers=gt_markers,
                                      board=board, progress=progress, desc=f"iter {k}", earlier=earlier,
                                      earlier_at_priors=earlier_at_priors, earlier_margin=earlier_margin,
-                                     keypoints=keypoints)
+                                     keypoints=keypoints, pose_model=pose_model)
                 finally:
                     board.close()
             passes.setdefault(sig, (k, res))
