@@ -256,22 +256,19 @@ def main() -> int:
             if args.profile_frames:
                 pspec = dict(spec, frames=args.profile_frames + 3, profile=True)
                 report["profile"] = {name: run(tree, pspec) for name, tree in trees.items()}
+        def each_tree(key: str, label: str, spec: dict) -> None:
+            report["runs"][key] = {"spec": spec, "results": {}}
+            for name, tree in trees.items():
+                report["runs"][key]["results"][name] = r = run(tree, spec)
+                print(line(f"{label} {name}", r), flush=True)
+
         if args.batch:
-            bspec = {"kind": "dataset", "path": str(Path(args.data).resolve()), "frames": args.batch_frames,
-                     "B": args.batch, "threads": args.threads}
-            report["runs"]["s4_batch"] = {"spec": bspec, "results": {}}
-            for name, tree in trees.items():
-                r = run(tree, bspec)
-                report["runs"]["s4_batch"]["results"][name] = r
-                print(line(f"B={args.batch} {name}", r), flush=True)
+            each_tree("s4_batch", f"B={args.batch}", {"kind": "dataset", "path": str(Path(args.data).resolve()),
+                                                      "frames": args.batch_frames, "B": args.batch,
+                                                      "threads": args.threads})
         if args.recording:
-            rspec = {"kind": "recording", "path": str(Path(args.recording).resolve()), "frames": args.recording_frames,
-                     "B": 1, "threads": args.threads}
-            report["runs"]["recording"] = {"spec": rspec, "results": {}}
-            for name, tree in trees.items():
-                r = run(tree, rspec)
-                report["runs"]["recording"]["results"][name] = r
-                print(line(f"recording {name}", r), flush=True)
+            each_tree("recording", "recording", {"kind": "recording", "path": str(Path(args.recording).resolve()),
+                                                 "frames": args.recording_frames, "B": 1, "threads": args.threads})
         if args.scaling:
             rows = []
             for views, scale in ((1, 1.0), (2, 1.0), (4, 1.0), (8, 1.0), (4, 0.5), (4, 2.0)):

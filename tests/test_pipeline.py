@@ -497,3 +497,45 @@ def test_read_ahead_yields_every_frame_in_order_and_raises_where_reading_fails()
     with pytest.raises(ValueError, match="frame 3"):
         next(it)
     assert list(read_ahead(Frames(), 0)) == []
+
+
+def test_pose_prior_joins_only_prior_free_frames_and_waits_for_the_gate(tiny, monkeypatch):
+    """track_pass(pose_model=...) adds the class-agnostic prior at every frame where no template prior acts; with
+    a gate, only after ``gate_frames`` frames in a row below it (counted from frame REFERENCE_FRAMES + 1)."""
+    from torchtrack.data import load_dataset
+    from torchtrack.motion.posemodel import PoseModelConfig, build_pose_model
+    from torchtrack.pipeline import _FirstFrames, track_pass
+    from torchtrack.priors import HitRef, PriorSpec
+    from torchtrack.rig import Rig
+    from torchtrack.tracking import tracker as tracker_mod
+    from torchtrack.tracking.confidence import REFERENCE_FRAMES
+    from torchtrack.tracking.modalities.posemodel import PoseModelModality
+    from torchtrack.tracking.tracker import config_from_dict
+
+    root, track = tiny
+    rig = Rig.load()
+    gmm = build_pose_model(PoseModelConfig(clips=("humanoid3d_walk",), components=2, iterations=5))
+    seen = []
+    step = tracker_mod.Tracker.step
+
+    def spy(self, images, *a, **k):
+        seen.append("pose_model" in [m.name for m in self.modalities])
+        return step(self, images, *a, **k)
+
+    monkeypatch.setattr(tracker_mod.Tracker, "step", spy)
+    ds = load_dataset(root / "data", param_names=rig.param_names)
+    T = 24
+    specs = [PriorSpec("foot_on_ground", "left", 5, 8, 1.0, HitRef(0, "walk2StepsL", 0, 30, 0.03))]
+    make = (lambda image: PoseModelModality(gmm, rig.n_params, image=image, information_scale=100.0, weight=1.0))
+    try:
+        for gate, frames in ((0.0, 1), (1.5, 3)):           # 1.5: every frame is "below", the count decides
+            seen.clear()
+            track_pass(_FirstFrames(ds, T), rig, config_from_dict(track), specs=specs,
+                       prior_cfg=load_config(None, "priors.toml"), progress=False, pose_model=(make, gate, frames))
+            on = [t for t, x in zip(range(1, T), seen) if x]
+            if gate == 0.0:
+                assert on == [t for t in range(1, T) if not 5 <= t <= 8]
+            else:
+                assert on == list(range(REFERENCE_FRAMES + 1 + frames, T))
+    finally:
+        ds.close()

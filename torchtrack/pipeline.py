@@ -86,14 +86,16 @@ def prior_modalities(specs, frame: int, rig, tracker: Tracker, prior_cfg: dict, 
 
 
 def pose_model_modality(prior_cfg: dict, rig):
-    """The class-agnostic pose prior of ``[pose_model]`` in configs/priors.toml as a function of the image
-    modality it defers to (``make(image) -> PoseModelModality``), or None where it is off."""
+    """The class-agnostic pose prior of ``[pose_model]`` in configs/priors.toml: (``make(image) ->
+    PoseModelModality``, the function of the image modality it defers to; ``gate`` and ``gate_frames``: it acts
+    after that many frames in a row of confidence below the gate, the lost-track rule), or None where it is off."""
     from torchtrack.core import InputError
     from torchtrack.motion.posemodel import PoseModelConfig, build_pose_model, pose_model_config
     from torchtrack.tracking.modalities.posemodel import PoseModelModality
 
     sec = dict(prior_cfg.get("pose_model", {}))
-    known = {"enabled", "weight", "loss", "loss_scale", "information_scale", *PoseModelConfig.__dataclass_fields__}
+    known = {"enabled", "weight", "loss", "loss_scale", "information_scale", "gate", "gate_frames",
+             *PoseModelConfig.__dataclass_fields__}
     unknown = sorted(set(sec) - known)
     if unknown:
         raise InputError("configs/priors.toml", f"pose_model.{unknown[0]}",
@@ -107,7 +109,12 @@ def pose_model_modality(prior_cfg: dict, rig):
                                  information_scale=float(sec.get("information_scale", 0.0)),
                                  weight=float(sec.get("weight", 1.0)), loss=sec.get("loss", "l2"),
                                  loss_scale=float(sec.get("loss_scale", 1.0)))
-    return make
+    gate, frames = float(sec.get("gate", 0.0)), int(sec.get("gate_frames", 1))
+    if not 0.0 <= gate <= 1.0:
+        raise InputError("configs/priors.toml", "pose_model.gate", f"expected a confidence in [0, 1], got {gate}")
+    if frames < 1:
+        raise InputError("configs/priors.toml", "pose_model.gate_frames", f"expected at least 1, got {frames}")
+    return make, gate, frames
 
 
 def read_ahead(dataset, n: int):
@@ -146,14 +153,18 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
             image_margin``; None = not).
         keypoints: optional ``keypoints(t, rig) -> list of modalities``: the 2D keypoints of frame t as a
             modality where a recording has them (``keypoint_modalities``; off by default).
-        pose_model: optional ``make(image) -> PoseModelModality`` (``pose_model_modality``): the class-agnostic
-            pose prior, added at every frame where no prior of ``specs`` acts, deferring to this pass's region
-            modality (``[pose_model]`` of configs/priors.toml).
+        pose_model: optional (``make(image) -> PoseModelModality``, gate, gate_frames) (``pose_model_modality``):
+            the class-agnostic pose prior, deferring to this pass's region modality, added at every frame where no
+            prior of ``specs`` acts and, with gate > 0, the confidence (``tracking/confidence.py``, from frame
+            REFERENCE_FRAMES + 1 on) was below the gate at the gate_frames frames before it (``[pose_model]`` of
+            configs/priors.toml).
     """
     tcfg, rcfg, ccfg = configs
     tracker = Tracker(rig, dataset.cameras, tcfg, rcfg, ccfg)
     own = list(tracker.modalities)                # region (+ the tracker's temporal term if configured)
-    pose_prior = pose_model(tracker.region) if pose_model is not None else None
+    pose_prior, gate, gate_frames = (pose_model[0](tracker.region), *pose_model[1:]) if pose_model is not None \
+        else (None, 0.0, 0)
+    low_run = 0                                   # frames in a row, up to the previous one, below the gate
     T = dataset.n_frames
     poses, errors, counts, agree, pixels = [], [], np.zeros(T, dtype=np.int64), [], []
     result = PassResult(pose=torch.empty(0), markers=torch.empty(0), error_mm=None)
@@ -176,7 +187,7 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                 mods = prior_modalities(specs, t, rig, tracker, prior_cfg, dataset.fps) if specs else []
                 counts[t] = len(mods)
                 extra = list(keypoints(t, rig)) if keypoints is not None else []
-                if pose_prior is not None and not mods:
+                if pose_prior is not None and not mods and (gate <= 0 or low_run >= gate_frames):
                     extra.append(pose_prior)
                 tracker.modalities = [*own, *mods, *extra]
                 cand = None
@@ -191,6 +202,9 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                 agree.append(info.agreement[0].numpy())
                 pixels.append(info.pixels[0].numpy())
             poses.append(pose[0].double())
+            if pose_prior is not None and gate > 0 and t > REFERENCE_FRAMES:
+                c = float(confidence_at(agree[-1], reference_agreement(agree[:REFERENCE_FRAMES + 1]), pixels[0]))
+                low_run = low_run + 1 if c < gate else 0
             post = {}
             if gt_markers is not None:
                 err = float(per_frame_error_mm(rig.markers(pose[0])[None], gt_markers[t:t + 1])[0])
