@@ -186,10 +186,11 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
             else:
                 mods = prior_modalities(specs, t, rig, tracker, prior_cfg, dataset.fps) if specs else []
                 counts[t] = len(mods)
-                extra = list(keypoints(t, rig)) if keypoints is not None else []
-                if pose_prior is not None and not mods and (gate <= 0 or low_run >= gate_frames):
-                    extra.append(pose_prior)
-                tracker.modalities = [*own, *mods, *extra]
+                if keypoints is not None:
+                    mods += keypoints(t, rig)
+                pose_term = [pose_prior] if pose_prior is not None and counts[t] == 0 and (
+                    gate <= 0 or low_run >= gate_frames) else []
+                tracker.modalities = [*own, *mods, *pose_term]
                 cand = None
                 if earlier is not None and (earlier_at_priors or earlier_margin is not None or not mods):
                     cand = earlier[t][None] if earlier.dim() == 2 else earlier[:, t, None]

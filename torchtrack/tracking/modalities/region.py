@@ -62,8 +62,8 @@ from torchtrack.tracking.colour import ColourConfig, ColourModel, quantise_image
 from torchtrack.tracking.modality import Modality, Residuals
 
 INNER_CONTOURS = ("none", "other_group", "all")
-_RENDERS_KEPT = 4       # renders of one frame kept for reuse (``RegionModality.render``)
 RESIDUALS = ("normal", "full")
+_RENDERS_KEPT = 4       # renders of one frame kept for reuse (``RegionModality.render``)
 
 
 @dataclass
