@@ -167,10 +167,10 @@ def test_forward_kinematics_matches_pytorch_kinematics(rig64, rig):
     gen = torch.Generator().manual_seed(3)
     for r, tol in ((rig64, 1e-12), (rig, 2e-6)):
         pose = random_pose(r, 4, gen)
-        ref = r._chain(pose.dtype).forward_kinematics_tensor(pose[:, r._to_chain]).transpose(0, 1)
+        ref = r.chain.forward_kinematics_tensor(pose.double()[:, r._to_chain]).transpose(0, 1)
         T = r.link_transforms(pose)
         assert T.shape == (4, len(r.link_names), 4, 4) and T.dtype == pose.dtype
-        assert (T - ref).abs().max() < tol
+        assert (T.double() - ref).abs().max() < tol
         assert torch.allclose(r.link_transforms(pose[1]), T[1])                      # unbatched
     pose = random_pose(rig64, 1, gen).requires_grad_(True)
     rig64.link_transforms(pose)[0, -1, :3, 3].sum().backward()                        # differentiable

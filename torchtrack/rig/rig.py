@@ -154,7 +154,7 @@ class Rig:
             chain = pk.build_chain_from_urdf(urdf_text)
         except Exception as e:  # the parser raises assorted errors on broken XML
             raise InputError(src, None, f"not a URDF pytorch-kinematics can load: {e}") from None
-        self._chains: dict[torch.dtype, pk.Chain] = {torch.float64: chain.to(dtype=torch.float64)}
+        self.chain = chain.to(dtype=torch.float64)    # pytorch-kinematics' chain: structure, limits, reference FK
 
         # --- pose vector <-> chain joint order, by name ----------------------------------------------------
         pk_names = chain.get_joint_parameter_names()
@@ -288,11 +288,6 @@ class Rig:
             self._sole[side] = (torch.full((len(pts),), li, dtype=torch.long), torch.tensor(pts, dtype=torch.float64))
 
     # --- kinematics --------------------------------------------------------------------------------------
-    def _chain(self, dtype: torch.dtype) -> pk.Chain:
-        if dtype not in self._chains:  # Chain.to() converts in place, so build a fresh one per dtype
-            self._chains[dtype] = pk.build_chain_from_urdf(self._urdf_text).to(dtype=dtype)
-        return self._chains[dtype]
-
     def _check_pose(self, pose: torch.Tensor) -> torch.Tensor:
         if not isinstance(pose, torch.Tensor):
             pose = torch.as_tensor(pose, dtype=self.dtype)
