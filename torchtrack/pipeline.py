@@ -203,18 +203,17 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                 agree.append(info.agreement[0].numpy())
                 pixels.append(info.pixels[0].numpy())
             poses.append(pose[0].double())
-            if pose_prior is not None and gate > 0 and t > REFERENCE_FRAMES:
-                c = float(confidence_at(agree[-1], reference_agreement(agree[:REFERENCE_FRAMES + 1]), pixels[0]))
-                low_run = low_run + 1 if c < gate else 0
+            # this frame's confidence (the reference is fixed once frame REFERENCE_FRAMES is tracked)
+            confidence = float(confidence_at(agree[-1], reference_agreement(agree[:REFERENCE_FRAMES + 1]), pixels[0]))
+            if gate > 0 and t > REFERENCE_FRAMES:
+                low_run = low_run + 1 if confidence < gate else 0
             post = {}
             if gt_markers is not None:
                 err = float(per_frame_error_mm(rig.markers(pose[0])[None], gt_markers[t:t + 1])[0])
                 errors.append(err)
                 post = {"err_mm": f"{err:.0f}", "mean_mm": f"{np.mean(errors):.1f}"}
             if board is not None and info is not None:
-                ref = reference_agreement(agree[:REFERENCE_FRAMES + 1])      # fixed once frame 10 is tracked
-                board.frame(t, info, errors[-1] if errors else None,
-                            confidence=float(confidence_at(agree[-1], ref, pixels[0])))
+                board.frame(t, info, errors[-1] if errors else None, confidence=confidence)
             if drawer is not None and board.wants_image(t):
                 board.overlay(t, drawer.draw(t, pose[0].double().numpy()))
             bar.set_postfix(post, refresh=False)
