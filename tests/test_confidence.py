@@ -100,3 +100,24 @@ def test_tracker_records_agreement_per_frame(scene):
     c = confidence_at(info.agreement[0].numpy(), tr.agreement0[0].numpy(), tr.pixels0[0].numpy())
     assert c > 0.9, "the same images at (nearly) the same pose: as confident as at frame 0"
     torch.testing.assert_close(info.pixels.sum(), tr.pixels0.sum(), rtol=0.05, atol=0)
+
+
+def test_low_confidence_gate_opens_after_a_run_of_low_frames_past_the_reference():
+    from torchtrack.tracking.confidence import REFERENCE_FRAMES, LowConfidenceGate, gate_open_frames
+
+    R = REFERENCE_FRAMES
+    c = np.ones(R + 12)
+    c[3:R + 1] = 0.5                                   # low inside the reference frames: never counted
+    c[R + 1:R + 4] = 0.9                               # three low frames in a row ...
+    c[R + 4] = 0.99                                    # ... then one good frame, then two low ones
+    c[R + 5:R + 7] = 0.9
+    open_ = gate_open_frames(c, 0.95, 3)
+    assert not open_[:R + 4].any()
+    assert open_[R + 4]                                # decided by frames R+1..R+3
+    assert not open_[R + 5:].any()                     # the good frame closed it; two low frames do not reopen it
+    assert gate_open_frames(c, 0.0, 3).tolist() == [False] + [True] * (len(c) - 1)   # gate 0: always (frame 0 given)
+    g = LowConfidenceGate(0.95, 1)
+    g.update(R + 1, 0.2)
+    assert g.is_open()
+    g.update(R + 2, 0.96)
+    assert not g.is_open()

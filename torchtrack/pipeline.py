@@ -39,8 +39,8 @@ from tqdm import tqdm
 from torchtrack.core import atomic_save_npz
 from torchtrack.priors import active_specs, allocate_priors, save_priors
 from torchtrack.report.metrics import per_frame_error_mm
-from torchtrack.tracking.confidence import (REFERENCE_FRAMES, ConfidenceConfig, confidence_at, reference_agreement,
-                                            summarize_confidence)
+from torchtrack.tracking.confidence import (REFERENCE_FRAMES, ConfidenceConfig, LowConfidenceGate, confidence_at,
+                                            reference_agreement, summarize_confidence)
 from torchtrack.retrieval.classify import Classification, classify_features, combine_classifications
 from torchtrack.retrieval.features import compute_features_from_poses
 from torchtrack.retrieval.io import write_classification
@@ -162,9 +162,8 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
     tcfg, rcfg, ccfg = configs
     tracker = Tracker(rig, dataset.cameras, tcfg, rcfg, ccfg)
     own = list(tracker.modalities)                # region (+ the tracker's temporal term if configured)
-    pose_prior, gate, gate_frames = (pose_model[0](tracker.region), *pose_model[1:]) if pose_model is not None \
-        else (None, 0.0, 0)
-    low_run = 0                                   # frames in a row, up to the previous one, below the gate
+    pose_prior, gate = (pose_model[0](tracker.region), LowConfidenceGate(*pose_model[1:])) \
+        if pose_model is not None else (None, None)
     T = dataset.n_frames
     poses, errors, counts, agree, pixels = [], [], np.zeros(T, dtype=np.int64), [], []
     result = PassResult(pose=torch.empty(0), markers=torch.empty(0), error_mm=None)
@@ -188,8 +187,7 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                 counts[t] = len(mods)
                 if keypoints is not None:
                     mods += keypoints(t, rig)
-                pose_term = [pose_prior] if pose_prior is not None and counts[t] == 0 and (
-                    gate <= 0 or low_run >= gate_frames) else []
+                pose_term = [pose_prior] if pose_prior is not None and counts[t] == 0 and gate.is_open() else []
                 tracker.modalities = [*own, *mods, *pose_term]
                 cand = None
                 if earlier is not None and (earlier_at_priors or earlier_margin is not None or not mods):
@@ -205,8 +203,8 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
             poses.append(pose[0].double())
             # this frame's confidence (the reference is fixed once frame REFERENCE_FRAMES is tracked)
             confidence = float(confidence_at(agree[-1], reference_agreement(agree[:REFERENCE_FRAMES + 1]), pixels[0]))
-            if gate > 0 and t > REFERENCE_FRAMES:
-                low_run = low_run + 1 if confidence < gate else 0
+            if gate is not None:
+                gate.update(t, confidence)
             post = {}
             if gt_markers is not None:
                 err = float(per_frame_error_mm(rig.markers(pose[0])[None], gt_markers[t:t + 1])[0])

@@ -108,3 +108,32 @@ def summarize_confidence(agreement: np.ndarray, pixels: np.ndarray, names: list[
     return {"per_frame": [round(float(x), 4) for x in c], "mean": float(c.mean()), "min": float(c.min()),
             "threshold": cfg.threshold, "min_frames": cfg.min_frames, "lost": lost,
             "lost_frames": int(flagged), "lost_share": flagged / len(c)}
+
+
+class LowConfidenceGate:
+    """Opens after ``frames`` frames in a row of confidence below ``gate`` (the lost-track rule, counted from
+    frame REFERENCE_FRAMES + 1 on, where the reference is fixed); ``gate`` ≤ 0 = always open. The pose prior of
+    ``[pose_model]`` acts only at frames where it is open (``torchtrack.pipeline.track_pass``).
+
+    Use per frame t: ``is_open()`` decides frame t from the frames before it, then ``update(t, c(t))``."""
+
+    def __init__(self, gate: float, frames: int):
+        self.gate, self.frames = float(gate), int(frames)
+        self.low_run = 0                       # frames in a row, up to the last one updated, below the gate
+
+    def is_open(self) -> bool:
+        return self.gate <= 0 or self.low_run >= self.frames
+
+    def update(self, t: int, confidence: float) -> None:
+        if self.gate > 0 and t > REFERENCE_FRAMES:
+            self.low_run = self.low_run + 1 if confidence < self.gate else 0
+
+
+def gate_open_frames(confidence: np.ndarray, gate: float, frames: int) -> np.ndarray:
+    """(T,) bool: the frames t ≥ 1 at which a ``LowConfidenceGate`` fed with ``confidence`` (T,) is open."""
+    g = LowConfidenceGate(gate, frames)
+    out = np.zeros(len(confidence), dtype=bool)
+    for t, c in enumerate(np.asarray(confidence, dtype=np.float64)):
+        out[t] = t > 0 and g.is_open()
+        g.update(t, float(c))
+    return out
