@@ -1,7 +1,7 @@
 """Figures of a tracking run: the per-frame HumanEva error (paper Fig. 11 style, segments shaded) and overlay
 images of the estimated skeleton (green) against the ground truth (red) in all views.
 
-    python scripts/plot_tracking.py error RUN DIR --out docs/figures/s4_error.png [--run2 RUN2 --label2 ...]
+    python scripts/plot_tracking.py error RUN DIR --out docs/figures/s4_error.png [--run2 RUN2 --label2 ...] [--iteration K]
     python scripts/plot_tracking.py overlay RUN DIR --frames 500,620 --out docs/figures/s4_overlay.png
 
 The ground truth is used here for display only (the tracker never reads it). PNGs are written at a size that
@@ -38,10 +38,12 @@ def segments(labels: list[str]) -> list[tuple[str, int, int]]:
     return out
 
 
-def per_frame(run: Path) -> tuple[np.ndarray, np.ndarray, dict]:
-    """(frames, per-frame error mm, iteration-0 entry) from RUN/metrics.json."""
+def per_frame(run: Path, iteration: int = 0) -> tuple[np.ndarray, np.ndarray, dict]:
+    """(frames, per-frame error mm, the iteration's entry) from RUN/metrics.json."""
     m = json.loads((run / "metrics.json").read_text())
-    it = next(e for e in m["iterations"] if e["iteration"] == 0)
+    it = next((e for e in m["iterations"] if e["iteration"] == iteration), None)
+    if it is None:
+        raise SystemExit(f"{run}/metrics.json: no iteration {iteration}")
     a, b = it.get("frames", [0, len(it["per_frame_mm"])])
     return np.arange(a, b), np.asarray(it["per_frame_mm"]), it
 
@@ -56,7 +58,7 @@ def plot_error(args) -> None:
         ax.text((a + b) / 2, 0.02, lab, transform=ax.get_xaxis_transform(), ha="center", va="bottom", fontsize=8)
     runs = [(Path(args.run), args.label)] + ([(Path(args.run2), args.label2)] if args.run2 else [])
     for (run, label), col in zip(runs, ("C0", "C3")):
-        f, e, it = per_frame(run)
+        f, e, it = per_frame(run, args.iteration)
         ax.plot(f, e, color=col, lw=0.9,
                 label=f"{label}: mean {it['mean_mm']:.1f} / σ {it['std_mm']:.1f} / max {it['max_mm']:.1f} mm")
     ax.axhline(80, color="k", ls="--", lw=0.6)
@@ -138,6 +140,7 @@ def main() -> None:
     e.add_argument("--run2")
     e.add_argument("--label2", default="run 2")
     e.add_argument("--title", default="S4-synth, initial step")
+    e.add_argument("--iteration", type=int, default=0, help="which iteration of both runs to plot (0 = initial step)")
     o = sub.add_parser("overlay", help="estimated vs true skeleton in all views at some frames")
     o.add_argument("run")
     o.add_argument("dataset")
