@@ -18,21 +18,14 @@ priors.pose_model.enabled=true``. For each iteration k both runs hold, the figur
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from torchtrack.core import atomic_write_json
+from torchtrack.core import InputError, atomic_write_json
+from torchtrack.report.table import load_metrics
 from torchtrack.tracking.confidence import gate_open_frames
-
-
-def _load(run: Path) -> dict:
-    path = run / "metrics.json"
-    if not path.is_file():
-        sys.exit(f"{path}: not found (a finished `torchtrack track` run on a data set with ground truth?)")
-    return json.loads(path.read_text())
 
 
 def _iteration(metrics: dict, k: int, run: Path) -> dict:
@@ -42,8 +35,8 @@ def _iteration(metrics: dict, k: int, run: Path) -> dict:
     sys.exit(f"{run}/metrics.json: no iteration {k}")
 
 
-def compare(off: Path, on: Path, k: int) -> dict:
-    m_off, m_on = _load(off), _load(on)
+def compare(off: Path, on: Path, m_off: dict, m_on: dict, k: int) -> dict:
+    """Iteration k of the runs OFF and ON, whose metrics.json documents are ``m_off`` and ``m_on``."""
     it_off, it_on = _iteration(m_off, k, off), _iteration(m_on, k, on)
     e_off, e_on = np.asarray(it_off["per_frame_mm"]), np.asarray(it_on["per_frame_mm"])
     if e_off.shape != e_on.shape:
@@ -92,12 +85,17 @@ def main() -> int:
     ap.add_argument("--name", default=None, help="row label (default: ON_RUN's folder name)")
     ap.add_argument("--out", type=Path, required=True, help="JSON file")
     args = ap.parse_args()
+    try:
+        m_off, m_on = load_metrics(args.off), load_metrics(args.on)
+    except InputError as e:
+        sys.exit(str(e))
     if args.iterations:
         ks = [int(x) for x in args.iterations.split(",")]
     else:
-        have = lambda r: {int(it["iteration"]) for it in _load(r)["iterations"]}   # noqa: E731
-        ks = sorted(have(args.off) & have(args.on))
-    result = {"off": str(args.off), "on": str(args.on), "iterations": [compare(args.off, args.on, k) for k in ks]}
+        ks = sorted({int(it["iteration"]) for it in m_off["iterations"]}
+                    & {int(it["iteration"]) for it in m_on["iterations"]})
+    result = {"off": str(args.off), "on": str(args.on),
+              "iterations": [compare(args.off, args.on, m_off, m_on, k) for k in ks]}
     atomic_write_json(args.out, result)
     for c in result["iterations"]:
         print(row(args.name or args.on.name, c))
