@@ -121,3 +121,53 @@ def test_low_confidence_gate_opens_after_a_run_of_low_frames_past_the_reference(
     assert g.is_open()
     g.update(R + 2, 0.96)
     assert not g.is_open()
+
+
+def test_joint_limbs_are_unbranched_chains_of_the_rig():
+    from torchtrack.pipeline import limb_groups, pose_model_limbs
+    from torchtrack.rig import Rig
+    from torchtrack.motion.posemodel import joint_indices
+
+    rig = Rig.load()
+    links = ["root", "chest", "right_hip", "left_hip", "right_knee", "left_knee", "neck", "right_shoulder",
+             "left_shoulder", "right_elbow", "left_elbow", "right_ankle", "left_ankle", "right_wrist", "left_wrist"]
+    idx = joint_indices()
+    limbs = pose_model_limbs(rig, links, idx)
+    names = [rig.param_names[i] for i in idx.tolist()]
+    of = lambda joint: sorted(links[l] for l in np.flatnonzero(limbs[names.index(joint)]))   # noqa: E731
+    leg = sorted(["left_hip", "left_knee", "left_ankle"])
+    assert of("left_hip_x") == of("left_knee") == of("left_ankle_y") == leg
+    assert of("right_elbow") == sorted(["right_shoulder", "right_elbow", "right_wrist"])
+    assert of("neck_x") == ["neck"]
+    assert of("chest_z") == sorted(["chest", "neck", "right_shoulder", "left_shoulder", "right_elbow",
+                                    "left_elbow", "right_wrist", "left_wrist"])   # branches: keeps its own
+    members, markers = limb_groups(rig, limbs, idx)
+    assert members.sum(0).tolist() == [1] * len(idx)                          # each joint in one limb
+    by_joint = {names[np.flatnonzero(m)[0]]: sorted(rig.marker_names[k] for k in np.flatnonzero(mk))
+                for m, mk in zip(members, markers)}
+    assert by_joint["left_hip_z"] == sorted(["lhip", "lknee", "lankle"])
+    assert by_joint["right_shoulder_z"] == sorted(["rshoulder", "relbow", "rwrist"])
+
+
+def test_limb_confidence_tells_the_lost_limb_and_the_gate_opens_per_joint():
+    from torchtrack.tracking.confidence import (REFERENCE_FRAMES, joint_limbs, gate_open_frames,
+                                                limb_confidence)
+
+    # links: 0 trunk, 1-2 a leg (thigh, shin), 3 an arm; joints: trunk, hip, knee, shoulder
+    parent = [-1, 0, 1, 0]
+    moves = np.array([[1, 1, 1, 1], [0, 1, 1, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=bool)
+    limbs = joint_limbs(moves, parent)
+    assert limbs.tolist() == [[True] * 4, [False, True, True, False], [False, True, True, False],
+                              [False, False, False, True]]
+    T = REFERENCE_FRAMES + 8
+    agree = np.full((T, 4), 0.8)
+    agree[REFERENCE_FRAMES + 1:, 2] = 0.2                     # the shin leaves the person
+    pixels0 = np.array([100.0, 50.0, 50.0, 30.0])
+    c = limb_confidence(agree, agree[1], pixels0, limbs)
+    assert c.shape == (T, 4)
+    assert np.allclose(c[-1], [1 - 0.75 * 50 / 230, 1 - 0.75 * 0.5, 1 - 0.75 * 0.5, 1.0])
+    open_ = gate_open_frames(c, 0.8, 3)                       # leg 0.625, trunk 0.84
+    assert open_.shape == (T, 4)
+    assert not open_[:REFERENCE_FRAMES + 4].any()
+    assert open_[REFERENCE_FRAMES + 4:, 1:3].all()           # hip and knee: the leg's limb
+    assert not open_[:, 3].any() and not open_[:, 0].any()   # the arm; the trunk, diluted by the rest

@@ -159,3 +159,67 @@ def test_information_scale_keeps_the_prior_off_what_the_images_determine(gmm):
     off_deferring = (deferring[0, rows] - target[0, rows]).abs().max()
     assert off_plain > 0.05 and off_deferring < 0.2 * off_plain, (off_plain, off_deferring)
     assert abs(float(deferring[0, free] - start[0, free])) > 0.05               # the open joint still moves
+
+
+def test_active_joints_only_move_and_jacobian_matches_finite_differences(gmm):
+    """With ``active`` the rows are the component's deviation with the inactive joints held at their values at
+    the update: the Jacobian (FD) has zero columns there, and a solve with a strong weight moves only the
+    active joints, towards the component's conditional given the held ones."""
+    P = len(PARAM_NAMES)
+    idx = joint_indices()
+    gen = torch.Generator().manual_seed(4)
+    pose = torch.zeros(2, P, dtype=torch.float64)
+    pose[:, idx] = gmm.means[torch.tensor([0, 1])] + 0.2 * torch.randn(2, len(idx), generator=gen,
+                                                                      dtype=torch.float64)
+    legs = [n.startswith("left_hip") or n in ("left_knee",) or n.startswith("left_ankle") for n in
+            (PARAM_NAMES[i] for i in idx.tolist())]
+    active = torch.tensor(legs)
+    mod = PoseModelModality(gmm, P)
+    mod.active = active[None]
+    mod.update_correspondences(pose)
+    res = mod.residuals(pose)
+    plain = PoseModelModality(gmm, P)
+    plain.update_correspondences(pose)
+    assert torch.allclose(res.r, plain.residuals(pose).r, atol=1e-12)        # at the update: the same cost
+    eps = 1e-6
+    for p in range(6, P):
+        d = torch.zeros_like(pose)
+        d[:, p] = eps
+        fd = (mod.residuals(pose + d, False).r - mod.residuals(pose - d, False).r) / (2 * eps)
+        assert torch.allclose(res.J[:, :, p], fd, atol=1e-7), PARAM_NAMES[p]
+    inactive = [int(idx[j]) for j in range(len(idx)) if not legs[j]]
+    assert (res.J[:, :, inactive] == 0).all()
+    mod.weight = 100.0
+    x, _ = levenberg_marquardt(pose, [mod], 30, tikhonov=1e-3, step_tol=1e-12, cost_tol=1e-14)
+    assert torch.equal(x[:, inactive], pose[:, inactive])
+    assert torch.equal(x[:, :6], pose[:, :6])
+    moved = [int(idx[j]) for j in range(len(idx)) if legs[j]]
+    assert (x[:, moved] - pose[:, moved]).abs().max() > 0.01
+    assert (plain.residuals(x, False).r.pow(2).sum(1) < plain.residuals(pose, False).r.pow(2).sum(1)).all()
+
+
+def test_conditional_mean_is_gaussian_conditioning_under_the_likeliest_component(gmm):
+    """E[θ_a | θ_b] equals the covariance form μ_a + Σ_ab Σ_bb⁻¹ (θ_b − μ_b) of the component most likely for
+    θ_b alone, and leaves θ_b as it is; θ_b at a component's mean gives that mean's θ_a."""
+    idx = joint_indices()
+    J = len(idx)
+    free = torch.zeros(J, dtype=torch.bool)
+    free[[i for i, n in enumerate(PARAM_NAMES[j] for j in idx.tolist()) if n.startswith("left_")]] = True
+    gen = torch.Generator().manual_seed(5)
+    theta = gmm.means[torch.tensor([0, 2])] + 0.2 * torch.randn(2, J, generator=gen, dtype=torch.float64)
+    out = gmm.conditional_mean(theta, free)
+    assert torch.equal(out[:, ~free], theta[:, ~free])
+    a, b = free.nonzero()[:, 0], (~free).nonzero()[:, 0]
+    cov = torch.linalg.inv(gmm.whiten.transpose(1, 2) @ gmm.whiten)
+    # the likeliest component for θ_b: brute force over the marginals
+    log_pi = gmm.log_norm + 0.5 * torch.logdet(cov) + 0.5 * J * math.log(2 * math.pi)
+    for n in range(2):
+        scores = []
+        for k in range(gmm.n_components):
+            mvn = torch.distributions.MultivariateNormal(gmm.means[k, b], cov[k][b][:, b])
+            scores.append(float(log_pi[k] + mvn.log_prob(theta[n, b])))
+        k = int(torch.tensor(scores).argmax())
+        ref = gmm.means[k, a] + cov[k][a][:, b] @ torch.linalg.solve(cov[k][b][:, b], theta[n, b] - gmm.means[k, b])
+        torch.testing.assert_close(out[n, a], ref, atol=1e-8, rtol=0)
+    at_mean = gmm.conditional_mean(gmm.means[:1], free)
+    torch.testing.assert_close(at_mean, gmm.means[:1], atol=1e-8, rtol=0)

@@ -318,3 +318,28 @@ def test_keep_better_takes_the_candidate_only_where_it_explains_the_images_bette
     tracker.step(img[None], candidates=off[None])
     out, info = tracker.step(img[None], candidates=off[None])
     assert info.timing["candidate_taken"] == 0.0 and marker_error_mm(rig, out[0], pose) < 20
+
+
+def test_model_leg_hypothesis_restarts_a_leg_from_the_pose_model(scene):
+    """"model_left" puts the left leg at the pose model's mean given the rest of the body; it needs the model,
+    and like every hypothesis is kept only where it explains the images better."""
+    from torchtrack.motion.posemodel import PoseModelConfig, build_pose_model
+    from torchtrack.tracking.hypotheses import leg_param_mask, model_leg
+
+    rig, pose = scene[0], scene[4]
+    tracker = started_tracker(scene, 2)
+    names = list(rig.param_names)
+    gmm = build_pose_model(PoseModelConfig(clips=("humanoid3d_walk",), components=2, iterations=5))
+    left = leg_param_mask(names, "left")
+    alt = model_leg(rig, pose[None], "left", gmm, tracker.lower, tracker.upper)[0]
+    torch.testing.assert_close(alt[~left], pose[~left])
+    idx = gmm.joint_idx
+    want = gmm.conditional_mean(pose[None, idx].double(), left[idx])[0]
+    torch.testing.assert_close(alt[idx].double(), torch.minimum(torch.maximum(want, tracker.lower[idx].double()),
+                                                                 tracker.upper[idx].double()), atol=1e-6, rtol=0)
+    tracker.cfg.leg_hypotheses = ("model_left",)
+    with pytest.raises(ValueError, match="pose model"):
+        tracker.try_leg_hypotheses(pose[None])
+    tracker.pose_model = gmm
+    best, _ = tracker.try_leg_hypotheses(pose[None])
+    assert tracker.region.image_score(best)[0] >= tracker.region.image_score(pose[None])[0]

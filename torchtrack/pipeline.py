@@ -40,7 +40,8 @@ from torchtrack.core import atomic_save_npz
 from torchtrack.priors import active_specs, allocate_priors, save_priors
 from torchtrack.report.metrics import per_frame_error_mm
 from torchtrack.tracking.confidence import (REFERENCE_FRAMES, ConfidenceConfig, LowConfidenceGate, confidence_at,
-                                            reference_agreement, summarize_confidence)
+                                            joint_limbs, limb_confidence, reference_agreement,
+                                            summarize_confidence)
 from torchtrack.retrieval.classify import Classification, classify_features, combine_classifications
 from torchtrack.retrieval.features import compute_features_from_poses
 from torchtrack.retrieval.io import write_classification
@@ -88,18 +89,23 @@ def prior_modalities(specs, frame: int, rig, tracker: Tracker, prior_cfg: dict, 
 def pose_model_modality(prior_cfg: dict, rig):
     """The class-agnostic pose prior of ``[pose_model]`` in configs/priors.toml: (``make(image) ->
     PoseModelModality``, the function of the image modality it defers to; ``gate`` and ``gate_frames``: it acts
-    after that many frames in a row of confidence below the gate, the lost-track rule), or None where it is off."""
+    after that many frames in a row of confidence below the gate, the lost-track rule; ``gate_scope``: "body" =
+    the body's confidence opens it on every joint, "limb" = each joint's limb confidence on that joint), or None
+    where it is off."""
     from torchtrack.core import InputError
     from torchtrack.motion.posemodel import PoseModelConfig, build_pose_model, pose_model_config
     from torchtrack.tracking.modalities.posemodel import PoseModelModality
 
     sec = dict(prior_cfg.get("pose_model", {}))
-    known = {"enabled", "weight", "loss", "loss_scale", "information_scale", "gate", "gate_frames",
+    known = {"enabled", "weight", "loss", "loss_scale", "information_scale", "gate", "gate_frames", "gate_scope",
              *PoseModelConfig.__dataclass_fields__}
     unknown = sorted(set(sec) - known)
     if unknown:
         raise InputError("configs/priors.toml", f"pose_model.{unknown[0]}",
                          f"unknown key; expected some of {sorted(known)}")
+    scope = sec.get("gate_scope", "body")
+    if scope not in ("body", "limb"):
+        raise InputError("configs/priors.toml", "pose_model.gate_scope", f"expected 'body' or 'limb', got {scope!r}")
     if not sec.get("enabled", False):
         return None
     gmm = build_pose_model(pose_model_config(sec))
@@ -114,7 +120,25 @@ def pose_model_modality(prior_cfg: dict, rig):
         raise InputError("configs/priors.toml", "pose_model.gate", f"expected a confidence in [0, 1], got {gate}")
     if frames < 1:
         raise InputError("configs/priors.toml", "pose_model.gate_frames", f"expected at least 1, got {frames}")
-    return make, gate, frames
+    return make, gate, frames, scope
+
+
+def pose_model_limbs(rig, link_names: list[str], joint_idx: torch.Tensor) -> np.ndarray:
+    """(J, L) bool: the limb (``confidence.joint_limbs``) of each of the pose model's joints (``joint_idx`` into
+    the pose vector) over the region modality's ``link_names``."""
+    moves = rig.moved_links(link_names)[joint_idx].numpy()
+    return joint_limbs(moves, rig.link_parents(link_names))
+
+
+def limb_groups(rig, limbs: np.ndarray, joint_idx: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct limbs of ``pose_model_limbs``' (J, L) result: (members (G, J) bool, the joints of each;
+    markers (G, M) bool, the rig's markers that each limb's topmost joint moves), for per-limb reports."""
+    rows, group = np.unique(limbs, axis=0, return_inverse=True)
+    members = np.stack([group.ravel() == g for g in range(len(rows))])
+    idx = np.asarray(joint_idx)
+    mk_moved = rig.moved_links([rig.link_names[i] for i in rig.marker_binding()[0].tolist()]).numpy()   # (P, M)
+    top = [idx[m][np.argmax(rig.moved_links(list(rig.link_names)).numpy()[idx[m]].sum(1))] for m in members]
+    return members, np.stack([mk_moved[int(q)] for q in top])
 
 
 def read_ahead(dataset, n: int):
@@ -153,17 +177,27 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
             image_margin``; None = not).
         keypoints: optional ``keypoints(t, rig) -> list of modalities``: the 2D keypoints of frame t as a
             modality where a recording has them (``keypoint_modalities``; off by default).
-        pose_model: optional (``make(image) -> PoseModelModality``, gate, gate_frames) (``pose_model_modality``):
-            the class-agnostic pose prior, deferring to this pass's region modality, added at every frame where no
-            prior of ``specs`` acts and, with gate > 0, the confidence (``tracking/confidence.py``, from frame
-            REFERENCE_FRAMES + 1 on) was below the gate at the gate_frames frames before it (``[pose_model]`` of
-            configs/priors.toml).
+        pose_model: optional (``make(image) -> PoseModelModality``, gate, gate_frames, gate_scope)
+            (``pose_model_modality``): the class-agnostic pose prior, deferring to this pass's region modality,
+            added at every frame where no prior of ``specs`` acts and, with gate > 0, the confidence
+            (``tracking/confidence.py``, from frame REFERENCE_FRAMES + 1 on) was below the gate at the gate_frames
+            frames before it: the body's, on every joint (scope "body"), or each joint's limb's, on the joints
+            whose gate is open (scope "limb") (``[pose_model]`` of configs/priors.toml).
     """
     tcfg, rcfg, ccfg = configs
     tracker = Tracker(rig, dataset.cameras, tcfg, rcfg, ccfg)
+    if any(h.startswith("model_") for h in tcfg.leg_hypotheses) and tcfg.leg_hypothesis_every > 0:
+        from torchtrack.core import load_config
+        from torchtrack.motion.posemodel import build_pose_model, pose_model_config
+
+        cfg = prior_cfg if prior_cfg is not None else load_config(None, "priors.toml")
+        tracker.pose_model = build_pose_model(pose_model_config(dict(cfg.get("pose_model", {}))))
     own = list(tracker.modalities)                # region (+ the tracker's temporal term if configured)
-    pose_prior, gate = (pose_model[0](tracker.region), LowConfidenceGate(*pose_model[1:])) \
-        if pose_model is not None else (None, None)
+    pose_prior, gate, limbs = None, None, None
+    if pose_model is not None:
+        pose_prior, gate = pose_model[0](tracker.region), LowConfidenceGate(*pose_model[1:3])
+        if pose_model[3] == "limb":
+            limbs = pose_model_limbs(rig, tracker.region.link_names, pose_prior.gmm.joint_idx)
     T = dataset.n_frames
     poses, errors, counts, agree, pixels = [], [], np.zeros(T, dtype=np.int64), [], []
     result = PassResult(pose=torch.empty(0), markers=torch.empty(0), error_mm=None)
@@ -187,7 +221,12 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                 counts[t] = len(mods)
                 if keypoints is not None:
                     mods += keypoints(t, rig)
-                pose_term = [pose_prior] if pose_prior is not None and counts[t] == 0 and gate.is_open() else []
+                pose_term = []
+                if pose_prior is not None and counts[t] == 0:
+                    is_open = np.broadcast_to(gate.is_open(), (len(limbs),) if limbs is not None else ())
+                    if is_open.any():
+                        pose_term = [pose_prior]
+                        pose_prior.active = None if limbs is None else torch.from_numpy(is_open.copy())[None]
                 tracker.modalities = [*own, *mods, *pose_term]
                 cand = None
                 if earlier is not None and (earlier_at_priors or earlier_margin is not None or not mods):
@@ -204,7 +243,8 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
             # this frame's confidence (the reference is fixed once frame REFERENCE_FRAMES is tracked)
             confidence = float(confidence_at(agree[-1], reference_agreement(agree[:REFERENCE_FRAMES + 1]), pixels[0]))
             if gate is not None:
-                gate.update(t, confidence)
+                gate.update(t, confidence if limbs is None else limb_confidence(
+                    agree[-1], reference_agreement(agree[:REFERENCE_FRAMES + 1]), pixels[0], limbs))
             post = {}
             if gt_markers is not None:
                 err = float(per_frame_error_mm(rig.markers(pose[0])[None], gt_markers[t:t + 1])[0])

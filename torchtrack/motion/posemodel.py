@@ -96,6 +96,29 @@ class PoseGMM:
         """The component of highest responsibility for each pose: (B, J) -> (B,) long."""
         return self.log_components(theta).argmax(1)
 
+    def conditional_mean(self, theta: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
+        """The joint angles ``free`` (J,) bool (a) replaced by their mean given the others (b), under the
+        component k most likely for θ_b alone (its marginal π_k N(θ_b; μ_b, Σ_bb)):
+
+            E[θ_a | θ_b] = μ_a − Λ_aa⁻¹ Λ_ab (θ_b − μ_b),    Λ = Σ_k⁻¹ = L_k⁻ᵀ L_k⁻¹.
+
+        (B, J) -> (B, J) float64."""
+        free = torch.as_tensor(free, dtype=torch.bool)
+        a, b = free.nonzero()[:, 0], (~free).nonzero()[:, 0]
+        x = theta.to(self.means.dtype)
+        lam = self.whiten.transpose(1, 2) @ self.whiten                                 # (K, J, J)
+        cov_bb = torch.linalg.inv(lam)[:, b][:, :, b]                                   # (K, b, b)
+        log_pi = self.log_norm - torch.logdet(lam) / 2 + 0.5 * self.means.shape[1] * math.log(2 * math.pi)
+        db = x[:, None, b] - self.means[None, :, b]                                     # (B, K, b)
+        maha = torch.einsum("bki,kij,bkj->bk", db, torch.linalg.inv(cov_bb), db)        # (B, K)
+        k = (log_pi - 0.5 * torch.logdet(cov_bb) - 0.5 * maha).argmax(1)                # (B,)
+        lam_k = lam[k]
+        rhs = lam_k[:, a][:, :, b] @ db[torch.arange(len(k)), k][..., None]              # Λ_ab (θ_b − μ_b)
+        shift = torch.linalg.solve(lam_k[:, a][:, :, a], rhs)
+        out = x.clone()
+        out[:, a] = self.means[k][:, a] - shift[..., 0]
+        return out
+
 
 def joint_indices(param_names: Sequence[str] = PARAM_NAMES) -> torch.Tensor:
     """(J,) the joint angles of the pose vector (everything but the root's six parameters)."""

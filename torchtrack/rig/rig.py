@@ -317,6 +317,20 @@ class Rig:
                 raise InputError(str(self.urdf_path), "link", f"unknown link {n!r}")
         return torch.tensor([self._link_index[n] for n in names], dtype=torch.long)
 
+    def moved_links(self, links: list[str] | tuple[str, ...]) -> torch.Tensor:
+        """(P, N) bool: pose parameter p moves link ``links[n]`` (p is on the link's path from the root)."""
+        return self._ancestor_mask[self.link_index(list(links))].T.clone()
+
+    def link_parents(self, links: list[str] | tuple[str, ...]) -> list[int]:
+        """For each of ``links``, the position in ``links`` of its nearest ancestor among them (−1 for none)."""
+        idx = self.link_index(list(links)).tolist()
+        pos = {f: n for n, f in enumerate(idx)}
+        out = []
+        for f in idx:
+            path = [int(x) for x in self.chain.parents_indices[f].tolist()][:-1]     # root .. parent frame
+            out.append(next((pos[a] for a in reversed(path) if a in pos), -1))
+        return out
+
     def point_binding(self, names: list[str] | tuple[str, ...]) -> tuple[torch.Tensor, torch.Tensor]:
         """Named points -> (link_idx (N,) long, local (N, 3) float64 offsets in the link frame)."""
         if isinstance(names, str):

@@ -113,27 +113,75 @@ def summarize_confidence(agreement: np.ndarray, pixels: np.ndarray, names: list[
 class LowConfidenceGate:
     """Opens after ``frames`` frames in a row of confidence below ``gate`` (the lost-track rule, counted from
     frame REFERENCE_FRAMES + 1 on, where the reference is fixed); ``gate`` ≤ 0 = always open. The pose prior of
-    ``[pose_model]`` acts only at frames where it is open (``torchtrack.pipeline.track_pass``).
+    ``[pose_model]`` acts only at frames where it is open (``torchtrack.pipeline.track_pass``). The confidence may
+    be one number per frame (the body's c(t)) or an array per frame (each joint's limb, ``limb_confidence``):
+    the gate then opens elementwise.
 
     Use per frame t: ``is_open()`` decides frame t from the frames before it, then ``update(t, c(t))``."""
 
     def __init__(self, gate: float, frames: int):
         self.gate, self.frames = float(gate), int(frames)
-        self.low_run = 0                       # frames in a row, up to the last one updated, below the gate
+        self.low_run = np.zeros((), dtype=np.int64)   # frames in a row, up to the last one updated, below the gate
 
-    def is_open(self) -> bool:
-        return self.gate <= 0 or self.low_run >= self.frames
+    def is_open(self) -> np.ndarray:
+        """bool, or (...) bool for array confidences."""
+        return np.logical_or(self.gate <= 0, self.low_run >= self.frames)
 
-    def update(self, t: int, confidence: float) -> None:
+    def update(self, t: int, confidence) -> None:
         if self.gate > 0 and t > REFERENCE_FRAMES:
-            self.low_run = self.low_run + 1 if confidence < self.gate else 0
+            self.low_run = np.where(np.asarray(confidence) < self.gate, self.low_run + 1, 0)
 
 
 def gate_open_frames(confidence: np.ndarray, gate: float, frames: int) -> np.ndarray:
-    """(T,) bool: the frames t ≥ 1 at which a ``LowConfidenceGate`` fed with ``confidence`` (T,) is open."""
+    """(T, ...) bool: the frames t ≥ 1 at which a ``LowConfidenceGate`` fed with ``confidence`` (T, ...) is
+    open."""
     g = LowConfidenceGate(gate, frames)
-    out = np.zeros(len(confidence), dtype=bool)
-    for t, c in enumerate(np.asarray(confidence, dtype=np.float64)):
+    c = np.asarray(confidence, dtype=np.float64)
+    out = np.zeros(c.shape, dtype=bool)
+    for t in range(len(c)):
         out[t] = t > 0 and g.is_open()
-        g.update(t, float(c))
+        g.update(t, c[t])
     return out
+
+
+# --- per limb ---------------------------------------------------------------------------------------------------
+#
+# The body's c(t) drops when any part leaves the person, and then says nothing of which. Per joint j, the same sum
+# over the links of j's *limb* only,
+#
+#     c_j(t) = Σ_{l ∈ limb(j)} w_l r_l(t) / Σ_{l ∈ limb(j)} w_l,
+#
+# tells a lost leg from a well-tracked arm. limb(j) = the links moved by the topmost joint above j (j itself
+# included) whose moved links form one unbranched chain: a hip's, knee's or ankle's limb is thigh, shin and foot;
+# a joint whose own moved links branch (the chest: both arms and the head) keeps those.
+
+
+def _is_chain(links: np.ndarray, parent: list[int]) -> bool:
+    children = np.bincount([parent[l] for l in np.flatnonzero(links) if parent[l] >= 0 and links[parent[l]]],
+                           minlength=len(parent))
+    return bool((children <= 1).all())
+
+
+def joint_limbs(moves: np.ndarray, parent: list[int]) -> np.ndarray:
+    """limb(j) of the block comment above. moves: (J, L) bool, joint j moves link l (``Rig.moved_links``);
+    parent: (L,) each link's parent among the L (−1 for none, ``Rig.link_parents``). Returns (J, L) bool."""
+    moves = np.asarray(moves, dtype=bool)
+    out = moves.copy()
+    for j in range(len(moves)):
+        above = [q for q in range(len(moves))
+                 if moves[j].any() and (moves[q] >= moves[j]).all() and _is_chain(moves[q], parent)]
+        if above:
+            out[j] = moves[max(above, key=lambda q: moves[q].sum())]
+    return out
+
+
+def limb_confidence(agreement: np.ndarray, reference: np.ndarray, pixels0: np.ndarray,
+                    limbs: np.ndarray) -> np.ndarray:
+    """c_j(t) of the block comment above for agreement rows (..., L), the reference agreement (L,), frame 0's
+    pixel counts (L,) and the limbs (J, L) of ``joint_limbs``. A limb without pixels at frame 0 gets 1.
+    Returns (..., J) in [0, 1]."""
+    r = np.minimum(relative_agreement(np.atleast_2d(agreement), reference), 1.0)
+    w = np.asarray(limbs, dtype=np.float64) * np.asarray(pixels0, dtype=np.float64)[None, :]   # (J, L)
+    tot = w.sum(1)
+    c = np.where(tot > 0, (r @ w.T) / np.where(tot > 0, tot, 1.0), 1.0)
+    return np.clip(c, 0.0, 1.0).reshape(*np.shape(agreement)[:-1], len(w))

@@ -15,6 +15,11 @@ Under image noise a single leg also gets lost: it swings out over floor tiles of
 flexed far from the other leg) and stays there. ``mirrored_leg`` restarts one leg from the mirror image of the
 other leg's joint angles (the sides' Euler conventions from ``motion.mirror_pose``): a pose near the body from
 which the refinement on the images can find the leg again.
+
+``model_leg`` restarts one leg from the database instead: its joint angles become their mean given the rest of
+the body under the class-agnostic pose model (``motion/posemodel.py``, ``PoseGMM.conditional_mean``) — where
+the body stands, kicks or balances, the leg where people in the database put it then. Like every hypothesis it
+is only taken where, refined on the images, it explains them better.
 """
 
 from __future__ import annotations
@@ -83,6 +88,16 @@ def leg_param_mask(param_names, side: str) -> torch.Tensor:
     if side not in ("left", "right"):
         raise ValueError(f"side must be 'left' or 'right', got {side!r}")
     return torch.tensor([n.startswith(side + "_") and any(k in n for k in LEG_JOINTS) for n in param_names])
+
+
+def model_leg(rig, pose: torch.Tensor, side: str, gmm, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
+    """The pose (B, P) whose ``side`` leg takes its conditional mean given the rest of the body's joint angles
+    under ``gmm`` (a ``motion.posemodel.PoseGMM``; the root unchanged), clamped into the joint limits."""
+    idx = gmm.joint_idx
+    free = leg_param_mask(rig.param_names, side)[idx]
+    out = pose.clone()
+    out[:, idx] = gmm.conditional_mean(pose[:, idx].double(), free).to(pose.dtype)
+    return torch.minimum(torch.maximum(out, lower.to(pose.dtype)), upper.to(pose.dtype))
 
 
 def mirrored_leg(rig, pose: torch.Tensor, side: str, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:

@@ -28,14 +28,14 @@ from typing import Callable, Optional, Sequence
 import torch
 
 from torchtrack.tracking.colour import ColourConfig
-from torchtrack.tracking.hypotheses import mirrored_leg, uncrossed_legs
+from torchtrack.tracking.hypotheses import mirrored_leg, model_leg, uncrossed_legs
 from torchtrack.tracking.modalities.region import RegionConfig, RegionModality
 from torchtrack.tracking.modalities.temporal import temporal_modality
 from torchtrack.tracking.modality import Modality
 from torchtrack.tracking.solver import evaluate_modalities, levenberg_marquardt, robust_cost
 
 
-LEG_HYPOTHESES = ("uncrossed", "mirror_left", "mirror_right")
+LEG_HYPOTHESES = ("uncrossed", "mirror_left", "mirror_right", "model_left", "model_right")
 
 
 @dataclass
@@ -55,7 +55,8 @@ class TrackerConfig:
         leg_hypothesis_every: every this many frames also track the leg hypotheses and keep the one with the
             best region energy (``hypotheses.py``); 0 = never.
         leg_hypotheses: which: "uncrossed" (knees and ankles swapped), "mirror_left" / "mirror_right" (that leg
-            restarted from the mirror image of the other).
+            restarted from the mirror image of the other), "model_left" / "model_right" (that leg restarted from
+            the pose model's mean given the rest of the body; needs ``Tracker.pose_model``).
     """
 
     correspondence_iters: int = 4
@@ -152,6 +153,7 @@ class Tracker:
         self.pixels0: Optional[torch.Tensor] = None
         self.frame = 0                      # frames tracked since ``start``
         self.switches = 0.0                 # problems (summed over frames) that took the uncrossed-legs hypothesis
+        self.pose_model = None              # motion.posemodel.PoseGMM for the "model_*" leg hypotheses
 
     def clamp(self, pose: torch.Tensor) -> torch.Tensor:
         return torch.minimum(torch.maximum(pose, self.lower), self.upper)
@@ -179,6 +181,10 @@ class Tracker:
         """The starting pose (B, P) of leg hypothesis ``kind`` (``TrackerConfig.leg_hypotheses``) from ``pose``."""
         if kind == "uncrossed":
             return uncrossed_legs(self.rig, pose, self.lower, self.upper)
+        if kind.startswith("model_"):
+            if self.pose_model is None:
+                raise ValueError(f"tracker.leg_hypotheses: {kind!r} needs the pose model (Tracker.pose_model)")
+            return model_leg(self.rig, pose, kind.split("_")[1], self.pose_model, self.lower, self.upper)
         return mirrored_leg(self.rig, pose, kind.split("_")[1], self.lower, self.upper)
 
     def try_leg_hypotheses(self, pose: torch.Tensor) -> tuple[torch.Tensor, float]:
