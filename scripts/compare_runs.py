@@ -12,10 +12,7 @@ priors.pose_model.enabled=true``. For each iteration k both runs hold, the figur
   prior active, and the gate of ``torchtrack.tracking.confidence.LowConfidenceGate`` open: it is replayed on
   ON_RUN's per-frame confidence, as ``torchtrack.pipeline.track_pass`` ran it), the other prior-free frames, and
   the frames where template priors act (from ``iter<k>/poses.npz``'s ``prior_count``); for each, the two runs'
-  mean error on those frames;
-- with the per-limb gate (``gate_scope = "limb"``, replayed on ON_RUN's ``iter<k>/agreement.npz``), the same per
-  *limb and frame*: the mean error of a limb's markers where the prior acted on it, and on the limbs it left alone
-  in prior-free frames (ground truth from the data set in metrics.json, or ``--data``).
+  mean error on those frames.
 """
 
 from __future__ import annotations
@@ -28,8 +25,7 @@ import numpy as np
 
 from torchtrack.core import InputError, atomic_write_json
 from torchtrack.report.table import load_metrics
-from torchtrack.tracking.confidence import (REFERENCE_FRAMES, gate_open_frames, limb_confidence,
-                                            reference_agreement)
+from torchtrack.tracking.confidence import gate_open_frames
 
 
 def _iteration(metrics: dict, k: int, run: Path) -> dict:
@@ -39,23 +35,7 @@ def _iteration(metrics: dict, k: int, run: Path) -> dict:
     sys.exit(f"{run}/metrics.json: no iteration {k}")
 
 
-def limb_gate(on: Path, k: int, gate: float, gate_frames: int):
-    """The per-limb gate of ON_RUN's iteration k, replayed: (open (T, J) bool per pose-model joint, and
-    ``pipeline.limb_groups``' members (G, J) and markers (G, M))."""
-    from torchtrack.motion.posemodel import joint_indices
-    from torchtrack.pipeline import limb_groups, pose_model_limbs
-    from torchtrack.rig import Rig
-
-    rig = Rig.load()
-    with np.load(on / f"iter{k}" / "agreement.npz") as z:
-        agree, pixels, names = z["agreement"], z["pixels"], [str(x) for x in z["link_names"]]
-    idx = joint_indices()
-    limbs = pose_model_limbs(rig, names, idx)                                      # (J, L)
-    c = limb_confidence(agree, reference_agreement(agree[:REFERENCE_FRAMES + 1]), pixels[0], limbs)
-    return (gate_open_frames(c, gate, gate_frames), *limb_groups(rig, limbs, idx))
-
-
-def compare(off: Path, on: Path, m_off: dict, m_on: dict, k: int, data: Path | None = None) -> dict:
+def compare(off: Path, on: Path, m_off: dict, m_on: dict, k: int) -> dict:
     """Iteration k of the runs OFF and ON, whose metrics.json documents are ``m_off`` and ``m_on``."""
     it_off, it_on = _iteration(m_off, k, off), _iteration(m_on, k, on)
     e_off, e_on = np.asarray(it_off["per_frame_mm"]), np.asarray(it_on["per_frame_mm"])
@@ -70,12 +50,7 @@ def compare(off: Path, on: Path, m_off: dict, m_on: dict, k: int, data: Path | N
         sys.exit(f"{on}/metrics.json: no confidence of iteration {k}")
     with np.load(on / f"iter{k}" / "poses.npz") as z:
         count = np.asarray(z["prior_count"]) if "prior_count" in z else np.zeros(len(e_on), dtype=np.int64)
-    limb = sec.get("gate_scope", "body") == "limb"
-    if limb:
-        open_, members, limb_markers = limb_gate(on, k, gate, gate_frames)
-        acted = open_.any(1) & (count == 0)
-    else:
-        acted = gate_open_frames(np.asarray(conf["per_frame"]), gate, gate_frames) & (count == 0)
+    acted = gate_open_frames(np.asarray(conf["per_frame"]), gate, gate_frames) & (count == 0)
     kinds = {"pose prior acted": acted, "other prior-free frames": (count == 0) & ~acted,
              "template-prior frames": count > 0}
 
@@ -90,33 +65,6 @@ def compare(off: Path, on: Path, m_off: dict, m_on: dict, k: int, data: Path | N
         out["kinds"][name] = {"frames": n, "share": n / len(mask),
                               "off_mm": float(e_off[mask].mean()) if n else None,
                               "on_mm": float(e_on[mask].mean()) if n else None}
-    if limb:
-        out["limbs"] = limb_kinds(off, on, k, data or Path(m_on["dataset"]), open_, members, limb_markers,
-                                  count == 0)
-    return out
-
-
-def limb_kinds(off: Path, on: Path, k: int, data: Path, open_, members, limb_markers, prior_free) -> dict:
-    """Per limb and frame, in prior-free frames: the two runs' mean error of the limb's markers where the prior
-    acted on the limb, and where it did not."""
-    gt_path = data / "groundtruth.npz"
-    if not gt_path.is_file():
-        sys.exit(f"{gt_path}: no ground truth (pass the data set with --data)")
-    with np.load(gt_path) as z:
-        gt = z["markers"]
-    err = {}
-    for name, run in (("off", off), ("on", on)):
-        with np.load(run / f"iter{k}" / "markers.npz") as z:
-            err[name] = np.linalg.norm(z["markers"] - gt, axis=-1) * 1000.0          # (T, M) mm
-    acted = np.stack([open_[:, m].any(1) for m in members], 1) & prior_free[:, None]   # (T, G)
-    left = ~acted & prior_free[:, None]
-    out = {}
-    for name, mask in (("limb acted on", acted), ("limb left alone", left)):
-        per = {run: np.concatenate([e[mask[:, g]][:, limb_markers[g]].mean(1) for g in range(len(members))])
-               for run, e in err.items()}
-        n = int(mask.sum())
-        out[name] = {"limb_frames": n, "off_mm": float(per["off"].mean()) if n else None,
-                     "on_mm": float(per["on"].mean()) if n else None}
     return out
 
 
@@ -126,8 +74,7 @@ def row(name: str, c: dict) -> str:
     segs = " | ".join(g(v["off"], v["on"]) for v in c["segments"].values())
     kinds = " | ".join(f"{v['frames']} ({100 * v['share']:.0f} %): {g(v['off_mm'], v['on_mm'])}"
                        for v in c["kinds"].values())
-    limbs = "".join(f" {v['limb_frames']}: {g(v['off_mm'], v['on_mm'])} |" for v in c.get("limbs", {}).values())
-    return f"| {name}, iter {c['iteration']} | {f(c['off'])} | {f(c['on'])} | {segs} | {kinds} |{limbs}"
+    return f"| {name}, iter {c['iteration']} | {f(c['off'])} | {f(c['on'])} | {segs} | {kinds} |"
 
 
 def main() -> int:
@@ -136,8 +83,6 @@ def main() -> int:
     ap.add_argument("on", type=Path, help="run with --set priors.pose_model.enabled=true")
     ap.add_argument("--iterations", default=None, help="comma-separated iterations (default: all both runs hold)")
     ap.add_argument("--name", default=None, help="row label (default: ON_RUN's folder name)")
-    ap.add_argument("--data", type=Path, default=None,
-                    help="the data set (for per-limb errors; default: the one ON_RUN's metrics.json names)")
     ap.add_argument("--out", type=Path, required=True, help="JSON file")
     args = ap.parse_args()
     try:
@@ -150,7 +95,7 @@ def main() -> int:
         ks = sorted({int(it["iteration"]) for it in m_off["iterations"]}
                     & {int(it["iteration"]) for it in m_on["iterations"]})
     result = {"off": str(args.off), "on": str(args.on),
-              "iterations": [compare(args.off, args.on, m_off, m_on, k, args.data) for k in ks]}
+              "iterations": [compare(args.off, args.on, m_off, m_on, k) for k in ks]}
     atomic_write_json(args.out, result)
     for c in result["iterations"]:
         print(row(args.name or args.on.name, c))

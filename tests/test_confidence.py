@@ -149,9 +149,8 @@ def test_joint_limbs_are_unbranched_chains_of_the_rig():
     assert by_joint["right_shoulder_z"] == sorted(["rshoulder", "relbow", "rwrist"])
 
 
-def test_limb_confidence_tells_the_lost_limb_and_the_gate_opens_per_joint():
-    from torchtrack.tracking.confidence import (REFERENCE_FRAMES, joint_limbs, gate_open_frames,
-                                                limb_confidence)
+def test_limb_confidence_tells_the_lost_limb():
+    from torchtrack.tracking.confidence import REFERENCE_FRAMES, joint_limbs, limb_confidence
 
     # links: 0 trunk, 1-2 a leg (thigh, shin), 3 an arm; joints: trunk, hip, knee, shoulder
     parent = [-1, 0, 1, 0]
@@ -166,8 +165,4 @@ def test_limb_confidence_tells_the_lost_limb_and_the_gate_opens_per_joint():
     c = limb_confidence(agree, agree[1], pixels0, limbs)
     assert c.shape == (T, 4)
     assert np.allclose(c[-1], [1 - 0.75 * 50 / 230, 1 - 0.75 * 0.5, 1 - 0.75 * 0.5, 1.0])
-    open_ = gate_open_frames(c, 0.8, 3)                       # leg 0.625, trunk 0.84
-    assert open_.shape == (T, 4)
-    assert not open_[:REFERENCE_FRAMES + 4].any()
-    assert open_[REFERENCE_FRAMES + 4:, 1:3].all()           # hip and knee: the leg's limb
-    assert not open_[:, 3].any() and not open_[:, 0].any()   # the arm; the trunk, diluted by the rest
+    assert np.allclose(c[:REFERENCE_FRAMES + 1], 1.0)

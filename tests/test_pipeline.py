@@ -519,10 +519,7 @@ def test_pose_prior_joins_only_prior_free_frames_and_waits_for_the_gate(tiny, mo
     step = tracker_mod.Tracker.step
 
     def spy(self, images, *a, **k):
-        pm = [m for m in self.modalities if m.name == "pose_model"]
-        seen.append(bool(pm))
-        if pm:
-            actives.append(pm[0].active)
+        seen.append("pose_model" in [m.name for m in self.modalities])
         return step(self, images, *a, **k)
 
     monkeypatch.setattr(tracker_mod.Tracker, "step", spy)
@@ -531,20 +528,14 @@ def test_pose_prior_joins_only_prior_free_frames_and_waits_for_the_gate(tiny, mo
     specs = [PriorSpec("foot_on_ground", "left", 5, 8, 1.0, HitRef(0, "walk2StepsL", 0, 30, 0.03))]
     make = (lambda image: PoseModelModality(gmm, rig.n_params, image=image, information_scale=100.0, weight=1.0))
     try:
-        for gate, frames, scope in ((0.0, 1, "body"), (1.5, 3, "body"), (1.5, 3, "limb")):
+        for gate, frames in ((0.0, 1), (1.5, 3)):           # 1.5: every frame is "below", the count decides
             seen.clear()
-            actives = []
             track_pass(_FirstFrames(ds, T), rig, config_from_dict(track), specs=specs,
-                       prior_cfg=load_config(None, "priors.toml"), progress=False,
-                       pose_model=(make, gate, frames, scope))
+                       prior_cfg=load_config(None, "priors.toml"), progress=False, pose_model=(make, gate, frames))
             on = [t for t, x in zip(range(1, T), seen) if x]
             if gate == 0.0:
                 assert on == [t for t in range(1, T) if not 5 <= t <= 8]
             else:
                 assert on == list(range(REFERENCE_FRAMES + 1 + frames, T))
-            if scope == "body":
-                assert all(a is None for a in actives)
-            else:                                            # per joint: every limb is "below" 1.5
-                assert all(a.shape == (1, len(gmm.joint_idx)) and bool(a.all()) for a in actives)
     finally:
         ds.close()

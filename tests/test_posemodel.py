@@ -161,43 +161,6 @@ def test_information_scale_keeps_the_prior_off_what_the_images_determine(gmm):
     assert abs(float(deferring[0, free] - start[0, free])) > 0.05               # the open joint still moves
 
 
-def test_active_joints_only_move_and_jacobian_matches_finite_differences(gmm):
-    """With ``active`` the rows are the component's deviation with the inactive joints held at their values at
-    the update: the Jacobian (FD) has zero columns there, and a solve with a strong weight moves only the
-    active joints, towards the component's conditional given the held ones."""
-    P = len(PARAM_NAMES)
-    idx = joint_indices()
-    gen = torch.Generator().manual_seed(4)
-    pose = torch.zeros(2, P, dtype=torch.float64)
-    pose[:, idx] = gmm.means[torch.tensor([0, 1])] + 0.2 * torch.randn(2, len(idx), generator=gen,
-                                                                      dtype=torch.float64)
-    legs = [n.startswith("left_hip") or n in ("left_knee",) or n.startswith("left_ankle") for n in
-            (PARAM_NAMES[i] for i in idx.tolist())]
-    active = torch.tensor(legs)
-    mod = PoseModelModality(gmm, P)
-    mod.active = active[None]
-    mod.update_correspondences(pose)
-    res = mod.residuals(pose)
-    plain = PoseModelModality(gmm, P)
-    plain.update_correspondences(pose)
-    assert torch.allclose(res.r, plain.residuals(pose).r, atol=1e-12)        # at the update: the same cost
-    eps = 1e-6
-    for p in range(6, P):
-        d = torch.zeros_like(pose)
-        d[:, p] = eps
-        fd = (mod.residuals(pose + d, False).r - mod.residuals(pose - d, False).r) / (2 * eps)
-        assert torch.allclose(res.J[:, :, p], fd, atol=1e-7), PARAM_NAMES[p]
-    inactive = [int(idx[j]) for j in range(len(idx)) if not legs[j]]
-    assert (res.J[:, :, inactive] == 0).all()
-    mod.weight = 100.0
-    x, _ = levenberg_marquardt(pose, [mod], 30, tikhonov=1e-3, step_tol=1e-12, cost_tol=1e-14)
-    assert torch.equal(x[:, inactive], pose[:, inactive])
-    assert torch.equal(x[:, :6], pose[:, :6])
-    moved = [int(idx[j]) for j in range(len(idx)) if legs[j]]
-    assert (x[:, moved] - pose[:, moved]).abs().max() > 0.01
-    assert (plain.residuals(x, False).r.pow(2).sum(1) < plain.residuals(pose, False).r.pow(2).sum(1)).all()
-
-
 def test_conditional_mean_is_gaussian_conditioning_under_the_likeliest_component(gmm):
     """E[θ_a | θ_b] equals the covariance form μ_a + Σ_ab Σ_bb⁻¹ (θ_b − μ_b) of the component most likely for
     θ_b alone, and leaves θ_b as it is; θ_b at a component's mean gives that mean's θ_a."""

@@ -257,3 +257,15 @@ def test_urdf_validation(tmp_path, rig):
     (tmp_path / "h.urdf").write_text("<robot")
     with pytest.raises(InputError, match="h.urdf"):
         Rig.load(tmp_path / "h.urdf")
+
+
+def test_moved_links_and_link_parents_follow_the_chain():
+    rig = Rig.load()
+    links = ["root", "chest", "left_hip", "left_knee", "left_ankle", "right_wrist"]
+    assert rig.link_parents(links) == [-1, 0, 0, 2, 3, 1]          # the wrist's nearest listed ancestor: chest
+    moved = rig.moved_links(links)
+    assert moved.shape == (rig.n_params, len(links))
+    names = list(rig.param_names)
+    assert moved[names.index("left_knee")].tolist() == [False, False, False, True, True, False]
+    assert moved[names.index("chest_z")].tolist() == [False, True, False, False, False, True]
+    assert moved[names.index("root_tx")].all()

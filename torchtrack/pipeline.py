@@ -40,8 +40,7 @@ from torchtrack.core import atomic_save_npz
 from torchtrack.priors import active_specs, allocate_priors, save_priors
 from torchtrack.report.metrics import per_frame_error_mm
 from torchtrack.tracking.confidence import (REFERENCE_FRAMES, ConfidenceConfig, LowConfidenceGate, confidence_at,
-                                            joint_limbs, limb_confidence, reference_agreement,
-                                            summarize_confidence)
+                                            joint_limbs, reference_agreement, summarize_confidence)
 from torchtrack.retrieval.classify import Classification, classify_features, combine_classifications
 from torchtrack.retrieval.features import compute_features_from_poses
 from torchtrack.retrieval.io import write_classification
@@ -89,23 +88,18 @@ def prior_modalities(specs, frame: int, rig, tracker: Tracker, prior_cfg: dict, 
 def pose_model_modality(prior_cfg: dict, rig):
     """The class-agnostic pose prior of ``[pose_model]`` in configs/priors.toml: (``make(image) ->
     PoseModelModality``, the function of the image modality it defers to; ``gate`` and ``gate_frames``: it acts
-    after that many frames in a row of confidence below the gate, the lost-track rule; ``gate_scope``: "body" =
-    the body's confidence opens it on every joint, "limb" = each joint's limb confidence on that joint), or None
-    where it is off."""
+    after that many frames in a row of confidence below the gate, the lost-track rule), or None where it is off."""
     from torchtrack.core import InputError
     from torchtrack.motion.posemodel import PoseModelConfig, build_pose_model, pose_model_config
     from torchtrack.tracking.modalities.posemodel import PoseModelModality
 
     sec = dict(prior_cfg.get("pose_model", {}))
-    known = {"enabled", "weight", "loss", "loss_scale", "information_scale", "gate", "gate_frames", "gate_scope",
+    known = {"enabled", "weight", "loss", "loss_scale", "information_scale", "gate", "gate_frames",
              *PoseModelConfig.__dataclass_fields__}
     unknown = sorted(set(sec) - known)
     if unknown:
         raise InputError("configs/priors.toml", f"pose_model.{unknown[0]}",
                          f"unknown key; expected some of {sorted(known)}")
-    scope = sec.get("gate_scope", "body")
-    if scope not in ("body", "limb"):
-        raise InputError("configs/priors.toml", "pose_model.gate_scope", f"expected 'body' or 'limb', got {scope!r}")
     if not sec.get("enabled", False):
         return None
     gmm = build_pose_model(pose_model_config(sec))
@@ -120,12 +114,13 @@ def pose_model_modality(prior_cfg: dict, rig):
         raise InputError("configs/priors.toml", "pose_model.gate", f"expected a confidence in [0, 1], got {gate}")
     if frames < 1:
         raise InputError("configs/priors.toml", "pose_model.gate_frames", f"expected at least 1, got {frames}")
-    return make, gate, frames, scope
+    return make, gate, frames
 
 
 def pose_model_limbs(rig, link_names: list[str], joint_idx: torch.Tensor) -> np.ndarray:
     """(J, L) bool: the limb (``confidence.joint_limbs``) of each of the pose model's joints (``joint_idx`` into
-    the pose vector) over the region modality's ``link_names``."""
+    the pose vector) over the region modality's ``link_names``, for per-limb diagnosis
+    (scripts/limb_confidence.py)."""
     moves = rig.moved_links(link_names)[joint_idx].numpy()
     return joint_limbs(moves, rig.link_parents(link_names))
 
@@ -177,12 +172,11 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
             image_margin``; None = not).
         keypoints: optional ``keypoints(t, rig) -> list of modalities``: the 2D keypoints of frame t as a
             modality where a recording has them (``keypoint_modalities``; off by default).
-        pose_model: optional (``make(image) -> PoseModelModality``, gate, gate_frames, gate_scope)
-            (``pose_model_modality``): the class-agnostic pose prior, deferring to this pass's region modality,
-            added at every frame where no prior of ``specs`` acts and, with gate > 0, the confidence
-            (``tracking/confidence.py``, from frame REFERENCE_FRAMES + 1 on) was below the gate at the gate_frames
-            frames before it: the body's, on every joint (scope "body"), or each joint's limb's, on the joints
-            whose gate is open (scope "limb") (``[pose_model]`` of configs/priors.toml).
+        pose_model: optional (``make(image) -> PoseModelModality``, gate, gate_frames) (``pose_model_modality``):
+            the class-agnostic pose prior, deferring to this pass's region modality, added at every frame where no
+            prior of ``specs`` acts and, with gate > 0, the confidence (``tracking/confidence.py``, from frame
+            REFERENCE_FRAMES + 1 on) was below the gate at the gate_frames frames before it (``[pose_model]`` of
+            configs/priors.toml).
     """
     tcfg, rcfg, ccfg = configs
     tracker = Tracker(rig, dataset.cameras, tcfg, rcfg, ccfg)
@@ -193,11 +187,8 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
         cfg = prior_cfg if prior_cfg is not None else load_config(None, "priors.toml")
         tracker.pose_model = build_pose_model(pose_model_config(dict(cfg.get("pose_model", {}))))
     own = list(tracker.modalities)                # region (+ the tracker's temporal term if configured)
-    pose_prior, gate, limbs = None, None, None
-    if pose_model is not None:
-        pose_prior, gate = pose_model[0](tracker.region), LowConfidenceGate(*pose_model[1:3])
-        if pose_model[3] == "limb":
-            limbs = pose_model_limbs(rig, tracker.region.link_names, pose_prior.gmm.joint_idx)
+    pose_prior, gate = (pose_model[0](tracker.region), LowConfidenceGate(*pose_model[1:])) \
+        if pose_model is not None else (None, None)
     T = dataset.n_frames
     poses, errors, counts, agree, pixels = [], [], np.zeros(T, dtype=np.int64), [], []
     result = PassResult(pose=torch.empty(0), markers=torch.empty(0), error_mm=None)
@@ -221,12 +212,7 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                 counts[t] = len(mods)
                 if keypoints is not None:
                     mods += keypoints(t, rig)
-                pose_term = []
-                if pose_prior is not None and counts[t] == 0:
-                    is_open = np.broadcast_to(gate.is_open(), (len(limbs),) if limbs is not None else ())
-                    if is_open.any():
-                        pose_term = [pose_prior]
-                        pose_prior.active = None if limbs is None else torch.from_numpy(is_open.copy())[None]
+                pose_term = [pose_prior] if pose_prior is not None and counts[t] == 0 and gate.is_open() else []
                 tracker.modalities = [*own, *mods, *pose_term]
                 cand = None
                 if earlier is not None and (earlier_at_priors or earlier_margin is not None or not mods):
@@ -243,8 +229,7 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
             # this frame's confidence (the reference is fixed once frame REFERENCE_FRAMES is tracked)
             confidence = float(confidence_at(agree[-1], reference_agreement(agree[:REFERENCE_FRAMES + 1]), pixels[0]))
             if gate is not None:
-                gate.update(t, confidence if limbs is None else limb_confidence(
-                    agree[-1], reference_agreement(agree[:REFERENCE_FRAMES + 1]), pixels[0], limbs))
+                gate.update(t, confidence)
             post = {}
             if gt_markers is not None:
                 err = float(per_frame_error_mm(rig.markers(pose[0])[None], gt_markers[t:t + 1])[0])

@@ -113,34 +113,29 @@ def summarize_confidence(agreement: np.ndarray, pixels: np.ndarray, names: list[
 class LowConfidenceGate:
     """Opens after ``frames`` frames in a row of confidence below ``gate`` (the lost-track rule, counted from
     frame REFERENCE_FRAMES + 1 on, where the reference is fixed); ``gate`` ≤ 0 = always open. The pose prior of
-    ``[pose_model]`` acts only at frames where it is open (``torchtrack.pipeline.track_pass``). The confidence may
-    be one number per frame (the body's c(t)) or an array per frame (each joint's limb, ``limb_confidence``):
-    the gate then opens elementwise.
+    ``[pose_model]`` acts only at frames where it is open (``torchtrack.pipeline.track_pass``).
 
     Use per frame t: ``is_open()`` decides frame t from the frames before it, then ``update(t, c(t))``."""
 
     def __init__(self, gate: float, frames: int):
         self.gate, self.frames = float(gate), int(frames)
-        self.low_run = np.zeros((), dtype=np.int64)   # frames in a row, up to the last one updated, below the gate
+        self.low_run = 0                       # frames in a row, up to the last one updated, below the gate
 
-    def is_open(self) -> np.ndarray:
-        """bool, or (...) bool for array confidences."""
-        return np.logical_or(self.gate <= 0, self.low_run >= self.frames)
+    def is_open(self) -> bool:
+        return self.gate <= 0 or self.low_run >= self.frames
 
-    def update(self, t: int, confidence) -> None:
+    def update(self, t: int, confidence: float) -> None:
         if self.gate > 0 and t > REFERENCE_FRAMES:
-            self.low_run = np.where(np.asarray(confidence) < self.gate, self.low_run + 1, 0)
+            self.low_run = self.low_run + 1 if confidence < self.gate else 0
 
 
 def gate_open_frames(confidence: np.ndarray, gate: float, frames: int) -> np.ndarray:
-    """(T, ...) bool: the frames t ≥ 1 at which a ``LowConfidenceGate`` fed with ``confidence`` (T, ...) is
-    open."""
+    """(T,) bool: the frames t ≥ 1 at which a ``LowConfidenceGate`` fed with ``confidence`` (T,) is open."""
     g = LowConfidenceGate(gate, frames)
-    c = np.asarray(confidence, dtype=np.float64)
-    out = np.zeros(c.shape, dtype=bool)
-    for t in range(len(c)):
+    out = np.zeros(len(confidence), dtype=bool)
+    for t, c in enumerate(np.asarray(confidence, dtype=np.float64)):
         out[t] = t > 0 and g.is_open()
-        g.update(t, c[t])
+        g.update(t, float(c))
     return out
 
 

@@ -17,15 +17,6 @@ of its own colour), near 0 where they pin the pose — and the rows become
     r = L_k⁻¹ M (θ − μ_k),    M = V diag(√f) Vᵀ,
 
 again fixed within one LM run. κ = 0 is the plain mixture term.
-
-The prior may act on some joints only (``active``, (B, J) bool: the pipeline's per-limb gate opens it on the
-joints of limbs that left the person, ``tracking/confidence.py``). The others are then held at their values θ⁰
-at the update, so that the rows are the component's whitened deviation with those joints fixed,
-
-    d = S (θ − θ⁰) + (θ⁰ − μ_k),   S = diag(active),   r = L_k⁻¹ M d,   ∂r/∂θ = L_k⁻¹ M S,
-
-a function of the active joints only — the conditional of the component given the rest: a well-tracked limb is
-not moved by it, and it tells the lost one where to go given the well-tracked ones.
 """
 
 from __future__ import annotations
@@ -62,15 +53,12 @@ class PoseModelModality(Modality):
         self.component: Optional[torch.Tensor] = None
         self.mask: Optional[torch.Tensor] = None          # (B, J, J) M of the module docstring, or None (= I)
         self.factors: Optional[torch.Tensor] = None       # (B, J) f_i, for logs
-        self.active: Optional[torch.Tensor] = None        # (B, J) or (J,) bool: joints it may move; None = all
-        self.held: Optional[torch.Tensor] = None          # (B, J) θ⁰, the joint angles at the update
 
     def update_correspondences(self, pose: torch.Tensor) -> None:
         """Fix, per problem, the component most responsible for ``pose`` (B, P) and, with an image modality,
         the directions the prior may act in."""
         pose = pose.detach()
-        self.held = pose[:, self.gmm.joint_idx].double()
-        self.component = self.gmm.responsible(self.held)
+        self.component = self.gmm.responsible(pose[:, self.gmm.joint_idx].double())
         self.mask = self.factors = None
         if self.image is not None and self.information_scale > 0:
             from torchtrack.tracking.solver import normal_equations
@@ -95,15 +83,9 @@ class PoseModelModality(Modality):
         if self.mask is not None and self.mask.shape[0] == B:
             Linv = Linv @ self.mask.to(pose.dtype)
         d = pose[:, idx] - self.gmm.means[k].to(pose.dtype)                           # (B, J)
-        dr = Linv                                                                     # ∂r/∂θ_joints
-        if self.active is not None:
-            S = self.active.to(torch.bool).expand(B, idx.shape[0])
-            held = self.held if self.held is not None and self.held.shape[0] == B else pose.detach()[:, idx]
-            d = torch.where(S, d, held.to(pose.dtype) - self.gmm.means[k].to(pose.dtype))
-            dr = Linv * S[:, None, :].to(pose.dtype)                                    # L⁻¹ M S
         r = (Linv @ d[..., None])[..., 0]
         J = None
         if with_jacobian:
             J = pose.new_zeros(B, idx.shape[0], P)
-            J[:, :, idx] = dr
+            J[:, :, idx] = Linv
         return Residuals(r=r, J=J, name=self.name, group=1)
