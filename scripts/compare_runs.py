@@ -4,8 +4,8 @@ kind of frame, as JSON (and one Markdown table row per iteration on stdout).
 
     .venv/bin/python scripts/compare_runs.py OFF_RUN ON_RUN [--iterations 0,3] --out cmp.json
 
-OFF_RUN and ON_RUN are ``torchtrack track DATA --out RUN`` runs of the same data set, ON_RUN with ``--set
-priors.pose_model.enabled=true``. For each iteration k both runs hold, the figures are:
+OFF_RUN and ON_RUN are ``torchtrack track DATA --out RUN`` runs of the same data set, OFF_RUN with ``--set
+priors.pose_model.enabled=false`` (ON_RUN: the default, the prior on). For each iteration k both runs hold, the figures are:
 
 - the whole sequence's mean / σ / max and each segment's mean (``metrics.json``, mm);
 - the kinds of frame: those where ON_RUN's pose prior acted ("prior-free frames" that passed its gate: no template
@@ -80,7 +80,7 @@ def row(name: str, c: dict) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("off", type=Path, help="run without the pose prior")
-    ap.add_argument("on", type=Path, help="run with --set priors.pose_model.enabled=true")
+    ap.add_argument("on", type=Path, help="run with the pose prior (the default)")
     ap.add_argument("--iterations", default=None, help="comma-separated iterations (default: all both runs hold)")
     ap.add_argument("--name", default=None, help="row label (default: ON_RUN's folder name)")
     ap.add_argument("--out", type=Path, required=True, help="JSON file")

@@ -53,6 +53,7 @@ def main() -> int:
     ap.add_argument("--thresholds", default="0.8,0.9,0.95", help="limb-confidence thresholds to report")
     ap.add_argument("--body-gate", type=float, default=0.95, help="the body-confidence gate to compare with")
     ap.add_argument("--lost-mm", type=float, default=60.0, help="a limb is lost where its markers' mean error exceeds this")
+    ap.add_argument("--title", default=None, help="figure title (default: RUN's folder name and the iteration)")
     ap.add_argument("--out", type=Path, required=True, help="figure (PNG)")
     ap.add_argument("--json", type=Path, required=True, help="figures (JSON)")
     args = ap.parse_args()
@@ -108,7 +109,8 @@ def main() -> int:
     for ax in axes.ravel()[len(order):]:
         ax.axis("off")
     axes.ravel()[0].legend(fontsize=7, markerscale=3)
-    fig.suptitle(f"{args.run.name}, iteration {args.iteration}: limb confidence against limb error", fontsize=10)
+    title = args.title or f"{args.run.name}, iteration {args.iteration}"
+    fig.suptitle(f"{title}: limb confidence against limb error", fontsize=10)
     fig.tight_layout()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_name(args.out.stem + ".tmp" + args.out.suffix)
