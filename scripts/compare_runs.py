@@ -5,7 +5,8 @@ kind of frame, as JSON (and one Markdown table row per iteration on stdout).
     .venv/bin/python scripts/compare_runs.py OFF_RUN ON_RUN [--iterations 0,3] --out cmp.json
 
 OFF_RUN and ON_RUN are ``torchtrack track DATA --out RUN`` runs of the same data set, OFF_RUN with ``--set
-priors.pose_model.enabled=false`` (ON_RUN: the default, the prior on). For each iteration k both runs hold, the figures are:
+priors.pose_model.enabled=false`` (ON_RUN: the default, the prior on). For each iteration k both runs hold, the
+figures are:
 
 - the whole sequence's mean / σ / max and each segment's mean (``metrics.json``, mm);
 - the kinds of frame: those where ON_RUN's pose prior acted ("prior-free frames" that passed its gate: no template
