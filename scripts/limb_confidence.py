@@ -9,8 +9,8 @@ on a limb finds it lost.
 RUN is a ``torchtrack track DATA --out RUN`` run (DATA from its metrics.json unless ``--data``). For each limb and
 each threshold in ``--thresholds``, the JSON holds the limb-frames below it, the share of those where the limb's
 markers are off by more than ``--lost-mm`` (precision), and the share of such lost limb-frames it finds (recall);
-and, for comparison, the same for the body's confidence c(t) below ``--body-gate`` (the gate of ``gate_scope =
-"body"``), which opens on every limb at once.
+and, for comparison, the same for the body's confidence c(t) below ``--body-gate`` (the pose prior's gate,
+``[pose_model] gate``), which opens on every limb at once.
 """
 
 from __future__ import annotations

@@ -131,9 +131,9 @@ def limb_groups(rig, limbs: np.ndarray, joint_idx: torch.Tensor) -> tuple[np.nda
     rows, group = np.unique(limbs, axis=0, return_inverse=True)
     members = np.stack([group.ravel() == g for g in range(len(rows))])
     idx = np.asarray(joint_idx)
-    mk_moved = rig.moved_links([rig.link_names[i] for i in rig.marker_binding()[0].tolist()]).numpy()   # (P, M)
-    top = [idx[m][np.argmax(rig.moved_links(list(rig.link_names)).numpy()[idx[m]].sum(1))] for m in members]
-    return members, np.stack([mk_moved[int(q)] for q in top])
+    moves = rig.moved_links(rig.link_names).numpy()                                  # (P, every link)
+    top = [idx[m][np.argmax(moves[idx[m]].sum(1))] for m in members]                 # each limb's topmost joint
+    return members, moves[top][:, rig.marker_binding()[0].numpy()]
 
 
 def read_ahead(dataset, n: int):

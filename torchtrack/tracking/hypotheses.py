@@ -90,6 +90,11 @@ def leg_param_mask(param_names, side: str) -> torch.Tensor:
     return torch.tensor([n.startswith(side + "_") and any(k in n for k in LEG_JOINTS) for n in param_names])
 
 
+def _within(pose: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
+    """``pose`` (B, P) clamped into the joint limits (P,)."""
+    return torch.minimum(torch.maximum(pose, lower.to(pose.dtype)), upper.to(pose.dtype))
+
+
 def model_leg(rig, pose: torch.Tensor, side: str, gmm, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
     """The pose (B, P) whose ``side`` leg takes its conditional mean given the rest of the body's joint angles
     under ``gmm`` (a ``motion.posemodel.PoseGMM``; the root unchanged), clamped into the joint limits."""
@@ -97,7 +102,7 @@ def model_leg(rig, pose: torch.Tensor, side: str, gmm, lower: torch.Tensor, uppe
     free = leg_param_mask(rig.param_names, side)[idx]
     out = pose.clone()
     out[:, idx] = gmm.conditional_mean(pose[:, idx].double(), free).to(pose.dtype)
-    return torch.minimum(torch.maximum(out, lower.to(pose.dtype)), upper.to(pose.dtype))
+    return _within(out, lower, upper)
 
 
 def mirrored_leg(rig, pose: torch.Tensor, side: str, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
@@ -105,4 +110,4 @@ def mirrored_leg(rig, pose: torch.Tensor, side: str, lower: torch.Tensor, upper:
     the pose unchanged), clamped into the joint limits."""
     mask = leg_param_mask(rig.param_names, side)
     out = torch.where(mask, mirror_pose(pose), pose)
-    return torch.minimum(torch.maximum(out, lower.to(pose.dtype)), upper.to(pose.dtype))
+    return _within(out, lower, upper)
