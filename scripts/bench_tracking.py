@@ -108,6 +108,11 @@ def run_worker(spec: dict) -> dict:
         from torchtrack.core import merge_config
         cfg = merge_config(cfg, extra, "configs/recording.toml [track]")
     tracker = Tracker(rig, cams, *config_from_dict(cfg))
+    if any(h.startswith("model_") for h in tracker.cfg.leg_hypotheses) and tracker.cfg.leg_hypothesis_every > 0:
+        from torchtrack.motion.posemodel import build_pose_model, pose_model_config   # as pipeline.track_pass
+
+        tracker.pose_model = build_pose_model(pose_model_config(dict(load_config(None, "priors.toml")
+                                                                     .get("pose_model", {}))))
     B = spec["B"]
     batch = (lambda t: frame(t)[None].repeat(B, 1, 1, 1, 1))
     tracker.start(pose0[None].repeat(B, 1), batch(0))

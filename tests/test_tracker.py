@@ -268,6 +268,58 @@ def test_mirrored_leg_copies_the_other_leg_and_the_better_hypothesis_is_kept(sce
     assert switched == 1.0 and s_best[0] > s_lost[0]
 
 
+def test_a_solve_split_in_two_and_continued_is_the_same_solve(scene):
+    rig, pose = scene[0], scene[4]
+    tracker = started_tracker(scene, 4)
+    start = pose.clone()
+    start[list(rig.param_names).index("left_knee")] -= 0.3
+    whole, info = tracker.solve(start[None])
+    half, first = tracker.solve(start[None], range(2))
+    rest, second = tracker.solve(half, range(2, 4), damping=first.damping)
+    assert torch.equal(rest, whole)
+    assert torch.equal(second.damping, info.damping)
+    assert not torch.equal(half, whole)
+    with pytest.raises(ValueError, match="no correspondence iteration"):
+        tracker.solve(start[None], range(0))
+
+
+def exhaustive_leg_hypotheses(tracker, pose):
+    """The reference choice: every hypothesis refined fully, each kept against the pose the ones before it left."""
+    best, score = pose, tracker.region.image_score(pose)
+    for kind in tracker.cfg.leg_hypotheses:
+        alt, _ = tracker.solve(tracker.leg_hypothesis(kind, pose))
+        s = tracker.region.image_score(alt)
+        best = torch.where((s > score)[:, None], alt, best)
+        score = torch.maximum(s, score)
+    return best
+
+
+def test_screened_leg_hypotheses_equal_the_exhaustive_choice_at_k_and_never_lose_the_images(scene):
+    rig, pose = scene[0], scene[4]
+    names = list(rig.param_names)
+    lost = pose.repeat(2, 1)
+    lost[0, names.index("left_hip_x")] += 0.9                     # problem 0: the left leg swung out
+    lost[0, names.index("left_knee")] -= 0.8
+    lost[1, names.index("right_knee")] -= 0.3                     # problem 1: a small error on the right
+    tracker = started_tracker(scene, 3)
+    tracker.region.set_images(tracker.region.images.repeat(2, 1, 1, 1, 1))
+    tracker.region.update_colours(pose.repeat(2, 1), reset=True)
+    tracker.cfg.leg_hypotheses = ("uncrossed", "mirror_left", "mirror_right")
+    want = exhaustive_leg_hypotheses(tracker, lost)
+    for k in (0, 3):                                              # 0 = all K = 3 iterations
+        tracker.cfg.hypothesis_screen_iters = k
+        got, switched = tracker.try_leg_hypotheses(lost)
+        assert torch.equal(got, want), k
+    assert switched >= 0.5
+    tracker.cfg.hypothesis_screen_iters = 1                       # screened after one iteration
+    got, _ = tracker.try_leg_hypotheses(lost)
+    s_got, s_lost = tracker.region.image_score(got), tracker.region.image_score(lost)
+    assert (s_got >= s_lost).all()
+    assert s_got[0] > s_lost[0], "the swung-out leg is replaced"
+    with pytest.raises(ValueError, match="hypothesis_screen_iters"):
+        TrackerConfig(correspondence_iters=4, hypothesis_screen_iters=5)
+
+
 def test_leg_hypotheses_are_validated():
     from torchtrack.tracking.tracker import TrackerConfig
 

@@ -57,6 +57,8 @@ class TrackerConfig:
         leg_hypotheses: which: "uncrossed" (knees and ankles swapped), "mirror_left" / "mirror_right" (that leg
             restarted from the mirror image of the other), "model_left" / "model_right" (that leg restarted from
             the pose model's mean given the rest of the body; needs ``Tracker.pose_model``).
+        hypothesis_screen_iters: correspondence iterations every leg hypothesis gets before only the best-scoring
+            one per problem is refined to the end (``try_leg_hypotheses``); 0 = all K, every one refined fully.
     """
 
     correspondence_iters: int = 4
@@ -70,11 +72,15 @@ class TrackerConfig:
     temporal_sigma_deg: float = 0.0
     leg_hypothesis_every: int = 0
     leg_hypotheses: Sequence[str] = ("uncrossed",)
+    hypothesis_screen_iters: int = 0
 
     def __post_init__(self):
         bad = [h for h in self.leg_hypotheses if h not in LEG_HYPOTHESES]
         if bad:
             raise ValueError(f"tracker.leg_hypotheses: unknown {bad}; expected some of {LEG_HYPOTHESES}")
+        if not 0 <= int(self.hypothesis_screen_iters) <= int(self.correspondence_iters):
+            raise ValueError(f"tracker.hypothesis_screen_iters: expected 0..correspondence_iters "
+                             f"({self.correspondence_iters}), got {self.hypothesis_screen_iters}")
 
 
 @dataclass
@@ -90,6 +96,7 @@ class FrameInfo:
         agreement: (B, L) per body link, the mean posterior of its silhouette pixels in all views at the tracked
             pose under the colour models before this frame's update (``RegionModality.link_agreement``), or None;
             pixels: (B, L) their pixel counts. ``tracking/confidence.py`` turns them into a confidence.
+        damping: (B,) the LM λ the solve ended with (to continue it, ``Tracker.solve``).
     """
 
     lm_iterations: torch.Tensor
@@ -101,6 +108,7 @@ class FrameInfo:
     timing: dict = field(default_factory=dict)
     agreement: Optional[torch.Tensor] = None
     pixels: Optional[torch.Tensor] = None
+    damping: Optional[torch.Tensor] = None
 
 
 def config_from_dict(cfg: dict) -> tuple[TrackerConfig, RegionConfig, ColourConfig]:
@@ -188,16 +196,31 @@ class Tracker:
         return mirrored_leg(self.rig, pose, kind.split("_")[1], self.lower, self.upper)
 
     def try_leg_hypotheses(self, pose: torch.Tensor) -> tuple[torch.Tensor, float]:
-        """Track each configured leg hypothesis of ``pose`` (B, P) on the current images and keep, per problem,
-        the one with the higher ``RegionModality.image_score``, each against the pose the ones before it left.
+        """Track the configured leg hypotheses of ``pose`` (B, P) on the current images and keep, per problem, the
+        one with the highest ``RegionModality.image_score`` (the first of equals) where it beats ``pose``'s.
+
+        Each hypothesis runs the first ``hypothesis_screen_iters`` correspondence iterations of a solve (all K
+        by default); then, per problem, only the best-scoring one runs the remaining iterations. At K this is
+        the exhaustive choice; fewer screen iterations skip refining hypotheses that are already behind.
         Returns the pose and the fraction of problems that switched."""
-        best, score = pose, self.region.image_score(pose)
+        if not self.cfg.leg_hypotheses:
+            return pose, 0.0
+        K = self.cfg.correspondence_iters
+        k = min(self.cfg.hypothesis_screen_iters or K, K)
+        score = self.region.image_score(pose)
+        alts, scores, lams = [], [], []
         for kind in self.cfg.leg_hypotheses:
-            alt, _ = self.solve(self.leg_hypothesis(kind, pose))
+            alt, info = self.solve(self.leg_hypothesis(kind, pose), range(k))
+            alts.append(alt)
+            scores.append(self.region.image_score(alt))
+            lams.append(info.damping)
+        b = torch.arange(pose.shape[0])
+        top = torch.stack(scores).argmax(0)                                        # (B,) first of the highest
+        alt, s = torch.stack(alts)[top, b], torch.stack(scores)[top, b]
+        if k < K:
+            alt, _ = self.solve(alt, range(k, K), damping=torch.stack(lams)[top, b])
             s = self.region.image_score(alt)
-            better = s > score
-            best = torch.where(better[:, None], alt, best)
-            score = torch.where(better, s, score)
+        best = torch.where((s > score)[:, None], alt, pose)
         return best, float((best != pose).any(1).float().mean())
 
     def predict(self) -> torch.Tensor:
@@ -279,15 +302,22 @@ class Tracker:
         info.ms = 1000 * (time.perf_counter() - t0)
         return pose, info
 
-    def solve(self, pose: torch.Tensor) -> tuple[torch.Tensor, FrameInfo]:
-        """K correspondence iterations × ``update_iters`` LM steps from ``pose`` (B, P) on the current images."""
+    def solve(self, pose: torch.Tensor, iterations: Optional[range] = None,
+              damping: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, FrameInfo]:
+        """K correspondence iterations × ``update_iters`` LM steps from ``pose`` (B, P) on the current images.
+
+        ``iterations``: which of the K correspondence iterations to run (default all, ``range(K)``), so that a
+        solve can be split and continued: ``solve(p, range(0, k))`` then ``solve(p', range(k, K),
+        damping=info.damping)`` is the same as ``solve(p)``. ``damping``: (B,) LM λ to start from (default
+        ``damping_init``)."""
         cfg = self.cfg
         B = pose.shape[0]
-        lam = torch.full((B,), cfg.damping_init, dtype=torch.float64)
+        lam = torch.full((B,), cfg.damping_init, dtype=torch.float64) if damping is None else damping
         iters = torch.zeros(B, dtype=torch.long)
         t_corr = t_solve = 0.0
         initial_cost = None
-        for k in range(cfg.correspondence_iters):
+        lm = None
+        for k in (range(cfg.correspondence_iters) if iterations is None else iterations):
             ta = time.perf_counter()
             for m in self.modalities:
                 if hasattr(m, "set_iteration"):
@@ -304,8 +334,10 @@ class Tracker:
             iters += lm.iterations
             if initial_cost is None:
                 initial_cost = lm.initial_cost
+        if lm is None:
+            raise ValueError(f"Tracker.solve: no correspondence iteration in {iterations}")
         st = self.region.stats
-        info = FrameInfo(lm_iterations=iters, cost=lm.final_cost, initial_cost=initial_cost,
+        info = FrameInfo(lm_iterations=iters, cost=lm.final_cost, initial_cost=initial_cost, damping=lam,
                          lines=st.get("lines", torch.zeros(B)), abs_mu_px=st.get("abs_mu_px", torch.zeros(B)),
                          ms=0.0, timing={"correspondence_ms": 1000 * t_corr, "solve_ms": 1000 * t_solve})
         return pose, info
