@@ -268,21 +268,6 @@ def test_mirrored_leg_copies_the_other_leg_and_the_better_hypothesis_is_kept(sce
     assert switched == 1.0 and s_best[0] > s_lost[0]
 
 
-def test_a_solve_split_in_two_and_continued_is_the_same_solve(scene):
-    rig, pose = scene[0], scene[4]
-    tracker = started_tracker(scene, 4)
-    start = pose.clone()
-    start[list(rig.param_names).index("left_knee")] -= 0.3
-    whole, info = tracker.solve(start[None])
-    half, first = tracker.solve(start[None], range(2))
-    rest, second = tracker.solve(half, range(2, 4), damping=first.damping)
-    assert torch.equal(rest, whole)
-    assert torch.equal(second.damping, info.damping)
-    assert not torch.equal(half, whole)
-    with pytest.raises(ValueError, match="no correspondence iteration"):
-        tracker.solve(start[None], range(0))
-
-
 def exhaustive_leg_hypotheses(tracker, pose):
     """The reference choice: every hypothesis refined fully, each kept against the pose the ones before it left."""
     best, score = pose, tracker.region.image_score(pose)
@@ -294,7 +279,7 @@ def exhaustive_leg_hypotheses(tracker, pose):
     return best
 
 
-def test_screened_leg_hypotheses_equal_the_exhaustive_choice_at_k_and_never_lose_the_images(scene):
+def test_the_kept_hypothesis_is_the_best_of_all_and_beats_the_tracked_pose(scene):
     rig, pose = scene[0], scene[4]
     names = list(rig.param_names)
     lost = pose.repeat(2, 1)
@@ -305,19 +290,48 @@ def test_screened_leg_hypotheses_equal_the_exhaustive_choice_at_k_and_never_lose
     tracker.region.set_images(tracker.region.images.repeat(2, 1, 1, 1, 1))
     tracker.region.update_colours(pose.repeat(2, 1), reset=True)
     tracker.cfg.leg_hypotheses = ("uncrossed", "mirror_left", "mirror_right")
-    want = exhaustive_leg_hypotheses(tracker, lost)
-    for k in (0, 3):                                              # 0 = all K = 3 iterations
-        tracker.cfg.hypothesis_screen_iters = k
-        got, switched = tracker.try_leg_hypotheses(lost)
-        assert torch.equal(got, want), k
-    assert switched >= 0.5
-    tracker.cfg.hypothesis_screen_iters = 1                       # screened after one iteration
-    got, _ = tracker.try_leg_hypotheses(lost)
+    got, switched = tracker.try_leg_hypotheses(lost)
+    assert torch.equal(got, exhaustive_leg_hypotheses(tracker, lost))
     s_got, s_lost = tracker.region.image_score(got), tracker.region.image_score(lost)
-    assert (s_got >= s_lost).all()
-    assert s_got[0] > s_lost[0], "the swung-out leg is replaced"
-    with pytest.raises(ValueError, match="hypothesis_screen_iters"):
-        TrackerConfig(correspondence_iters=4, hypothesis_screen_iters=5)
+    assert (s_got >= s_lost).all() and s_got[0] > s_lost[0] and switched >= 0.5
+    with pytest.raises(ValueError, match="workers"):
+        TrackerConfig(workers=0)
+
+
+def test_hypotheses_solved_side_by_side_equal_one_after_another(scene):
+    """workers = 2: the hypotheses are shared out to a thread with its own GL context; the result is the same,
+    with the temporal term and the pose prior in the frame's modalities, and with a modality that cannot be
+    shared (then all run in the calling thread)."""
+    from torchtrack.motion.posemodel import PoseModelConfig, build_pose_model
+    from torchtrack.tracking.hypotheses import PointTargetModality
+    from torchtrack.tracking.modalities.posemodel import PoseModelModality
+    from torchtrack.tracking.modalities.temporal import temporal_modality
+
+    rig, pose = scene[0], scene[4]
+    names = list(rig.param_names)
+    lost = pose.clone()
+    lost[names.index("left_hip_x")] += 0.9
+    lost[names.index("left_knee")] -= 0.8
+    gmm = build_pose_model(PoseModelConfig(clips=("humanoid3d_walk",), components=2, iterations=5))
+    link_idx, local = rig.marker_binding()
+    results = {}
+    for extra in ("prior", "point"):
+        for workers in (1, 2):
+            tracker = started_tracker(scene, 2)
+            tracker.cfg.leg_hypotheses = ("uncrossed", "mirror_left", "mirror_right", "model_left")
+            tracker.cfg.workers = workers
+            tracker.pose_model = gmm
+            temporal = temporal_modality(names, 20.0)
+            temporal.set_target(pose[None].double())
+            mods = [temporal, PoseModelModality(gmm, rig.n_params, image=tracker.region, information_scale=1.0)]
+            if extra == "point":
+                mods.append(PointTargetModality(rig, link_idx, local, rig.markers(pose[None].double()), sigma=0.05))
+            tracker.modalities = [tracker.region, *mods]
+            results[extra, workers] = tracker.try_leg_hypotheses(lost[None])[0]
+            assert (tracker._workers is not None) == (workers == 2 and extra == "prior")
+    for extra in ("prior", "point"):
+        assert torch.equal(results[extra, 1], results[extra, 2]), extra
+    assert not torch.equal(results["prior", 1], lost[None])
 
 
 def test_leg_hypotheses_are_validated():

@@ -57,8 +57,9 @@ class TrackerConfig:
         leg_hypotheses: which: "uncrossed" (knees and ankles swapped), "mirror_left" / "mirror_right" (that leg
             restarted from the mirror image of the other), "model_left" / "model_right" (that leg restarted from
             the pose model's mean given the rest of the body; needs ``Tracker.pose_model``).
-        hypothesis_screen_iters: correspondence iterations every leg hypothesis gets before only the best-scoring
-            one per problem is refined to the end (``try_leg_hypotheses``); 0 = all K, every one refined fully.
+        workers: threads that solve the leg hypotheses side by side, each with its own GL context (1 = one after
+            another in the calling thread). Used where every modality of the frame can be shared
+            (``_HypothesisWorkers.can_share``); the result does not depend on it.
     """
 
     correspondence_iters: int = 4
@@ -72,15 +73,14 @@ class TrackerConfig:
     temporal_sigma_deg: float = 0.0
     leg_hypothesis_every: int = 0
     leg_hypotheses: Sequence[str] = ("uncrossed",)
-    hypothesis_screen_iters: int = 0
+    workers: int = 1
 
     def __post_init__(self):
         bad = [h for h in self.leg_hypotheses if h not in LEG_HYPOTHESES]
         if bad:
             raise ValueError(f"tracker.leg_hypotheses: unknown {bad}; expected some of {LEG_HYPOTHESES}")
-        if not 0 <= int(self.hypothesis_screen_iters) <= int(self.correspondence_iters):
-            raise ValueError(f"tracker.hypothesis_screen_iters: expected 0..correspondence_iters "
-                             f"({self.correspondence_iters}), got {self.hypothesis_screen_iters}")
+        if int(self.workers) < 1:
+            raise ValueError(f"tracker.workers: expected at least 1, got {self.workers}")
 
 
 @dataclass
@@ -96,7 +96,6 @@ class FrameInfo:
         agreement: (B, L) per body link, the mean posterior of its silhouette pixels in all views at the tracked
             pose under the colour models before this frame's update (``RegionModality.link_agreement``), or None;
             pixels: (B, L) their pixel counts. ``tracking/confidence.py`` turns them into a confidence.
-        damping: (B,) the LM λ the solve ended with (to continue it, ``Tracker.solve``).
     """
 
     lm_iterations: torch.Tensor
@@ -108,7 +107,6 @@ class FrameInfo:
     timing: dict = field(default_factory=dict)
     agreement: Optional[torch.Tensor] = None
     pixels: Optional[torch.Tensor] = None
-    damping: Optional[torch.Tensor] = None
 
 
 def config_from_dict(cfg: dict) -> tuple[TrackerConfig, RegionConfig, ColourConfig]:
@@ -162,6 +160,7 @@ class Tracker:
         self.frame = 0                      # frames tracked since ``start``
         self.switches = 0.0                 # problems (summed over frames) that took the uncrossed-legs hypothesis
         self.pose_model = None              # motion.posemodel.PoseGMM for the "model_*" leg hypotheses
+        self._workers: Optional[_HypothesisWorkers] = None
 
     def clamp(self, pose: torch.Tensor) -> torch.Tensor:
         return torch.minimum(torch.maximum(pose, self.lower), self.upper)
@@ -199,29 +198,28 @@ class Tracker:
         """Track the configured leg hypotheses of ``pose`` (B, P) on the current images and keep, per problem, the
         one with the highest ``RegionModality.image_score`` (the first of equals) where it beats ``pose``'s.
 
-        Each hypothesis runs the first ``hypothesis_screen_iters`` correspondence iterations of a solve (all K
-        by default); then, per problem, only the best-scoring one runs the remaining iterations. At K this is
-        the exhaustive choice; fewer screen iterations skip refining hypotheses that are already behind.
-        Returns the pose and the fraction of problems that switched."""
+        With ``workers`` > 1 the hypotheses are solved side by side (``_HypothesisWorkers``); the result is the
+        same. Returns the pose and the fraction of problems that switched."""
         if not self.cfg.leg_hypotheses:
             return pose, 0.0
-        K = self.cfg.correspondence_iters
-        k = min(self.cfg.hypothesis_screen_iters or K, K)
         score = self.region.image_score(pose)
-        alts, scores, lams = [], [], []
-        for kind in self.cfg.leg_hypotheses:
-            alt, info = self.solve(self.leg_hypothesis(kind, pose), range(k))
-            alts.append(alt)
-            scores.append(self.region.image_score(alt))
-            lams.append(info.damping)
+        starts = [self.leg_hypothesis(kind, pose) for kind in self.cfg.leg_hypotheses]
+        if self.cfg.workers > 1 and len(starts) > 1 and _HypothesisWorkers.can_share(self):
+            if self._workers is None:
+                self._workers = _HypothesisWorkers(self, self.cfg.workers - 1)
+            solved = self._workers.map(self, starts)
+        else:
+            solved = [self.solve_and_score(p) for p in starts]
+        alts, scores = (torch.stack(x) for x in zip(*solved))                      # (N, B, P), (N, B)
+        top = scores.argmax(0)                                                     # (B,) first of the highest
         b = torch.arange(pose.shape[0])
-        top = torch.stack(scores).argmax(0)                                        # (B,) first of the highest
-        alt, s = torch.stack(alts)[top, b], torch.stack(scores)[top, b]
-        if k < K:
-            alt, _ = self.solve(alt, range(k, K), damping=torch.stack(lams)[top, b])
-            s = self.region.image_score(alt)
-        best = torch.where((s > score)[:, None], alt, pose)
+        best = torch.where((scores[top, b] > score)[:, None], alts[top, b], pose)
         return best, float((best != pose).any(1).float().mean())
+
+    def solve_and_score(self, start: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``solve`` from ``start`` (B, P); returns the pose and its ``RegionModality.image_score`` (B,)."""
+        alt, _ = self.solve(start)
+        return alt, self.region.image_score(alt)
 
     def predict(self) -> torch.Tensor:
         """Constant-velocity prediction (B, P) from the last two poses."""
@@ -302,22 +300,15 @@ class Tracker:
         info.ms = 1000 * (time.perf_counter() - t0)
         return pose, info
 
-    def solve(self, pose: torch.Tensor, iterations: Optional[range] = None,
-              damping: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, FrameInfo]:
-        """K correspondence iterations × ``update_iters`` LM steps from ``pose`` (B, P) on the current images.
-
-        ``iterations``: which of the K correspondence iterations to run (default all, ``range(K)``), so that a
-        solve can be split and continued: ``solve(p, range(0, k))`` then ``solve(p', range(k, K),
-        damping=info.damping)`` is the same as ``solve(p)``. ``damping``: (B,) LM λ to start from (default
-        ``damping_init``)."""
+    def solve(self, pose: torch.Tensor) -> tuple[torch.Tensor, FrameInfo]:
+        """K correspondence iterations × ``update_iters`` LM steps from ``pose`` (B, P) on the current images."""
         cfg = self.cfg
         B = pose.shape[0]
-        lam = torch.full((B,), cfg.damping_init, dtype=torch.float64) if damping is None else damping
+        lam = torch.full((B,), cfg.damping_init, dtype=torch.float64)
         iters = torch.zeros(B, dtype=torch.long)
         t_corr = t_solve = 0.0
         initial_cost = None
-        lm = None
-        for k in (range(cfg.correspondence_iters) if iterations is None else iterations):
+        for k in range(cfg.correspondence_iters):
             ta = time.perf_counter()
             for m in self.modalities:
                 if hasattr(m, "set_iteration"):
@@ -334,10 +325,76 @@ class Tracker:
             iters += lm.iterations
             if initial_cost is None:
                 initial_cost = lm.initial_cost
-        if lm is None:
-            raise ValueError(f"Tracker.solve: no correspondence iteration in {iterations}")
         st = self.region.stats
-        info = FrameInfo(lm_iterations=iters, cost=lm.final_cost, initial_cost=initial_cost, damping=lam,
+        info = FrameInfo(lm_iterations=iters, cost=lm.final_cost, initial_cost=initial_cost,
                          lines=st.get("lines", torch.zeros(B)), abs_mu_px=st.get("abs_mu_px", torch.zeros(B)),
                          ms=0.0, timing={"correspondence_ms": 1000 * t_corr, "solve_ms": 1000 * t_solve})
         return pose, info
+
+
+class _HypothesisWorkers:
+    """Threads that solve leg hypotheses next to the calling thread (``TrackerConfig.workers``).
+
+    Each thread keeps a shadow ``Tracker`` of the same rig, cameras and configs, with its own ``Renderer`` (a GL
+    context is current in one thread only), created on its first job. A job copies in the frame's state — the
+    images, their colour cells, the colour histograms (all read-only while hypotheses are solved) and the
+    frame's other modalities — and runs ``Tracker.solve_and_score``. The torch kernels release the GIL, so two threads
+    use two cores for much of the time. Jobs are spread over the threads and the calling thread in turn, and
+    their results come back in the hypotheses' order, so the choice is the same as one after another.
+    """
+
+    def __init__(self, tracker: Tracker, n: int):
+        from concurrent.futures import ThreadPoolExecutor
+        import threading
+
+        self.n = int(n)
+        self.pool = ThreadPoolExecutor(max_workers=self.n, thread_name_prefix="torchtrack-hypotheses")
+        self.local = threading.local()
+        r = tracker.region
+        self.args = (tracker.rig, r.cams, tracker.cfg, r.cfg, r.colour.cfg)
+
+    @staticmethod
+    def can_share(tracker: Tracker) -> bool:
+        """True where each modality besides the region can be used by another thread: those without state that a
+        solve changes (the temporal term), and the pose prior, which a worker copies onto its own region."""
+        from torchtrack.tracking.modalities.posemodel import PoseModelModality
+        from torchtrack.tracking.modalities.temporal import GaussianPoseModality
+
+        return all(m is tracker.region or isinstance(m, (GaussianPoseModality, PoseModelModality))
+                   for m in tracker.modalities)
+
+    def _shadow(self, tracker: Tracker) -> Tracker:
+        import copy
+
+        from torchtrack.tracking.modalities.posemodel import PoseModelModality
+
+        shadow = getattr(self.local, "tracker", None)
+        if shadow is None:
+            rig, cams, cfg, rcfg, ccfg = self.args
+            shadow = self.local.tracker = Tracker(rig, cams, copy.copy(cfg), rcfg, ccfg)
+        src, dst = tracker.region, shadow.region
+        dst.images, dst.cells, dst._renders = src.images, src.cells, []
+        dst.colour.hist = src.colour.hist
+        mods = []
+        for m in tracker.modalities:
+            if m is src:
+                mods.append(dst)
+            elif isinstance(m, PoseModelModality):                # its per-solve state is its own
+                m = copy.copy(m)
+                m.image = dst if m.image is src else m.image
+                mods.append(m)
+            else:
+                mods.append(m)
+        shadow.modalities = mods
+        shadow.free_mask = tracker.free_mask
+        return shadow
+
+    def _job(self, tracker: Tracker, start: torch.Tensor):
+        return self._shadow(tracker).solve_and_score(start)
+
+    def map(self, tracker: Tracker, starts: list) -> list:
+        """``tracker.solve_and_score(p)`` for every start pose p, in order; every (n + 1)-th in this thread."""
+        step = self.n + 1
+        futures = {i: self.pool.submit(self._job, tracker, p) for i, p in enumerate(starts) if i % step}
+        mine = {i: tracker.solve_and_score(p) for i, p in enumerate(starts) if i % step == 0}
+        return [mine[i] if i in mine else futures[i].result() for i in range(len(starts))]
