@@ -66,8 +66,6 @@ layout(location = LOC_RGB) out vec4 f_rgb;
 #endif
 #ifdef WANT_TRI
 uniform int id_offset;     // index of the draw's first triangle in the uploaded triangle list
-uniform int use_map;       // 1: uploaded triangle k is mesh triangle face_map[k] (the culled draws)
-uniform isampler2D face_map;
 layout(location = LOC_TRI) out int f_tri;
 #endif
 #ifdef WANT_DEPTH
@@ -82,18 +80,13 @@ void main() {
     f_rgb = vec4(clamp(v_color * shade, 0.0, 1.0), 1.0);
 #endif
 #ifdef WANT_TRI
-    int k = gl_PrimitiveID + id_offset;
-    if (use_map != 0)
-        k = texelFetch(face_map, ivec2(k % MAP_WIDTH, k / MAP_WIDTH), 0).r;
-    f_tri = k + 1;                              // 0 = background (the clear value), read back as id - 1
+    f_tri = gl_PrimitiveID + id_offset + 1;    // 0 = background (the clear value), read back as id - 1
 #endif
 #ifdef WANT_DEPTH
     f_depth = v_z;
 #endif
 }
 """
-
-_MAP_WIDTH = 4096          # texels per row of the culled draws' triangle map
 
 # Attachments in framebuffer order: (name, components, dtype).
 _ATTACHMENTS = (("rgb", 4, "f1"), ("tri", 1, "i4"), ("depth", 1, "f4"))
@@ -157,7 +150,6 @@ class Renderer:
         self._attachments: dict[str, moderngl.Renderbuffer | moderngl.Texture] = {}
         self._fbos: dict[tuple, moderngl.Framebuffer] = {}
         self._view_cache: tuple = (None, None)         # (calibration bytes, view matrices) of the last cameras
-        self._map: moderngl.Texture | None = None      # the culled draws' triangle map (``_face_map``)
 
     # ------------------------------------------------------------------ public
     def render(self, vertices: torch.Tensor, faces: torch.Tensor, cameras: CameraSet | Sequence[Camera] | Camera,
@@ -230,11 +222,6 @@ class Renderer:
         self._upload(vertices, faces, normals if want_rgb else None, colors if want_rgb else None)
         prog = self._program(kinds)
         vao = self._vao(kinds, prog)
-        if want_tri:                                         # the mesh's triangle ids are written in the shader
-            prog["use_map"].value = int(face_ids is not None)
-            if face_ids is not None:
-                self._face_map(face_ids).use(location=0)
-                prog["face_map"].value = 0
         mvp, z_row = self._view_matrices(cams)
 
         np_dtype = {"f1": np.uint8, "i4": np.int32, "f4": np.float32}
@@ -274,7 +261,10 @@ class Renderer:
         raw = {k: torch.from_numpy(v) for k, v in raw.items()}
 
         if want_tri:
-            tri = raw["tri"][..., 0].sub_(1)
+            if face_ids is None:
+                tri = raw["tri"][..., 0].sub_(1)
+            else:                                            # uploaded triangle + 1 -> the mesh's triangle
+                tri = torch.cat([face_ids.new_tensor([-1]), face_ids]).to(torch.int32)[raw["tri"][..., 0].long()]
             mask = tri >= 0
         elif want_rgb:
             mask = raw["rgb"][..., 3] > 0
@@ -297,9 +287,6 @@ class Renderer:
             for obj in group.values():
                 obj.release()
             group.clear()
-        if self._map is not None:
-            self._map.release()
-            self._map = None
         self.ctx.release()
 
     def __enter__(self):
@@ -346,7 +333,6 @@ class Renderer:
     def _program(self, kinds: tuple[str, ...]) -> moderngl.Program:
         if kinds not in self._programs:
             defines = "".join(f"#define WANT_{k.upper()}\n#define LOC_{k.upper()} {i}\n" for i, k in enumerate(kinds))
-            defines += f"#define MAP_WIDTH {_MAP_WIDTH}\n"
             vs = _VERTEX_SHADER.replace("#version 330\n", "#version 330\n" + defines, 1)
             fs = _FRAGMENT_SHADER.replace("#version 330\n", "#version 330\n" + defines, 1)
             prog = self.ctx.program(vertex_shader=vs, fragment_shader=fs)
@@ -384,20 +370,6 @@ class Renderer:
                 self._vaos.clear()
             if data is not None:
                 self._buffers[key].write(data.contiguous().numpy().tobytes())
-
-    def _face_map(self, face_ids: torch.Tensor) -> moderngl.Texture:
-        """An integer texture holding ``face_ids`` (uploaded triangle → mesh triangle), _MAP_WIDTH per row."""
-        rows = -(-face_ids.numel() // _MAP_WIDTH)
-        tex = self._map
-        if tex is None or tex.size[1] < rows:
-            if tex is not None:
-                tex.release()
-            tex = self._map = self.ctx.texture((_MAP_WIDTH, max(rows, 8)), 1, dtype="i4")
-            tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
-        data = np.zeros(rows * _MAP_WIDTH, dtype=np.int32)
-        data[:face_ids.numel()] = face_ids.numpy()
-        tex.write(data.tobytes(), viewport=(0, 0, _MAP_WIDTH, rows))
-        return tex
 
     def _framebuffer(self, kinds, views: int) -> moderngl.Framebuffer:
         if views != self._fb_views:                      # a new number of views: reallocate everything
