@@ -338,8 +338,8 @@ class _HypothesisWorkers:
     Each thread keeps a shadow ``Tracker`` of the same rig, cameras and configs, with its own ``Renderer`` (a GL
     context is current in one thread only), created on its first job. A job copies in the frame's state — the
     images, their colour cells, the colour histograms (all read-only while hypotheses are solved) and the
-    frame's other modalities — and runs ``Tracker.solve_and_score``. The torch kernels release the GIL, so two threads
-    use two cores for much of the time. Jobs are spread over the threads and the calling thread in turn, and
+    frame's other modalities, with the tracker's solver settings — and runs ``Tracker.solve_and_score``. The
+    torch kernels release the GIL, so two threads use two cores for much of the time. Jobs are spread over the threads and the calling thread in turn, and
     their results come back in the hypotheses' order, so the choice is the same as one after another.
     """
 
@@ -356,12 +356,13 @@ class _HypothesisWorkers:
     @staticmethod
     def can_share(tracker: Tracker) -> bool:
         """True where each modality besides the region can be used by another thread: those without state that a
-        solve changes (the temporal term), and the pose prior, which a worker copies onto its own region."""
+        solve changes (the temporal term), and the pose prior, which a worker copies onto its own region; and no
+        LM callback is set (it would be called from two threads)."""
         from torchtrack.tracking.modalities.posemodel import PoseModelModality
         from torchtrack.tracking.modalities.temporal import GaussianPoseModality
 
-        return all(m is tracker.region or isinstance(m, (GaussianPoseModality, PoseModelModality))
-                   for m in tracker.modalities)
+        return tracker.callback is None and all(
+            m is tracker.region or isinstance(m, (GaussianPoseModality, PoseModelModality)) for m in tracker.modalities)
 
     def _shadow(self, tracker: Tracker) -> Tracker:
         import copy
@@ -370,8 +371,7 @@ class _HypothesisWorkers:
 
         shadow = getattr(self.local, "tracker", None)
         if shadow is None:
-            rig, cams, cfg, rcfg, ccfg = self.args
-            shadow = self.local.tracker = Tracker(rig, cams, copy.copy(cfg), rcfg, ccfg)
+            shadow = self.local.tracker = Tracker(*self.args)
         src, dst = tracker.region, shadow.region
         dst.images, dst.cells, dst._renders = src.images, src.cells, []
         dst.colour.hist = src.colour.hist
@@ -386,7 +386,8 @@ class _HypothesisWorkers:
             else:
                 mods.append(m)
         shadow.modalities = mods
-        shadow.free_mask = tracker.free_mask
+        shadow.cfg, shadow.tikhonov, shadow.free_mask = tracker.cfg, tracker.tikhonov, tracker.free_mask
+        shadow.lower, shadow.upper = tracker.lower, tracker.upper
         return shadow
 
     def _job(self, tracker: Tracker, start: torch.Tensor):
