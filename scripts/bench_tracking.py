@@ -109,7 +109,8 @@ def run_worker(spec: dict) -> dict:
         cfg = merge_config(cfg, extra, "configs/recording.toml [track]")
     tracker = Tracker(rig, cams, *config_from_dict(cfg))
     if any(h.startswith("model_") for h in tracker.cfg.leg_hypotheses) and tracker.cfg.leg_hypothesis_every > 0:
-        from torchtrack.motion.posemodel import build_pose_model, pose_model_config   # as pipeline.track_pass
+        # as pipeline.track_pass does; written out because the worker also runs on older checkouts
+        from torchtrack.motion.posemodel import build_pose_model, pose_model_config
 
         tracker.pose_model = build_pose_model(pose_model_config(dict(load_config(None, "priors.toml")
                                                                      .get("pose_model", {}))))

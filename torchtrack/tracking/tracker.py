@@ -21,7 +21,10 @@ The tracker never sees ground truth; the first frame's pose is given (HumanEva's
 
 from __future__ import annotations
 
+import copy
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable, Optional, Sequence
 
@@ -29,8 +32,9 @@ import torch
 
 from torchtrack.tracking.colour import ColourConfig
 from torchtrack.tracking.hypotheses import mirrored_leg, model_leg, uncrossed_legs
+from torchtrack.tracking.modalities.posemodel import PoseModelModality
 from torchtrack.tracking.modalities.region import RegionConfig, RegionModality
-from torchtrack.tracking.modalities.temporal import temporal_modality
+from torchtrack.tracking.modalities.temporal import GaussianPoseModality, temporal_modality
 from torchtrack.tracking.modality import Modality
 from torchtrack.tracking.solver import evaluate_modalities, levenberg_marquardt, robust_cost
 
@@ -158,7 +162,7 @@ class Tracker:
         self.agreement0: Optional[torch.Tensor] = None
         self.pixels0: Optional[torch.Tensor] = None
         self.frame = 0                      # frames tracked since ``start``
-        self.switches = 0.0                 # problems (summed over frames) that took the uncrossed-legs hypothesis
+        self.switches = 0.0                 # problems (summed over frames) that took a leg hypothesis
         self.pose_model = None              # motion.posemodel.PoseGMM for the "model_*" leg hypotheses
         self._workers: Optional[_HypothesisWorkers] = None
 
@@ -339,14 +343,12 @@ class _HypothesisWorkers:
     context is current in one thread only), created on its first job. A job copies in the frame's state — the
     images, their colour cells, the colour histograms (all read-only while hypotheses are solved) and the
     frame's other modalities, with the tracker's solver settings — and runs ``Tracker.solve_and_score``. The
-    torch kernels release the GIL, so two threads use two cores for much of the time. Jobs are spread over the threads and the calling thread in turn, and
-    their results come back in the hypotheses' order, so the choice is the same as one after another.
+    torch kernels release the GIL, so two threads use two cores for much of the time. Jobs are spread over the
+    threads and the calling thread in turn, and their results come back in the hypotheses' order, so the choice
+    is the same as one after another.
     """
 
     def __init__(self, tracker: Tracker, n: int):
-        from concurrent.futures import ThreadPoolExecutor
-        import threading
-
         self.n = int(n)
         self.pool = ThreadPoolExecutor(max_workers=self.n, thread_name_prefix="torchtrack-hypotheses")
         self.local = threading.local()
@@ -358,17 +360,10 @@ class _HypothesisWorkers:
         """True where each modality besides the region can be used by another thread: those without state that a
         solve changes (the temporal term), and the pose prior, which a worker copies onto its own region; and no
         LM callback is set (it would be called from two threads)."""
-        from torchtrack.tracking.modalities.posemodel import PoseModelModality
-        from torchtrack.tracking.modalities.temporal import GaussianPoseModality
-
         return tracker.callback is None and all(
             m is tracker.region or isinstance(m, (GaussianPoseModality, PoseModelModality)) for m in tracker.modalities)
 
     def _shadow(self, tracker: Tracker) -> Tracker:
-        import copy
-
-        from torchtrack.tracking.modalities.posemodel import PoseModelModality
-
         shadow = getattr(self.local, "tracker", None)
         if shadow is None:
             shadow = self.local.tracker = Tracker(*self.args)
