@@ -98,13 +98,22 @@ def test_mt_cost_counts_mismatches_outside_stars():
 
 
 def test_shipped_database(db):
-    assert db.class_names == list(CLASS_NAMES)
-    for t in db.templates:
+    from torchtrack.core import load_config
+    from torchtrack.retrieval.database import database_class_names
+
+    cfg = load_config(None, "retrieval.toml")["database"]
+    assert db.class_names == database_class_names(cfg) and db.class_names[:6] == list(CLASS_NAMES)
+    for t in db.templates[:6]:
         assert 25 <= t.n_columns <= 45 and t.info["n_training"] >= 30
         kinds = {(p.kind, p.side) for p in t.priors}
         assert ("foot_on_ground", "right") in kinds or ("foot_on_ground", "left") in kinds
+    for t in db.templates[6:]:
+        assert t.info["n_training"] == cfg["units_per_action"] and t.poses is not None
+    # foot_on_ground only where the training feet are at the floor: crawling and rolling feet are slow but up
+    feet = {t.name: {p.side for p in t.priors if p.kind == "foot_on_ground"} for t in db.templates[6:]}
+    assert feet["crawl"] == feet["roll"] == set() and feet["jump"] == feet["kickR"] == {"left", "right"}
     # L and R classes are (nearly) mirror images of each other: learned separately, from mirrored material
-    for a, b in (("walk2StepsL", "walk2StepsR"), ("jog2StepsL", "jog2StepsR")):
+    for a, b in (("walk2StepsL", "walk2StepsR"), ("jog2StepsL", "jog2StepsR"), ("kickR", "kickL")):
         m, o = db[a].mirrored().quantized, db[b].quantized
         n = min(m.shape[1], o.shape[1])
         assert (m[:, :n] == o[:, :n]).float().mean() > 0.6
@@ -204,7 +213,8 @@ def test_classify_command_outputs(tmp_path, rig, clips):
     assert late["first_frame"] == 100
     assert [h["start"] - 100 for h in late["hits"]] == [h["start"] for h in doc["hits"]]
     z = np.load(tmp_path / "out" / "cls.npz")
-    assert z["deltas"].shape[0] == 6 and z["delta_min"].shape == z["delta_arg"].shape == z["frames30"].shape
+    assert z["deltas"].shape[0] == len(doc["classes"]) == 22
+    assert z["delta_min"].shape == z["delta_arg"].shape == z["frames30"].shape
     for fig in ("cls_fig9.png", "cls_fig4.png"):
         assert (tmp_path / "out" / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert doc["ignored_features"] == [] and doc["hybrid_max_overlap"] is None

@@ -141,6 +141,14 @@ def test_templates_build_units_and_seed(tmp_path, capsys):
     fails(capsys, ["templates", "build", "--out", out, "--seed", "-1"], "--seed")
     fails(capsys, ["templates", "build", "--out", out, "--set", "database.units_per_class=0"],
           "database.units_per_class", ">= 1")
+    fails(capsys, ["templates", "build", "--out", out, "--set", "database.units_per_action=0"],
+          "--set", "database.units_per_action", ">= 1")
+    fails(capsys, ["templates", "build", "--out", out, "--set", "database.action_cadence=[1.2, 0.9]"],
+          "database.action_cadence", "low <= high")
+    fails(capsys, ["templates", "build", "--out", out, "--set", 'database.actions=["humanoid3d_kick:Q"]'],
+          "--set", "database.actions", "must be R or L")
+    fails(capsys, ["templates", "build", "--out", out, "--set", 'database.actions=["humanoid3d_nothing"]'],
+          "database.actions", "no such clip")
     assert not out.exists()
 
 

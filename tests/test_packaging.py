@@ -136,4 +136,4 @@ def test_installed_wheel_finds_its_data(wheel, tmp_path):
     assert got["urdf"] == str(pkg / "assets" / "humanoid.urdf")
     assert got["templates"] == str(pkg / "assets" / "templates.json")
     assert "tracker" in got["sections"]
-    assert got["n_params"] == 34 and got["n_templates"] == 6
+    assert got["n_params"] == 34 and got["n_templates"] == 22

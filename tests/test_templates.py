@@ -5,7 +5,8 @@ import torch
 
 from torchtrack.retrieval.features import MIRROR_PERMUTATION, feature_number
 from torchtrack.retrieval.templates import (
-    STAR, MotionTemplate, contract_weighted_sequence, expand_weighted_sequence, learn_class_template,
+    STAR, MotionTemplate, MTPrior, contract_weighted_sequence, expand_weighted_sequence, grounded_foot_priors,
+    learn_class_template,
     learn_motion_template, learn_pose_table, mark_mt_priors, quantize_template, rebalance_weighted_sequence,
     warp_onto_reference,
 )
@@ -180,7 +181,7 @@ def test_small_database_build_is_deterministic_and_complete(tmp_path):
     from torchtrack.retrieval.database import CLASS_NAMES, TemplateDatabase, build_database
 
     cfg = load_config(None, "retrieval.toml")
-    cfg = {**cfg["database"], **cfg["templates"], "units_per_class": 2, "cycles": 3, "seed": 7}
+    cfg = {**cfg["database"], **cfg["templates"], "units_per_class": 2, "cycles": 3, "seed": 7, "actions": []}
     db = build_database(cfg)
     assert db.class_names == list(CLASS_NAMES)
     assert all(t.info["n_training"] == 2 for t in db.templates)
@@ -199,3 +200,70 @@ def test_small_database_build_is_deterministic_and_complete(tmp_path):
     for t in back.templates:
         assert t.poses.shape == (t.n_columns, rig.n_params) and float(t.poses[:, :6].abs().max()) == 0.0
         assert bool(((t.poses >= rig.lower - 1e-6) & (t.poses <= rig.upper + 1e-6)).all()), t.name
+
+
+def test_action_classes_parse_and_validate():
+    from torchtrack.core import InputError
+    from torchtrack.retrieval.database import database_class_names, parse_actions
+
+    kick, jump = parse_actions(["humanoid3d_kick:R", "humanoid3d_jump"])
+    assert (kick.name, kick.side, kick.class_names) == ("kick", "R", ["kickR", "kickL"])
+    assert (jump.name, jump.side, jump.class_names) == ("jump", "", ["jump"])
+    assert parse_actions(["humanoid3d_punch:L"])[0].class_names == ["punchL", "punchR"]
+    assert database_class_names({"actions": ["humanoid3d_jump"]})[-1] == "jump"
+    for bad, says in ((["humanoid3d_kick:X"], "side"), (["no_such_clip"], "no such clip"),
+                      (["humanoid3d_jump", "humanoid3d_jump"], "already taken"), ("humanoid3d_jump", "list"),
+                      ([3], "clip")):
+        with pytest.raises(InputError, match=says):
+            parse_actions(bad)
+
+
+def test_action_classes_build_and_find_their_held_out_clips_on_the_right_side():
+    """Two action classes beside the gait classes: provenance and determinism; a varied kick from seeds no
+    training clip used is found as kickR, the mirrored one as kickL (not swapped), and neither as the jump."""
+    import numpy as np
+
+    from torchtrack.core import load_config
+    from torchtrack.motion.motion import load_deepmimic
+    from torchtrack.retrieval.classify import classify_features
+    from torchtrack.retrieval.database import CLASS_NAMES, build_database, generate_action_clip, parse_actions
+
+    cfg = load_config(None, "retrieval.toml")
+    cfg = {**cfg["database"], **cfg["templates"], "units_per_class": 1, "cycles": 3, "seed": 7,
+           "units_per_action": 3, "actions": ["humanoid3d_kick:R", "humanoid3d_jump"]}
+    db = build_database(cfg)
+    assert db.class_names == list(CLASS_NAMES) + ["kickR", "kickL", "jump"]
+    actions = [u for u in db.info["units"] if u["class"] in ("kickR", "kickL", "jump")]
+    assert [u["seed"] for u in actions if u["kind"] == "kick"] == [[7, 3, k] for k in range(6)]
+    assert all(u["mirrored"] == (u["class"] == "kickL") for u in actions if u["kind"] == "kick")
+    assert [u["seed"] for u in actions if u["kind"] == "jump"] == [[7, 4, k] for k in range(3)]
+    jump_cols = [u["columns"] for u in actions if u["kind"] == "jump"]
+    assert all(0 < a < b for a, b in jump_cols)            # the middle of three tiled cycles, not from column 0
+    assert build_database(cfg).to_dict() == db.to_dict()
+    kick = parse_actions(["humanoid3d_kick:R"])[0]
+    base = load_deepmimic(kick.clip, fps=cfg["fps"])
+    for mirrored, want in ((False, "kickR"), (True, "kickL")):
+        F, info, pose, (a, b), heights = generate_action_clip(kick, base, np.random.default_rng([99, 3, 0]), cfg,
+                                                             mirrored)
+        assert info["mirrored"] is mirrored and (a, b) == (0, F.shape[1]) and pose.shape[0] == F.shape[1]
+        kicking = 0 if mirrored else 1                            # the kicking foot: right as recorded
+        assert heights.shape == (F.shape[1], 2) and 0.0 <= float(heights.min()) < 0.01
+        assert float(heights[:, kicking].max()) > 0.8 > 0.1 > float(heights[:, 1 - kicking].max())
+        res = classify_features(db.templates, F, 30.0, 0.07)
+        labels = np.asarray(res.labels)
+        assert np.mean(labels == db.class_names.index(want)) > 0.8, (want, [h.class_name for h in res.hits])
+        assert {h.class_name for h in res.hits} == {want}
+
+
+def test_grounded_foot_priors_keep_only_the_columns_at_the_floor():
+    heights = torch.zeros(12, 2)
+    heights[4:6, 1] = 0.2            # the right foot off the floor on columns 4-5
+    heights[9:, 1] = 0.2             # ... and from column 9 on
+    heights[:, 0] = 0.3              # the left foot never at the floor
+    priors = [MTPrior("foot_on_ground", "right", 25, 0, 11), MTPrior("foot_on_ground", "left", 26, 2, 8),
+              MTPrior("elbow_bent", "left", 8, 0, 11)]
+    out = grounded_foot_priors(priors, heights, 0.05, min_columns=3)
+    assert out == [MTPrior("foot_on_ground", "right", 25, 0, 3), MTPrior("foot_on_ground", "right", 25, 6, 8),
+                   MTPrior("elbow_bent", "left", 8, 0, 11)]
+    assert grounded_foot_priors(priors, heights, 0.05, min_columns=4) == [out[0], out[2]]
+    assert grounded_foot_priors(priors, torch.zeros(12, 2), 0.05) == priors

@@ -3,7 +3,8 @@
 
 ``templates build --out FILE`` generates varied training clips from the DeepMimic training cycles only
 (humanoid3d_walk, humanoid3d_run slowed to jogging), cuts two-step units at the foot lifts, learns one MT per
-class (walk2StepsL/R, jog2StepsL/R, walk2jogL/R), marks its MT priors, learns its pose table (the units' joint
+gait class (walk2StepsL/R, jog2StepsL/R, walk2jogL/R) and one per action class (``[database] actions``: a further
+DeepMimic clip each, e.g. kickR/kickL, jump), marks its MT priors, learns its pose table (the units' joint
 angles per template column, the database pose priors' targets) and writes a JSON database; deterministic
 for a config and seed. The shipped default is assets/templates.json, made with the defaults of
 configs/retrieval.toml: ``torchtrack templates build --out assets/templates.json``.
@@ -35,7 +36,7 @@ def database_config(cfg: dict) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from torchtrack.retrieval.database import build_database, load_database
+    from torchtrack.retrieval.database import build_database, load_database, parse_actions
 
     if args.action == "show":
         db = load_database(args.file)
@@ -56,12 +57,21 @@ def run(args: argparse.Namespace) -> int:
         cfg["database"]["seed"] = args.seed
     if args.units is not None:
         cfg["database"]["units_per_class"] = args.units
-    for key, least in (("units_per_class", 1), ("seed", 0), ("units_per_clip", 1), ("max_clips_per_kind", 1)):
+    def source(key: str) -> str:
+        given = any(item.split("=", 1)[0].strip() == f"database.{key}" for item in args.set)
+        return "--set" if given else (args.config or "configs/retrieval.toml")
+
+    for key, least in (("units_per_class", 1), ("seed", 0), ("units_per_clip", 1), ("max_clips_per_kind", 1),
+                       ("units_per_action", 1)):
         v = cfg["database"].get(key)
         if isinstance(v, bool) or not isinstance(v, int) or v < least:
-            given = any(item.split("=", 1)[0].strip() == f"database.{key}" for item in args.set)
-            raise InputError("--set" if given else (args.config or "configs/retrieval.toml"), f"database.{key}",
-                             f"expected an integer >= {least}, got {v!r}")
+            raise InputError(source(key), f"database.{key}", f"expected an integer >= {least}, got {v!r}")
+    v = cfg["database"].get("action_cadence")
+    if not (isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                        for x in v) and 0 < v[0] <= v[1]):
+        raise InputError(source("action_cadence"), "database.action_cadence",
+                         f"expected [low, high] with 0 < low <= high, got {v!r}")
+    parse_actions(cfg["database"].get("actions", []), source("actions"))
     t0 = time.perf_counter()
     db = build_database(database_config(cfg), log=lambda m: print("  " + m))
     path = db.save(args.out)

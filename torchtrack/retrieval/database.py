@@ -1,11 +1,15 @@
 """The motion-template database (docs/benchmark.md §8 "template database"; docs/retrieval.md §4 "training units").
 
-Six classes — walk2StepsL/R, jog2StepsL/R, walk2jogL/R — learned from two-step units cut out of varied
-training clips generated ONLY from the DeepMimic training cycles ``humanoid3d_walk`` and ``humanoid3d_run``
-(the latter slowed to jogging speed). Every clip has its own recorded seed; its variation is a cadence change (time scaling), a small
-stride-length change, a smooth non-uniform time warp, a joint-angle amplitude scale, smoothed joint-angle noise, optional left/right
-mirroring and limb proportions (``rig.with_proportions``). Walk-to-jog clips blend a tiled walk into a tiled jog
-at a matching gait phase.
+Six gait classes — walk2StepsL/R, jog2StepsL/R, walk2jogL/R — learned from two-step units cut out of varied
+training clips generated ONLY from the DeepMimic training cycles ``humanoid3d_walk`` and ``humanoid3d_run`` (the
+latter slowed to jogging speed). Every clip has its own recorded seed; its variation is a cadence change (time
+scaling), a small stride-length change, a smooth non-uniform time warp, a joint-angle amplitude scale, smoothed
+joint-angle noise, optional left/right mirroring and limb proportions (``rig.with_proportions``). Walk-to-jog
+clips blend a tiled walk into a tiled jog at a matching gait phase.
+
+Action classes (ours, beyond the paper; ``[database] actions``): one class per further DeepMimic clip (jump,
+dance_a, ...), or two for a clip performed with one side's limb (kickR and kickL, the mirrored clip). A unit is
+the whole clip, or the middle one of three tiled cycles of a loopable clip, varied in the same ways.
 
 Step segmentation (§4, ours): a lift is a rising edge of footHighVel (F25 right, F26 left) at 30 Hz preceded by
 at least 3 zero frames; a unit runs from a lift of one foot to the next lift of the same foot, columns [a, b).
@@ -28,7 +32,9 @@ import torch
 
 from torchtrack.core import InputError, atomic_write_json
 from torchtrack.retrieval.features import compute_relational_features, feature_number, subsample_indices
-from torchtrack.retrieval.templates import MotionTemplate, learn_class_template
+from torchtrack.retrieval.templates import (
+    MotionTemplate, grounded_foot_priors, learn_class_template, learn_pose_table,
+)
 from torchtrack.retrieval.threads import intra_op_threads, single_threaded
 
 CLASS_NAMES = ("walk2StepsL", "walk2StepsR", "jog2StepsL", "jog2StepsR", "walk2jogL", "walk2jogR")
@@ -247,6 +253,164 @@ def generate_clip(kind: str, rig, base: dict, rng: np.random.Generator, cfg: dic
     return F[:, kept], info, pose
 
 
+# ----------------------------------------------------------------------------------------------------------
+# Action classes (ours, beyond the paper): further classes, each from one more DeepMimic clip
+
+ACTION_KIND_OFFSET = 3  # action i's clips are seeded [seed, 3 + i, clip]: after the walk, jog and walk2jog kinds
+
+
+@dataclass(frozen=True)
+class Action:
+    """A further template class from one DeepMimic clip (``[database] actions``).
+
+    ``side`` "R" or "L": the clip performs the action with that side's limb; it gives two classes, ``name`` + side
+    (the clip as recorded) and ``name`` + the other side (the clip mirrored). ``side`` "": one class ``name``,
+    from clips mirrored at random (``mirror_probability``)."""
+    name: str
+    clip: str
+    side: str
+
+    @property
+    def class_names(self) -> list[str]:
+        if not self.side:
+            return [self.name]
+        other = "L" if self.side == "R" else "R"
+        return [self.name + self.side, self.name + other]
+
+
+def parse_actions(spec, source: str | None = "configs/retrieval.toml", field: str | None = "database.actions"
+                  ) -> list[Action]:
+    """``["humanoid3d_kick:R", "humanoid3d_jump"]`` -> Actions; the class name is the clip's file name without
+    the ``humanoid3d_`` prefix. Validated (an ``InputError`` naming ``source`` and ``field``): a list of strings,
+    the side R or L, the clip installed, class names unique and different from the gait classes."""
+    from torchtrack.motion.deepmimic import resolve_clip
+
+    if not isinstance(spec, (list, tuple)):
+        raise InputError(source, field, f"expected a list of clip names, got {spec!r}")
+    out: list[Action] = []
+    taken = set(CLASS_NAMES)
+    for item in spec:
+        if not isinstance(item, str) or not item.strip():
+            raise InputError(source, field, f"expected 'clip' or 'clip:R|L', got {item!r}")
+        clip, _, side = item.strip().partition(":")
+        if side not in ("", "R", "L"):
+            raise InputError(source, field, f"{item!r}: the side after ':' must be R or L, got {side!r}")
+        try:
+            resolve_clip(clip)
+        except InputError as e:
+            raise InputError(source, field, f"{item!r}: {e.problem}") from None
+        action = Action(Path(clip).name.removeprefix("humanoid3d_"), clip, side)
+        clash = taken.intersection(action.class_names)
+        if clash:
+            raise InputError(source, field, f"{item!r}: class name {sorted(clash)[0]!r} is already taken")
+        taken.update(action.class_names)
+        out.append(action)
+    return out
+
+
+def database_class_names(cfg: dict) -> list[str]:
+    """The classes ``build_database(cfg)`` makes, in order: the six gait classes, then the actions'."""
+    return list(CLASS_NAMES) + [c for a in parse_actions(cfg.get("actions", [])) for c in a.class_names]
+
+
+def generate_action_clip(action: Action, base, rng: np.random.Generator, cfg: dict, mirrored: bool | None = None,
+                         rig=None, cycles: int = 3):
+    """One varied clip of an action -> (features (41, T30) bool at 30 Hz, provenance, joint angles (T30, P) with the
+    root columns 0, the unit's 30 Hz columns (a, b), foot heights (T30, 2): the left and right foot's lowest sole
+    point above the clip's lowest).
+
+    ``base`` is the clip at ``cfg["fps"]``. The clip is time-scaled by a cadence drawn from ``action_cadence``; a
+    loopable clip is tiled to ``cycles`` cycles and its unit is the middle cycle (away from the edges, where the
+    features' smoothing and the blend at the joins differ from a performance within a sequence), a clip that
+    does not loop is one unit as a whole. Then the time warp, amplitude, noise and limb proportions of
+    ``vary_motion``; mirrored as given, or at random with ``mirror_probability`` when ``mirrored`` is None."""
+    from torchtrack.motion.motion import mirror, tile_cycles, time_scale
+
+    if rig is None:
+        from torchtrack.rig import Rig
+        rig = Rig.load(dtype=torch.float64)
+    fps = cfg["fps"]
+    cadence = float(rng.uniform(*cfg["action_cadence"]))
+    motion = time_scale(base, cadence)
+    looped = bool(base.meta.get("loop"))
+    n_cycle = motion.n_frames - 1
+    if looped:
+        motion = tile_cycles(motion, cycles)
+    motion, var = vary_motion(motion, rng, {**cfg, "mirror_probability": 0.0})
+    if mirrored is None:
+        mirrored = bool(rng.uniform() < cfg["mirror_probability"])
+    if mirrored:
+        motion = mirror(motion)
+    props = _draw_proportions(rng, cfg["proportion"])
+    varied_rig = _rig_with(rig, props)
+    with intra_op_threads(1):
+        pts = varied_rig.points(motion.pose)
+        soles = [varied_rig.bound_points(motion.pose, *varied_rig.sole_points(s))[..., 2].min(-1).values
+                 for s in ("left", "right")]
+    F = compute_relational_features(pts[None], fps)[0]
+    kept = subsample_indices(F.shape[-1], fps)
+    heights = torch.stack(soles, -1)
+    heights = (heights - heights.min())[kept]
+    if looped:
+        mid = cycles // 2
+        a, b = (int(torch.searchsorted(kept, torch.tensor(f))) for f in (mid * n_cycle, (mid + 1) * n_cycle))
+    else:
+        a, b = 0, len(kept)
+    pose = motion.pose[kept].clone()
+    pose[:, [i for i, n in enumerate(motion.param_names) if n.startswith("root_")]] = 0.0
+    info = {"kind": action.name, "clip": action.clip, "cadence": round(cadence, 4), **var, "mirrored": mirrored,
+            "proportions": props}
+    return F[:, kept], info, pose, (a, b), heights
+
+
+def collect_action_units(rig, cfg: dict, log=None) -> tuple[dict[str, list[torch.Tensor]], list[dict],
+                                                             dict[str, list[torch.Tensor]],
+                                                             dict[str, list[torch.Tensor]]]:
+    """``units_per_action`` units per action class: ``collect_training_units``' outputs for the actions, and the
+    units' foot heights ((m, 2) each, ``generate_action_clip``). Clip k of action i is seeded [seed, 3 + i, k]; a
+    sided action alternates the clip as recorded (even k) and mirrored."""
+    from torchtrack.motion.motion import load_deepmimic
+
+    n = cfg["units_per_action"]
+    units: dict[str, list[torch.Tensor]] = {}
+    poses: dict[str, list[torch.Tensor]] = {}
+    heights: dict[str, list[torch.Tensor]] = {}
+    records: list[dict] = []
+    for i, action in enumerate(parse_actions(cfg.get("actions", []))):
+        base = load_deepmimic(action.clip, fps=cfg["fps"])
+        names = action.class_names
+        for c in names:
+            units[c], poses[c], heights[c] = [], [], []
+        for k in range(n * len(names)):
+            seed = [int(cfg["seed"]), ACTION_KIND_OFFSET + i, k]
+            mirrored = None if not action.side else bool(k % 2)
+            F, info, pose, (a, b), h = generate_action_clip(action, base, np.random.default_rng(seed), cfg,
+                                                            mirrored, rig)
+            c = names[0] if not action.side else names[int(info["mirrored"])]
+            units[c].append(F[:, a:b])
+            poses[c].append(pose[a:b])
+            heights[c].append(h[a:b])
+            records.append({"class": c, "seed": seed, "columns": [a, b], **info})
+        if log:
+            log(f"{action.name}: {n * len(names)} clips -> " + ", ".join(f"{c} {len(units[c])}" for c in names))
+    return units, records, poses, heights
+
+
+def learn_action_template(name: str, units: list[torch.Tensor], poses: list[torch.Tensor],
+                          heights: list[torch.Tensor], cfg: dict) -> MotionTemplate:
+    """An action class's MT as a gait class's (``learn_class_template``), its foot_on_ground priors then cut to the
+    columns where the training units' foot is within ``action_contact_height`` of the floor
+    (``grounded_foot_priors``; the foot heights aligned to the template like the pose table)."""
+    mt = learn_class_template(name, units, delta=cfg["delta"], max_iterations=cfg["max_iterations"],
+                              tolerance=cfg["tolerance"], prior_min_columns=cfg["prior_min_columns"], poses=poses)
+    table = learn_pose_table(mt.quantized, units, heights)
+    n_before = len(mt.priors)
+    mt.priors = grounded_foot_priors(mt.priors, table, cfg["action_contact_height"], cfg["prior_min_columns"])
+    mt.info["foot_height_max_m"] = [round(float(x), 4) for x in table.max(0).values]
+    mt.info["priors_before_contact_check"] = n_before
+    return mt
+
+
 def select_units(kind: str, features30: torch.Tensor, info: dict, cfg: dict) -> dict[str, list[tuple[int, int]]]:
     """The usable two-step units of a clip per starting foot. Walk/jog: up to ``units_per_clip`` per foot with
     plausible length. Walk-to-jog: the unit that starts before the blend and ends after it."""
@@ -302,17 +466,24 @@ def collect_training_units(rig, cfg: dict, log=None) -> tuple[dict[str, list[tor
 
 @single_threaded
 def build_database(cfg: dict, rig=None, log=None) -> TemplateDatabase:
-    """Build the six class templates from ``cfg`` (the [database] and [templates] sections of
-    configs/retrieval.toml, merged). Deterministic for a given config."""
+    """Build the six gait class templates, then the action classes (``cfg["actions"]``), from ``cfg`` (the
+    [database] and [templates] sections of configs/retrieval.toml, merged). Deterministic for a given config."""
     if rig is None:
         from torchtrack.rig import Rig
         rig = Rig.load(dtype=torch.float64)
     units, records, poses = collect_training_units(rig, cfg, log)
+    heights: dict[str, list[torch.Tensor]] = {}
+    if cfg.get("actions"):
+        a_units, a_records, a_poses, heights = collect_action_units(rig, cfg, log)
+        units, records, poses = {**units, **a_units}, records + a_records, {**poses, **a_poses}
     templates = []
-    for c in CLASS_NAMES:
-        mt = learn_class_template(c, units[c], delta=cfg["delta"], max_iterations=cfg["max_iterations"],
-                                  tolerance=cfg["tolerance"], prior_min_columns=cfg["prior_min_columns"],
-                                  poses=poses[c])
+    for c in database_class_names(cfg):
+        if c in heights:
+            mt = learn_action_template(c, units[c], poses[c], heights[c], cfg)
+        else:
+            mt = learn_class_template(c, units[c], delta=cfg["delta"], max_iterations=cfg["max_iterations"],
+                                      tolerance=cfg["tolerance"], prior_min_columns=cfg["prior_min_columns"],
+                                      poses=poses[c])
         templates.append(mt)
         if log:
             log(f"{c}: {len(units[c])} units, {mt.n_columns} columns, {mt.info['iterations']} iterations, "

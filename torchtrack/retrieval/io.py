@@ -101,7 +101,10 @@ def write_classification(stem: Path, result: Classification, extra: dict, priors
     return [p_json, p_npz]
 
 
-CLASS_COLOURS = ["#1f77b4", "#aec7e8", "#d62728", "#ff9896", "#2ca02c", "#98df8a", "#9467bd", "#c5b0d5"]
+# tab20's pairs: the gait classes first (L/R of a class in one hue), then the action classes
+CLASS_COLOURS = ["#1f77b4", "#aec7e8", "#d62728", "#ff9896", "#2ca02c", "#98df8a", "#9467bd", "#c5b0d5", "#8c564b",
+                 "#c49c94", "#e377c2", "#f7b6d2", "#7f7f7f", "#c7c7c7", "#bcbd22", "#dbdb8d", "#17becf", "#9edae5",
+                 "#ff7f0e", "#ffbb78"]
 
 
 def plot_fig9(path: Path, result: Classification, truth: np.ndarray | None = None, title: str = "") -> Path:
@@ -136,7 +139,7 @@ def plot_fig9(path: Path, result: Classification, truth: np.ndarray | None = Non
     ax.set_xlabel("capture frame")
     ax.set_ylabel("Δ^min")
     ax.set_title(title or f"Δ^min (colour = Δ^arg class; blank above τ = {result.tau}); bars: hits")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), fontsize=7, ncol=len(result.class_names),
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), fontsize=7, ncol=min(len(result.class_names), 10),
               markerscale=3, frameon=False)
     fig.tight_layout()
     buf = io.BytesIO()

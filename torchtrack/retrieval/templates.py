@@ -223,6 +223,31 @@ def mark_mt_priors(quantized: torch.Tensor, min_columns: int = 3) -> list[MTPrio
     return out
 
 
+def grounded_foot_priors(priors: list[MTPrior], heights: torch.Tensor, max_height: float, min_columns: int = 3
+                         ) -> list[MTPrior]:
+    """Cut the foot_on_ground priors to the template columns where the foot is at the floor (ours, for the action
+    classes): footHighVel = 0 says the foot is slow, which in walking and jogging is the stance, but a crawl's or a
+    getting-up's slow foot can be off the floor. ``heights`` (n, 2): per template column, the height of the left
+    and right foot's lowest sole point above the clip's floor in the training units (their median, aligned as the
+    pose table is, ``learn_pose_table``). A foot_on_ground prior keeps its maximal runs of at least
+    ``min_columns`` columns with height ≤ ``max_height``; the other priors are kept as they are."""
+    out = []
+    for p in priors:
+        if p.kind != "foot_on_ground":
+            out.append(p)
+            continue
+        low = (heights[p.start: p.end + 1, 0 if p.side == "left" else 1] <= max_height).tolist() + [False]
+        start = None
+        for c, ok in enumerate(low):
+            if ok and start is None:
+                start = c
+            elif not ok and start is not None:
+                if c - start >= min_columns:
+                    out.append(MTPrior(p.kind, p.side, p.feature, p.start + start, p.start + c - 1))
+                start = None
+    return out
+
+
 def mirror_class_name(name: str) -> str:
     """walk2StepsL <-> walk2StepsR (the trailing L/R letter)."""
     if name.endswith("L"):
