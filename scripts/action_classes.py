@@ -17,6 +17,8 @@ together with the six gait classes of the shipped database. Then, at each τ:
 - the gait classes' hits on the S4-synth ground truth, with and without the action classes (they must not change);
 - the accepted set again with the leg rows left out of the matching, as the loop matches tracked passes
   (``[classify] tracked_ignore_features``; the loop adds those hits where the all-41 hits leave frames uncovered);
+- a harder held-out set (``STRESS``: twice the variation of the training clips in cadence range, time warp,
+  amplitude, noise and proportions), classified with the accepted set: how far the templates stretch;
 - with ``--runs RUN ...`` (``torchtrack track`` outputs): every pass's tracked poses (``RUN/iter<k>/poses.npz``)
   classified as the loop classifies them (``pipeline.classify_poses``), with the gait classes alone and with the
   accepted set: the action classes' hits there, and whether the gait classes' hits stay the same (then the loop
@@ -58,6 +60,7 @@ from torchtrack.rig import Rig
 GAIT_CLIPS = ("humanoid3d_walk", "humanoid3d_run")
 SIDED = {"humanoid3d_kick": "R", "humanoid3d_punch": "R", "humanoid3d_spinkick": "R"}  # the limb that acts
 S4_SEEDS = (0, 101, 202, 303)
+STRESS = {"action_cadence": [0.7, 1.3], "time_warp_s": 0.08, "amplitude": 0.2, "noise_deg": 2.0, "proportion": 0.1}
 
 
 def candidate_specs() -> list[str]:
@@ -299,6 +302,9 @@ def main():
     ignore = rcfg["classify"]["tracked_ignore_features"]
     out["accepted_set_tracked_matching"] = {f"tau={tau0}": evaluate(gait + chosen, action_names, tests, negatives,
                                                                     tau0, ignore)}
+    stress = held_out_clips(actions, {**cfg, **STRESS}, rig, args.test, args.heldout_seed + 1)
+    out["accepted_set_stress"] = {"variation": STRESS, f"tau={tau0}": evaluate(gait + chosen, action_names, stress,
+                                                                               {}, tau0)}
     out["accepted_pass_tracked_matching"] = accepted_by_rule(out["accepted_set_tracked_matching"][f"tau={tau0}"],
                                                              action_names, args.min_coverage) == accepted
     g0, g1 = gait_hits(gait, negatives, tau0), gait_hits(gait + chosen, negatives, tau0)
@@ -312,8 +318,11 @@ def main():
     for a in action_names:
         c_all = out["all_candidates"][key]["coverage"][a]["mean"]
         fh = sum(len(out["all_candidates"][key]["false_hits"][c]) for c in action_names[a])
+        st = out["accepted_set_stress"][key]
+        s_cov = f"{100 * st['coverage'][a]['mean']:5.1f} %" if a in accepted else "  -  "
+        s_fh = sum(len(st["false_hits"].get(c, [])) for c in action_names[a])
         print(f"{a:18s} coverage {100 * c_all:5.1f} %  false hits {fh:3d}  "
-              f"{'accepted' if a in accepted else ''}")
+              f"{'accepted' if a in accepted else '        '}  stressed: coverage {s_cov}, false hits {s_fh}")
     print(f"accepted: {out['accepted']}; S4-synth gait hits unchanged: {out['s4_synth_gait_hits_unchanged']}; "
           f"the accepted set passes under the tracked passes' matching: {out['accepted_pass_tracked_matching']}")
     for run, rows in out.get("tracked_runs", {}).items():
@@ -321,8 +330,11 @@ def main():
             print(f"{run} {it}: {len(r['action_hits'])} action hits, gait hits unchanged: {r['gait_hits_unchanged']}")
     if args.figure:
         panels = [(f"all {len(actions)} candidates, τ = {tau0}", out["all_candidates"][key])]
-        if accepted:
+        if accepted and len(accepted) < len(actions):
             panels.append((f"the accepted set, τ = {tau0}", out["accepted_set"][key]))
+        if accepted:
+            panels.append((f"the accepted set on harder held-out clips (twice the variation), τ = {tau0}",
+                           out["accepted_set_stress"][key]))
         plot_confusion(panels, args.figure)
         print(f"wrote {args.figure}")
     print(f"wrote {args.out} in {out['seconds']:.0f} s")

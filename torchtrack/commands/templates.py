@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
         for t in db.templates:
             pri = ", ".join(f"{p.kind}/{p.side} {p.start}-{p.end}" for p in t.priors)
             table = "pose table" if t.poses is not None else "no pose table"
-            print(f"{t.name:12s} {t.n_columns:3d} columns (weight {float(t.weights.sum()):.1f}), "
+            print(f"{t.name:15s} {t.n_columns:3d} columns (weight {float(t.weights.sum()):.1f}), "
                   f"{t.info.get('n_training', '?')} units, {table}; priors: {pri}")
         return 0
     from torchtrack.core import InputError

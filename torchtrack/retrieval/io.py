@@ -104,7 +104,8 @@ def write_classification(stem: Path, result: Classification, extra: dict, priors
 # tab20's pairs: the gait classes first (L/R of a class in one hue), then the action classes
 CLASS_COLOURS = ["#1f77b4", "#aec7e8", "#d62728", "#ff9896", "#2ca02c", "#98df8a", "#9467bd", "#c5b0d5", "#8c564b",
                  "#c49c94", "#e377c2", "#f7b6d2", "#7f7f7f", "#c7c7c7", "#bcbd22", "#dbdb8d", "#17becf", "#9edae5",
-                 "#ff7f0e", "#ffbb78"]
+                 "#ff7f0e", "#ffbb78", "#393b79", "#6b6ecf", "#637939", "#b5cf6b", "#8c6d31", "#e7ba52", "#843c39",
+                 "#d6616b", "#7b4173", "#ce6dbd"]   # then tab20b's
 
 
 def plot_fig9(path: Path, result: Classification, truth: np.ndarray | None = None, title: str = "") -> Path:
