@@ -203,3 +203,12 @@ def test_atomic_writes_get_ordinary_permissions(tmp_path):
     os.umask(mask)
     path = atomic_write_bytes(tmp_path / "out.bin", b"x")
     assert path.stat().st_mode & 0o777 == 0o666 & ~mask
+
+
+def test_true_runs():
+    from torchtrack.core import true_runs
+
+    flags = [1, 1, 0, 1, 1, 1, 0, 0, 1]
+    assert true_runs(flags) == [(0, 1), (3, 5), (8, 8)]
+    assert true_runs(flags, 2) == [(0, 1), (3, 5)] and true_runs(flags, 3) == [(3, 5)]
+    assert true_runs([]) == [] and true_runs([False, False]) == [] and true_runs([True] * 4, 5) == []

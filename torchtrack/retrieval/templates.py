@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from torchtrack.core import true_runs
 from torchtrack.retrieval.dtw import global_dtw_batched
 from torchtrack.retrieval.mtcost import STAR, compute_mt_cost
 from torchtrack.retrieval.threads import single_threaded
@@ -211,15 +212,8 @@ def mark_mt_priors(quantized: torch.Tensor, min_columns: int = 3) -> list[MTPrio
     for kind, (right, left, value) in PRIOR_KINDS.items():
         for side, name in (("right", right), ("left", left)):
             f = feature_number(name)
-            row = (quantized[f - 1] == value).tolist() + [False]
-            start = None
-            for c, on in enumerate(row):
-                if on and start is None:
-                    start = c
-                elif not on and start is not None:
-                    if c - start >= min_columns:
-                        out.append(MTPrior(kind, side, f, start, c - 1))
-                    start = None
+            runs = true_runs((quantized[f - 1] == value).tolist(), min_columns)
+            out += [MTPrior(kind, side, f, a, b) for a, b in runs]
     return out
 
 
@@ -236,15 +230,8 @@ def grounded_foot_priors(priors: list[MTPrior], heights: torch.Tensor, max_heigh
         if p.kind != "foot_on_ground":
             out.append(p)
             continue
-        low = (heights[p.start: p.end + 1, 0 if p.side == "left" else 1] <= max_height).tolist() + [False]
-        start = None
-        for c, ok in enumerate(low):
-            if ok and start is None:
-                start = c
-            elif not ok and start is not None:
-                if c - start >= min_columns:
-                    out.append(MTPrior(p.kind, p.side, p.feature, p.start + start, p.start + c - 1))
-                start = None
+        low = (heights[p.start: p.end + 1, 0 if p.side == "left" else 1] <= max_height).tolist()
+        out += [MTPrior(p.kind, p.side, p.feature, p.start + a, p.start + b) for a, b in true_runs(low, min_columns)]
     return out
 
 

@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from torchtrack.core import true_runs
+
 REFERENCE_FRAMES = 10
 
 
@@ -83,16 +85,7 @@ def weakest_links(agreement: np.ndarray, names: list[str], frames: np.ndarray, k
 def low_runs(confidence: np.ndarray, threshold: float, min_frames: int) -> list[tuple[int, int]]:
     """Maximal runs [start, end] (inclusive) of at least ``min_frames`` consecutive frames with confidence
     below ``threshold``."""
-    low = np.asarray(confidence) < threshold
-    runs, start = [], None
-    for t, b in enumerate(np.append(low, False)):
-        if b and start is None:
-            start = t
-        elif not b and start is not None:
-            if t - start >= min_frames:
-                runs.append((start, t - 1))
-            start = None
-    return runs
+    return true_runs((np.asarray(confidence) < threshold).tolist(), min_frames)
 
 
 def summarize_confidence(agreement: np.ndarray, pixels: np.ndarray, names: list[str],
