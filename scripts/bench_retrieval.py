@@ -1,7 +1,7 @@
 """Retrieval benchmark (issue 4): speed, torch DTW vs librosa, and classification quality.
 
 Writes one JSON (default bench_retrieval.json) with
-- speed: features (points -> 41 Boolean rows, capture rate) and Δ_p for the 6 classes over 1257 frames at
+- speed: features (points -> 41 Boolean rows, capture rate) and Δ_p for the database's classes over 1257 frames at
   60 Hz (target: features + Δ <= 100 ms), plus the rest of classification (hits, backtracking) and the forward
   kinematics that turns poses into points (reported apart, it belongs to the rig);
 - dtw_vs_librosa: the same cost matrices through ``subsequence_dtw`` and ``librosa.sequence.dtw(subseq=True)``:
@@ -13,7 +13,8 @@ Writes one JSON (default bench_retrieval.json) with
   balancing and the balancing frames they cover, walk2jog hits, every hit; plus the ground-truth lifts and the
   bound on coverage by whole two-step units that stay out of balancing (``unit_bound``);
 - negatives: hits on the other DeepMimic clips (dance, kick, punch, spin, ...) and on the held-out walker/
-  walking clips, per τ.
+  walking clips, per τ; ``false_hits`` leaves out a clip's own action classes (docs/retrieval.md §4), so on the
+  walker clips it counts the walking hits too.
 
 Usage: .venv/bin/python scripts/bench_retrieval.py [--out FILE] [--templates FILE] [--quick]
 """
@@ -74,7 +75,7 @@ def bench_speed(rig, db, pose, fps, repeats):
     t_cls, res = timed(lambda: classify_features(db.templates, F, fps, 0.07), repeats)
     return {"n_frames": int(pose.shape[0]), "fps": fps, "n_frames_30hz": int(F30.shape[-1]),
             "template_columns": [int(t.expanded()[0].shape[1]) for t in db.templates],
-            "features_ms": 1000 * t_feat, "delta_6_classes_ms": 1000 * t_delta,
+            "features_ms": 1000 * t_feat, "n_classes": len(db.templates), "delta_all_classes_ms": 1000 * t_delta,
             "features_plus_delta_ms": 1000 * (t_feat + t_delta), "target_ms": 100.0,
             "classify_total_ms (delta + hits + backtracking)": 1000 * t_cls,
             "forward_kinematics_ms (rig.points, not part of the target)": 1000 * t_fk,
@@ -123,8 +124,8 @@ def bench_librosa(db, F30, repeats):
             "torch_batched_ms": 1000 * t_b, "librosa_over_torch_batched": t_l / t_b,
             "torch_batched_bitwise_equal": batched_equal,
             "note": "librosa (numba, compiled once before timing) one matrix at a time; torch loops over the "
-                    "template rows, vectorised over the sequence, one matrix at a time (torch_ms) or the 6 "
-                    "padded into one batch as the classifier runs it (torch_batched_ms); same 6 cost matrices"}
+                    "template rows, vectorised over the sequence, one matrix at a time (torch_ms) or all "
+                    "padded into one batch as the classifier runs it (torch_batched_ms); the same cost matrices"}
 
 
 def hit_feet_ok_by_features(hits, F30, tol=3):
@@ -190,10 +191,10 @@ def coverage_report(res, truth, F30, lifts):
     for h, ok in zip(res.hits, right):         # hits are in increasing cost: the first claim wins
         sl = slice(h.start, h.end + 1)
         free = anyk[sl] == ""
-        anyk[sl][free] = KIND_OF[h.class_name]
+        anyk[sl][free] = KIND_OF.get(h.class_name, "other")
         if ok:
             f2 = strict[sl] == ""
-            strict[sl][f2] = KIND_OF[h.class_name]
+            strict[sl][f2] = KIND_OF.get(h.class_name, "other")
     out = {}
     for kind in ("walk", "jog"):
         m = truth == kind
@@ -211,7 +212,7 @@ def coverage_report(res, truth, F30, lifts):
     out["hits_wrong_foot_by_feature_lifts (old heuristic)"] = int(sum(not ok for ok in hit_feet_ok_by_features(
         res.hits, F30)))
     out["hits_list"] = [{**h.to_dict(), "foot_ok": ok} for h, ok in zip(res.hits, right)]
-    out["walk2jog_hits"] = [h.to_dict() for h in res.hits if KIND_OF[h.class_name] == "walk2jog"]
+    out["walk2jog_hits"] = [h.to_dict() for h in res.hits if KIND_OF.get(h.class_name) == "walk2jog"]
     w2j = np.nonzero(truth == "walk2jog")[0]
     out["walk2jog_segment_frames"] = [int(w2j[0]), int(w2j[-1])] if len(w2j) else None
     return out
@@ -237,7 +238,9 @@ def negatives(rig, db, fps, taus, quick):
             counts = {}
             for h in res.hits:
                 counts[h.class_name] = counts.get(h.class_name, 0) + 1
-            row[f"tau={tau}"] = {"hits": len(res.hits), "by_class": counts,
+            own = name.removeprefix("humanoid3d_")       # an action class of the clip itself is no false hit
+            foreign = sum(n for c, n in counts.items() if c not in (own, own + "L", own + "R"))
+            row[f"tau={tau}"] = {"hits": len(res.hits), "false_hits": foreign, "by_class": counts,
                                  "frames_labelled": float((res.labels >= 0).mean())}
         out[name] = row
     return out
@@ -274,8 +277,8 @@ def main():
     with open(args.out, "w") as f:
         json.dump(report, f, indent=1)
     s = report["speed"]
-    print(f"features + Δ (6 classes, {s['n_frames']} frames): {s['features_plus_delta_ms']:.1f} ms "
-          f"(features {s['features_ms']:.1f}, Δ {s['delta_6_classes_ms']:.1f}); "
+    print(f"features + Δ ({s['n_classes']} classes, {s['n_frames']} frames): {s['features_plus_delta_ms']:.1f} ms "
+          f"(features {s['features_ms']:.1f}, Δ {s['delta_all_classes_ms']:.1f}); "
           f"librosa/torch DTW time ratio {report['dtw_vs_librosa']['librosa_over_torch']:.2f} (batched "
           f"{report['dtw_vs_librosa']['librosa_over_torch_batched']:.2f}), "
           f"max |ΔD| {report['dtw_vs_librosa']['max_abs_diff']:.1e}")
@@ -290,7 +293,8 @@ def main():
           f" jog {ub['jog_max_coverage_by_units_outside_balance']:.3f} (jog frames outside such units: "
           f"{ub['jog_frames_outside_such_units']})")
     for name, row in report["negatives"].items():
-        print(f"{name:28s} " + "  ".join(f"{k}: {v['hits']}" for k, v in row.items() if k.startswith("tau")))
+        print(f"{name:28s} " + "  ".join(f"{k}: {v['hits']} hits, {v['false_hits']} false"
+                                         for k, v in row.items() if k.startswith("tau")))
     print(f"wrote {args.out}")
 
 
