@@ -145,6 +145,8 @@ def test_templates_build_units_and_seed(tmp_path, capsys):
           "--set", "database.units_per_action", ">= 1")
     fails(capsys, ["templates", "build", "--out", out, "--set", "database.action_cadence=[1.2, 0.9]"],
           "database.action_cadence", "low <= high")
+    fails(capsys, ["templates", "build", "--out", out, "--set", "database.action_contact_height=-0.1"],
+          "--set", "database.action_contact_height", "> 0")
     fails(capsys, ["templates", "build", "--out", out, "--set", 'database.actions=["humanoid3d_kick:Q"]'],
           "--set", "database.actions", "must be R or L")
     fails(capsys, ["templates", "build", "--out", out, "--set", 'database.actions=["humanoid3d_nothing"]'],

@@ -6,9 +6,8 @@ import torch
 from torchtrack.retrieval.features import MIRROR_PERMUTATION, feature_number
 from torchtrack.retrieval.templates import (
     STAR, MotionTemplate, MTPrior, contract_weighted_sequence, expand_weighted_sequence, grounded_foot_priors,
-    learn_class_template,
-    learn_motion_template, learn_pose_table, mark_mt_priors, quantize_template, rebalance_weighted_sequence,
-    warp_onto_reference,
+    learn_class_template, learn_motion_template, learn_pose_table, mark_mt_priors, quantize_template,
+    rebalance_weighted_sequence, warp_onto_reference,
 )
 
 

@@ -57,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
         cfg["database"]["seed"] = args.seed
     if args.units is not None:
         cfg["database"]["units_per_class"] = args.units
+
     def source(key: str) -> str:
         given = any(item.split("=", 1)[0].strip() == f"database.{key}" for item in args.set)
         return "--set" if given else (args.config or "configs/retrieval.toml")
@@ -71,6 +72,10 @@ def run(args: argparse.Namespace) -> int:
                                                         for x in v) and 0 < v[0] <= v[1]):
         raise InputError(source("action_cadence"), "database.action_cadence",
                          f"expected [low, high] with 0 < low <= high, got {v!r}")
+    v = cfg["database"].get("action_contact_height")
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+        raise InputError(source("action_contact_height"), "database.action_contact_height",
+                         f"expected a height in metres > 0, got {v!r}")
     parse_actions(cfg["database"].get("actions", []), source("actions"))
     t0 = time.perf_counter()
     db = build_database(database_config(cfg), log=lambda m: print("  " + m))
