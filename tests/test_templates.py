@@ -201,7 +201,7 @@ def test_small_database_build_is_deterministic_and_complete(tmp_path):
         assert bool(((t.poses >= rig.lower - 1e-6) & (t.poses <= rig.upper + 1e-6)).all()), t.name
 
 
-def test_action_classes_parse_and_validate():
+def test_action_classes_parse_and_validate(tmp_path):
     from torchtrack.core import InputError
     from torchtrack.retrieval.database import database_class_names, parse_actions
 
@@ -210,6 +210,11 @@ def test_action_classes_parse_and_validate():
     assert (jump.name, jump.side, jump.class_names) == ("jump", "", ["jump"])
     assert parse_actions(["humanoid3d_punch:L"])[0].class_names == ["punchL", "punchR"]
     assert database_class_names({"actions": ["humanoid3d_jump"]})[-1] == "jump"
+    import shutil
+    from torchtrack.motion.deepmimic import resolve_clip
+    own = tmp_path / "my_kick.txt"                                   # a clip file of one's own
+    shutil.copy(resolve_clip("humanoid3d_kick"), own)
+    assert parse_actions([f"{own}:L"])[0].class_names == ["my_kickL", "my_kickR"]
     for bad, says in ((["humanoid3d_kick:X"], "side"), (["no_such_clip"], "no such clip"),
                       (["humanoid3d_jump", "humanoid3d_jump"], "already taken"), ("humanoid3d_jump", "list"),
                       ([3], "clip")):

@@ -280,8 +280,9 @@ class Action:
 
 def parse_actions(spec, source: str | None = "configs/retrieval.toml", field: str | None = "database.actions"
                   ) -> list[Action]:
-    """``["humanoid3d_kick:R", "humanoid3d_jump"]`` -> Actions; the class name is the clip's file name without
-    the ``humanoid3d_`` prefix. Validated (an ``InputError`` naming ``source`` and ``field``): a list of strings,
+    """``["humanoid3d_kick:R", "humanoid3d_jump", "path/to/my_clip.txt"]`` -> Actions: an installed clip's name or
+    a DeepMimic-format file of one's own; the class name is the clip's file name without ``.txt`` and the
+    ``humanoid3d_`` prefix. Validated (an ``InputError`` naming ``source`` and ``field``): a list of strings,
     the side R or L, the clip installed, class names unique and different from the gait classes."""
     from torchtrack.motion.deepmimic import resolve_clip
 
@@ -299,7 +300,8 @@ def parse_actions(spec, source: str | None = "configs/retrieval.toml", field: st
             resolve_clip(clip)
         except InputError as e:
             raise InputError(source, field, f"{item!r}: {e.problem}") from None
-        action = Action(Path(clip).name.removeprefix("humanoid3d_"), clip, side)
+        stem = Path(clip).stem if clip.endswith(".txt") else Path(clip).name
+        action = Action(stem.removeprefix("humanoid3d_"), clip, side)
         clash = taken.intersection(action.class_names)
         if clash:
             raise InputError(source, field, f"{item!r}: class name {sorted(clash)[0]!r} is already taken")
