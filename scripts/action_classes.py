@@ -50,8 +50,7 @@ from tqdm import tqdm
 from torchtrack.core import atomic_write_json, load_config
 from torchtrack.retrieval.classify import classify_features
 from torchtrack.retrieval.database import (
-    ACTION_KIND_OFFSET, CLASS_NAMES, collect_action_units, generate_action_clip, learn_action_template, load_database,
-    parse_actions,
+    ACTION_KIND_OFFSET, CLASS_NAMES, build_action_templates, generate_action_clip, load_database, parse_actions,
 )
 from torchtrack.retrieval.features import compute_relational_features
 from torchtrack.retrieval.threads import intra_op_threads
@@ -68,19 +67,6 @@ def candidate_specs() -> list[str]:
 
     clips = [c for c in list_clips() if c.startswith("humanoid3d_") and c not in GAIT_CLIPS]
     return [f"{c}:{SIDED[c]}" if c in SIDED else c for c in clips]
-
-
-def learn_actions(actions, cfg, rig, log):
-    """The action classes' MTs (as ``build_database`` learns them)."""
-    dcfg = {**cfg, "actions": [f"{a.clip}:{a.side}" if a.side else a.clip for a in actions]}
-    units, _, poses, heights = collect_action_units(rig, dcfg, log)
-    out = []
-    for a in actions:
-        for c in a.class_names:
-            out.append(learn_action_template(c, units[c], poses[c], heights[c], cfg))
-            log(f"{c}: {out[-1].n_columns} columns, error {out[-1].info['errors'][-1]:.4f}, "
-                f"{len(out[-1].priors)} priors")
-    return out
 
 
 def held_out_clips(actions, cfg, rig, n_test, heldout_seed):
@@ -274,11 +260,12 @@ def main():
     action_names = {a.name: a.class_names for a in actions}
     gait = load_database().templates[: len(CLASS_NAMES)]
     assert [t.name for t in gait] == list(CLASS_NAMES)
-    learned = learn_actions(actions, cfg, rig, lambda m: tqdm.write("  " + m))
+    learned, _ = build_action_templates(rig, {**cfg, "actions": [a.spec for a in actions]},
+                                        lambda m: tqdm.write("  " + m))
     tests = held_out_clips(actions, cfg, rig, args.test, args.heldout_seed)
     negatives = other_motion(rig, cfg)
 
-    out = {"config": {"candidates": [f"{a.clip}:{a.side}" if a.side else a.clip for a in actions],
+    out = {"config": {"candidates": [a.spec for a in actions],
                       "units_per_action": cfg["units_per_action"], "action_cadence": cfg["action_cadence"],
                       "test_clips_per_action": args.test, "heldout_seed": args.heldout_seed,
                       "min_coverage": args.min_coverage, "default_tau": tau0},
@@ -296,7 +283,7 @@ def main():
         if still == accepted:
             break
         accepted = still
-    out["accepted"] = [f"{a.clip}:{a.side}" if a.side else a.clip for a in actions if a.name in accepted]
+    out["accepted"] = [a.spec for a in actions if a.name in accepted]
     chosen = [t for t in learned if any(t.name in action_names[a] for a in accepted)]
     out["accepted_set"] = {f"tau={tau}": evaluate(gait + chosen, action_names, tests, negatives, tau) for tau in taus}
     ignore = rcfg["classify"]["tracked_ignore_features"]

@@ -109,6 +109,13 @@ def _joint_columns(param_names) -> list[int]:
     return [i for i, n in enumerate(param_names) if not n.startswith("root_")]
 
 
+def _without_root(pose: torch.Tensor, param_names) -> torch.Tensor:
+    """A copy of poses (T, P) with the root columns 0 (the MT pose table's input: joint angles only)."""
+    out = pose.clone()
+    out[:, [i for i, n in enumerate(param_names) if n.startswith("root_")]] = 0.0
+    return out
+
+
 def _lift_frames(rig, motion, side: str = "R") -> list[int]:
     """Capture frames of the lifts of one foot (30 Hz lifts mapped back) on the nominal rig."""
     with intra_op_threads(1):
@@ -248,9 +255,7 @@ def generate_clip(kind: str, rig, base: dict, rng: np.random.Generator, cfg: dic
     kept = subsample_indices(F.shape[-1], fps)
     if not with_pose:
         return F[:, kept], info
-    pose = motion.pose[kept].clone()
-    pose[:, [i for i, n in enumerate(motion.param_names) if n.startswith("root_")]] = 0.0
-    return F[:, kept], info, pose
+    return F[:, kept], info, _without_root(motion.pose[kept], motion.param_names)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -269,6 +274,11 @@ class Action:
     name: str
     clip: str
     side: str
+
+    @property
+    def spec(self) -> str:
+        """The ``[database] actions`` entry this action was parsed from."""
+        return f"{self.clip}:{self.side}" if self.side else self.clip
 
     @property
     def class_names(self) -> list[str]:
@@ -358,8 +368,7 @@ def generate_action_clip(action: Action, base, rng: np.random.Generator, cfg: di
         a, b = (int(torch.searchsorted(kept, torch.tensor(f))) for f in (mid * n_cycle, (mid + 1) * n_cycle))
     else:
         a, b = 0, len(kept)
-    pose = motion.pose[kept].clone()
-    pose[:, [i for i, n in enumerate(motion.param_names) if n.startswith("root_")]] = 0.0
+    pose = _without_root(motion.pose[kept], motion.param_names)
     info = {"kind": action.name, "clip": action.clip, "cadence": round(cadence, 4), **var, "mirrored": mirrored,
             "proportions": props}
     return F[:, kept], info, pose, (a, b), heights
@@ -411,6 +420,23 @@ def learn_action_template(name: str, units: list[torch.Tensor], poses: list[torc
     mt.info["foot_height_max_m"] = [round(float(x), 4) for x in table.max(0).values]
     mt.info["priors_before_contact_check"] = n_before
     return mt
+
+
+def build_action_templates(rig, cfg: dict, log=None) -> tuple[list[MotionTemplate], list[dict]]:
+    """The action classes' MTs of ``cfg["actions"]``, in ``database_class_names`` order, and their units'
+    provenance records (``collect_action_units``, ``learn_action_template``)."""
+    units, records, poses, heights = collect_action_units(rig, cfg, log)
+    templates = []
+    for c in database_class_names(cfg)[len(CLASS_NAMES):]:
+        templates.append(learn_action_template(c, units[c], poses[c], heights[c], cfg))
+        _log_template(log, templates[-1], len(units[c]))
+    return templates, records
+
+
+def _log_template(log, mt: MotionTemplate, n_units: int) -> None:
+    if log:
+        log(f"{mt.name}: {n_units} units, {mt.n_columns} columns, {mt.info['iterations']} iterations, "
+            f"error {mt.info['errors'][-1]:.4f}, {len(mt.priors)} priors")
 
 
 def select_units(kind: str, features30: torch.Tensor, info: dict, cfg: dict) -> dict[str, list[tuple[int, int]]]:
@@ -474,22 +500,15 @@ def build_database(cfg: dict, rig=None, log=None) -> TemplateDatabase:
         from torchtrack.rig import Rig
         rig = Rig.load(dtype=torch.float64)
     units, records, poses = collect_training_units(rig, cfg, log)
-    heights: dict[str, list[torch.Tensor]] = {}
-    if cfg.get("actions"):
-        a_units, a_records, a_poses, heights = collect_action_units(rig, cfg, log)
-        units, records, poses = {**units, **a_units}, records + a_records, {**poses, **a_poses}
     templates = []
-    for c in database_class_names(cfg):
-        if c in heights:
-            mt = learn_action_template(c, units[c], poses[c], heights[c], cfg)
-        else:
-            mt = learn_class_template(c, units[c], delta=cfg["delta"], max_iterations=cfg["max_iterations"],
-                                      tolerance=cfg["tolerance"], prior_min_columns=cfg["prior_min_columns"],
-                                      poses=poses[c])
-        templates.append(mt)
-        if log:
-            log(f"{c}: {len(units[c])} units, {mt.n_columns} columns, {mt.info['iterations']} iterations, "
-                f"error {mt.info['errors'][-1]:.4f}, {len(mt.priors)} priors")
+    for c in CLASS_NAMES:
+        templates.append(learn_class_template(c, units[c], delta=cfg["delta"], max_iterations=cfg["max_iterations"],
+                                              tolerance=cfg["tolerance"], prior_min_columns=cfg["prior_min_columns"],
+                                              poses=poses[c]))
+        _log_template(log, templates[-1], len(units[c]))
+    if cfg.get("actions"):
+        action_templates, action_records = build_action_templates(rig, cfg, log)
+        templates, records = templates + action_templates, records + action_records
     return TemplateDatabase(templates, {"config": cfg, "units": records})
 
 
