@@ -264,7 +264,9 @@ class Renderer:
             if face_ids is None:
                 tri = raw["tri"][..., 0].sub_(1)
             else:                                            # uploaded triangle + 1 -> the mesh's triangle
-                tri = torch.cat([face_ids.new_tensor([-1]), face_ids]).to(torch.int32)[raw["tri"][..., 0].long()]
+                ids = raw["tri"][..., 0]
+                lut = torch.cat([face_ids.new_tensor([-1]), face_ids]).to(torch.int32)
+                tri = lut.index_select(0, ids.reshape(-1)).reshape(ids.shape)
             mask = tri >= 0
         elif want_rgb:
             mask = raw["rgb"][..., 3] > 0

@@ -166,26 +166,29 @@ def contour_pixels(label: torch.Tensor, group: torch.Tensor, depth: torch.Tensor
     """
     N, H, W = label.shape
     fg = label >= 0
-    # one padded copy each; the neighbours are views into it (outside the image: background)
+    # one padded copy each (outside the image: background); a pixel's 4-neighbours lie at fixed offsets of its
+    # flat index into the padded copy
     lp = F.pad(label, (1, 1, 1, 1), value=-1)
     dp = F.pad(depth, (1, 1, 1, 1), value=math.inf)
     gp = F.pad(group, (1, 1, 1, 1), value=-1)
-    views = [(lp[:, 1 + dv:1 + dv + H, 1 + du:1 + du + W], dp[:, 1 + dv:1 + dv + H, 1 + du:1 + du + W],
-              gp[:, 1 + dv:1 + dv + H, 1 + du:1 + du + W]) for dv, du in _NEIGHBOURS]
+    Wp = W + 2
+    offsets = [dv * Wp + du for dv, du in _NEIGHBOURS]
     # candidates: foreground pixels with a 4-neighbour of another link (a few % of the window); the depth and
     # group tests below run on those only
     cand = torch.zeros_like(fg)
-    for nl, _, _ in views:
-        cand |= nl != label
-    n, v, u = (cand & fg).nonzero(as_tuple=True)
-    lab, dep, grp = label[n, v, u], depth[n, v, u], group[n, v, u]
+    for dv, du in _NEIGHBOURS:
+        cand |= lp[:, 1 + dv:1 + dv + H, 1 + du:1 + du + W] != label
+    flat = (cand & fg).reshape(-1).nonzero().squeeze(1)                            # (M,) into (N, H, W)
+    n, rem = flat // (H * W), flat % (H * W)
+    at = (n * (H + 2) + rem // W + 1) * Wp + rem % W + 1                            # ... into the padded copies
+    lab, dep, grp = torch.take(lp, at), torch.take(dp, at), torch.take(gp, at)
     M = lab.shape[0]
     any_bg = torch.zeros(M, dtype=torch.bool)
     any_far = torch.zeros(M, dtype=torch.bool)
     any_near = torch.zeros(M, dtype=torch.bool)
     far_group = torch.full((M,), n_groups, dtype=label.dtype)
-    for nlv, ndv, ngv in views:
-        nl, nd, ng = nlv[n, v, u], ndv[n, v, u], ngv[n, v, u]
+    for off in offsets:
+        nl, nd, ng = torch.take(lp, at + off), torch.take(dp, at + off), torch.take(gp, at + off)
         other = nl != lab
         bg = other & (nl < 0)
         link = other & (nl >= 0)
@@ -201,9 +204,9 @@ def contour_pixels(label: torch.Tensor, group: torch.Tensor, depth: torch.Tensor
         far_group = torch.where(usable & ~any_far, ng, far_group)
         any_far |= usable
     is_contour = torch.zeros_like(fg)
-    is_contour[n, v, u] = (any_bg | any_far) & ~any_near
+    is_contour.view(-1)[flat] = (any_bg | any_far) & ~any_near
     outside = torch.full_like(label, n_groups)
-    outside[n, v, u] = torch.where(any_bg, torch.full_like(far_group, n_groups), far_group)
+    outside.view(-1)[flat] = torch.where(any_bg, torch.full_like(far_group, n_groups), far_group)
     return is_contour, outside
 
 
@@ -309,10 +312,10 @@ class RegionModality(Modality):
         return x_lo.clamp(max=W - w), y_lo.clamp(max=H - h), w, h
 
     def _ensure_cells(self, verts: torch.Tensor) -> None:
-        """Colour cells (B, C, H, W) of the current images, −1 outside a window of ``roi_margin`` pixels around
-        the projected mesh at ``verts`` (B, V, 3) (the frame's first render): blurring and quantising only there
-        is several times cheaper than the whole image, and no line or histogram reaches farther within one
-        frame."""
+        """Colour cells (B, C, H, W) of the current images (int16; int32 past 2¹⁵ cells), −1 outside a window of
+        ``roi_margin`` pixels around the projected mesh at ``verts`` (B, V, 3) (the frame's first render):
+        blurring and quantising only there is several times cheaper than the whole image, and no line or
+        histogram reaches farther within one frame."""
         if self.cells is not None:
             return
         B, C, H, W = self.images.shape[:4]
@@ -320,7 +323,9 @@ class RegionModality(Modality):
         imgs = self.images.reshape(B * C, H, W, 3)
         crop = torch.stack([imgs[i, y:y + h, x:x + w] for i, (y, x) in enumerate(zip(y0.tolist(), x0.tolist()))])
         q = quantise_images(crop, self.colour.cfg)                                   # (BC, h, w)
-        cells = torch.full((B * C, H, W), -1, dtype=torch.long)
+        # the narrowest signed type that holds every cell: the lines gather from this frame-sized table
+        small = torch.int16 if self.colour.n_cells < (1 << 15) else torch.int32
+        cells = torch.full((B * C, H, W), -1, dtype=small)
         for i, (y, x) in enumerate(zip(y0.tolist(), x0.tolist())):
             cells[i, y:y + h, x:x + w] = q[i]
         self.cells = cells.reshape(B, C, H, W)
@@ -348,7 +353,8 @@ class RegionModality(Modality):
                                        cull_back_faces=True)       # the rig mesh is closed and outward
             tris.append(out["tri_id"].long())
             depths.append(out["depth"])
-        out = (torch.cat(tris), torch.cat(depths), y0, x0, verts)
+        one = len(tris) == 1                                                        # B = 1: no copy
+        out = (tris[0] if one else torch.cat(tris), depths[0] if one else torch.cat(depths), y0, x0, verts)
         self._renders = [*self._renders[-(_RENDERS_KEPT - 1):], (pose.clone(), margin, out)]
         return out
 
@@ -362,17 +368,21 @@ class RegionModality(Modality):
         body link (compact index) and p_f, its group's posterior against the background next to its link,
         clipped like the line posteriors. Returns four (M,) tensors (p_f float32)."""
         tri, _, y0, x0, _ = self.render(pose, self._split_margin)       # the window of ``update_colours``
-        C = len(self.cams)
-        bc, v, u = (tri >= 0).nonzero(as_tuple=True)
-        t = tri[bc, v, u]
-        b, c = bc // C, bc % C
-        cell = self.cells[b, c, v + y0[bc], u + x0[bc]]
+        C, H, W = len(self.cams), self.H, self.W
+        h, w = tri.shape[1:]
+        flat = (tri >= 0).reshape(-1).nonzero().squeeze(1)                          # row-major, as nonzero()
+        bc, pix = flat // (h * w), flat % (h * w)
+        v, u = pix // w + y0[bc], pix % w + x0[bc]
+        t = torch.take(tri, flat)
+        cell = torch.take(self.cells, (bc * H + v) * W + u)
         inside = cell >= 0
-        b, c, t, cell = b[inside], c[inside], t[inside], cell[inside]
-        hist = self.colour.hist
-        link = self.face_link[t]
-        hf = hist[b, c, self.face_group[t], cell]
-        hb = hist[b, c, self.colour.bg_row(link), cell]
+        bc, t, cell = bc[inside], t[inside], cell[inside].long()
+        hist = self.colour.hist                                                     # (B, C, R, K)
+        R, K = hist.shape[2:]
+        link = torch.take(self.face_link, t)
+        hf = torch.take(hist, (bc * R + torch.take(self.face_group, t)) * K + cell)
+        hb = torch.take(hist, (bc * R + self.colour.bg_row(link)) * K + cell)
+        b, c = bc // C, bc % C
         eps = self.cfg.posterior_clip
         return b, c, link, (hf / (hf + hb)).clamp(eps, 1 - eps)
 
@@ -405,10 +415,10 @@ class RegionModality(Modality):
         tri_c, _, y0, x0, _ = self.render(pose, self._split_margin)
         B, C, H, W = self.cells.shape
         h, w = tri_c.shape[1:]
-        r = (y0[:, None] + torch.arange(h))[:, :, None]
-        c = (x0[:, None] + torch.arange(w))[:, None, :]
-        cells = self.cells.reshape(B * C, H, W)[torch.arange(B * C)[:, None, None], r, c]
-        groups, links = self._face_group_bg[tri_c].long(), self._face_link_bg[tri_c].long()  # −1 on background
+        flat = self.cells.reshape(B * C, H, W)
+        cells = torch.stack([flat[i, y:y + h, x:x + w] for i, (y, x) in enumerate(zip(y0.tolist(), x0.tolist()))])
+        groups = torch.take(self._face_group_bg, tri_c).long()                      # −1 on background
+        links = torch.take(self._face_link_bg, tri_c).long()
         self.colour.update(cells.reshape(B, C, h, w), groups.reshape(B, C, h, w), reset=reset,
                            links=links.reshape(B, C, h, w))
 
@@ -434,15 +444,15 @@ class RegionModality(Modality):
         # 1. everything below runs on per-view windows around the silhouettes (rendered so)
         tri, depth, y0, x0, verts = self.render(pose, cfg.normal_radius + 1)
         h, w = tri.shape[1:]
-        label = self._face_link_bg[tri]                                             # (BC, h, w), −1 = bg
-        group_img = self._face_group_bg[tri]
+        label = torch.take(self._face_link_bg, tri)                                 # (BC, h, w), −1 = bg
+        group_img = torch.take(self._face_group_bg, tri)
 
         # 2. contour pixels and their slots
         is_c, outside = contour_pixels(label, group_img, depth, self.n_groups, cfg.depth_margin, cfg.inner_contours)
         flat = is_c.reshape(-1).nonzero().squeeze(1)                                # (M,) into (BC, h, w)
         pix = flat % (h * w)
         bc = flat // (h * w)
-        lab = label.reshape(-1)[flat].long()
+        lab = torch.take(label, flat).long()
         v, u = pix // w + y0[bc], pix % w + x0[bc]                                  # full-image pixel
         group = bc * L + lab                                                        # (b, c, l) key
         key = group * (1 << 31) + _hash(v * self.W + u)
@@ -455,8 +465,8 @@ class RegionModality(Modality):
         flat, pix, bc, lab, rank, u, v = (x[keep] for x in (flat, pix, bc, lab, rank, u, v))
         b_idx, c_idx = bc // C, bc % C
         slot = (c_idx * L + lab) * K + rank                                         # (M',) slot within problem
-        in_model = group_img.reshape(-1)[flat].long()
-        out_model = outside.reshape(-1)[flat].long()
+        in_model = torch.take(group_img, flat).long()
+        out_model = torch.take(outside, flat).long()
 
         # 3. normals: −∇(G_σ ∗ 1[label = own link]) at the pixel (window inside the crop, whose border is bg)
         r = cfg.normal_radius
@@ -467,7 +477,7 @@ class RegionModality(Modality):
         vc, uc = pix // w, pix % w
         vv = (vc[:, None] + dv).clamp(0, h - 1)
         uu = (uc[:, None] + du).clamp(0, w - 1)
-        inside = (label.reshape(B * C, h * w)[bc[:, None], vv * w + uu] == lab[:, None]).float()
+        inside = (torch.take(label, (bc * (h * w))[:, None] + vv * w + uu) == lab[:, None]).float()
         g = torch.stack([(inside * gw * du).sum(1), (inside * gw * dv).sum(1)], 1)  # (M', 2) in (u, v)
         gn = g.norm(dim=1, keepdim=True)
         ok = gn[:, 0] > 1e-3
@@ -477,7 +487,7 @@ class RegionModality(Modality):
         uvf = torch.stack([u, v], 1).float()
         X0 = torch.zeros(flat.shape[0], 3)
         local = torch.zeros(flat.shape[0], 3)
-        tri_sel = tri.reshape(-1)[flat]
+        tri_sel = torch.take(tri, flat)
         mesh_v = self.rig.mesh.vertices.float()
         for b in range(B):
             sel = (b_idx == b).nonzero().squeeze(1)
@@ -553,15 +563,15 @@ class RegionModality(Modality):
         ui, vi = pos[..., 0].round().long(), pos[..., 1].round().long()
         in_img = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
         lin = ((b_idx[:, None] * C + c_idx[:, None]) * H + vi.clamp(0, H - 1)) * W + ui.clamp(0, W - 1)
-        cells = self.cells.reshape(-1)[lin]                                         # (M, S), −1 outside the ROI
+        cells = torch.take(self.cells, lin)                                         # (M, S), −1 outside the ROI
         in_img &= cells >= 0
-        cells = cells.clamp_min(0)
+        cells = cells.clamp_min(0).long()
         # rendered link / group at the samples (outside the crop: background)
         uc, vc = ui - x0[bc][:, None], vi - y0[bc][:, None]
         in_crop = (uc >= 0) & (uc < w) & (vc >= 0) & (vc < h)
         cidx = (bc[:, None] * h + vc.clamp(0, h - 1)) * w + uc.clamp(0, w - 1)
-        r_lab = torch.where(in_crop, label.reshape(-1)[cidx], -1)
-        r_grp = torch.where(in_crop, group_img.reshape(-1)[cidx], -1)
+        r_lab = torch.where(in_crop, torch.take(label, cidx), -1)
+        r_grp = torch.where(in_crop, torch.take(group_img, cidx), -1)
         own = r_lab == lab[:, None]
         outer = t_unit[None, :] > 0
         ok_out = own | (r_lab < 0) | (r_grp == out_model[:, None])
@@ -571,9 +581,9 @@ class RegionModality(Modality):
         Kc, G1 = hist.shape[-1], hist.shape[2]
         base = (b_idx * C + c_idx) * G1
         flat_h = hist.reshape(-1)
-        hf = flat_h[((base + in_model) * Kc)[:, None] + cells]
+        hf = torch.take(flat_h, ((base + in_model) * Kc)[:, None] + cells)
         out_row = torch.where(out_model == self.n_groups, self.colour.bg_row(lab), out_model)
-        hb = flat_h[((base + out_row) * Kc)[:, None] + cells]
+        hb = torch.take(flat_h, ((base + out_row) * Kc)[:, None] + cells)
         eps = cfg.posterior_clip
         pf = (hf / (hf + hb)).clamp(eps, 1 - eps)
         logit = torch.where(usable, torch.log(pf) - torch.log1p(-pf), torch.zeros_like(pf))
