@@ -83,23 +83,26 @@ class ColourConfig:
                 raise ValueError(f"colour.{k} must lie in (0, 1], got {getattr(self, k)}")
 
 
-def quantise_images(images: torch.Tensor, cfg: ColourConfig) -> torch.Tensor:
+def quantise_images(images: torch.Tensor, cfg: ColourConfig, dtype: torch.dtype = torch.long) -> torch.Tensor:
     """Histogram cell of every pixel.
 
     Args:
         images: (..., H, W, 3) uint8 RGB.
+        dtype: integer type of the result (any that holds bins³ − 1; the tracker uses int16).
     Returns:
-        (..., H, W) long in [0, bins³): cell index (c0·bins + c1)·bins + c2 of the (blurred) colour.
+        (..., H, W) in [0, bins³): cell index (c0·bins + c1)·bins + c2 of the (blurred) colour.
     """
     lead, (H, W) = images.shape[:-3], images.shape[-3:-1]
-    x = images.reshape(-1, H, W, 3).permute(0, 3, 1, 2).float() / 255.0              # (N, 3, H, W)
+    # channels first in memory: the blur's padding and the channel arithmetic below are several times slower
+    # on the channels-last strides a bare permute leaves (the values are the same)
+    x = images.reshape(-1, H, W, 3).permute(0, 3, 1, 2).contiguous().float() / 255.0   # (N, 3, H, W)
     if cfg.blur_sigma > 0:
         k = 2 * int(round(2.5 * cfg.blur_sigma)) + 1
         x = kornia.filters.gaussian_blur2d(x, (k, k), (cfg.blur_sigma, cfg.blur_sigma), border_type="replicate")
     if cfg.space == "lab":
         lab = kornia.color.rgb_to_lab(x.clamp(0, 1))                                 # L ∈ [0,100], a,b ≈ ±128
         x = torch.stack([lab[:, 0] / 100.0, (lab[:, 1] + 128.0) / 256.0, (lab[:, 2] + 128.0) / 256.0], 1)
-    q = (x * cfg.bins).long().clamp_(0, cfg.bins - 1)                                # (N, 3, H, W)
+    q = (x * cfg.bins).to(dtype).clamp_(0, cfg.bins - 1)                            # (N, 3, H, W)
     cell = (q[:, 0] * cfg.bins + q[:, 1]) * cfg.bins + q[:, 2]
     return cell.reshape(*lead, H, W)
 

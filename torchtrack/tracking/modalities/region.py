@@ -322,9 +322,9 @@ class RegionModality(Modality):
         x0, y0, w, h = self._windows(verts, int(self.cfg.roi_margin))
         imgs = self.images.reshape(B * C, H, W, 3)
         crop = torch.stack([imgs[i, y:y + h, x:x + w] for i, (y, x) in enumerate(zip(y0.tolist(), x0.tolist()))])
-        q = quantise_images(crop, self.colour.cfg)                                   # (BC, h, w)
         # the narrowest signed type that holds every cell: the lines gather from this frame-sized table
         small = torch.int16 if self.colour.n_cells < (1 << 15) else torch.int32
+        q = quantise_images(crop, self.colour.cfg, small)                            # (BC, h, w)
         cells = torch.full((B * C, H, W), -1, dtype=small)
         for i, (y, x) in enumerate(zip(y0.tolist(), x0.tolist())):
             cells[i, y:y + h, x:x + w] = q[i]
