@@ -559,17 +559,19 @@ class RegionModality(Modality):
         p = (torch.arange(P, dtype=torch.float32) + 0.5) / P
         t_unit = (i[:, None] - n_seg + p[None, :]).reshape(-1)                      # (S,) segments from the boundary
         t = 0.5 + t_unit[None, :] * s_line[:, None]                                 # (M, S) px from the pixel centre
-        pos = uv[:, None, :] + t[..., None] * nrm[:, None, :]                       # (M, S, 2)
-        ui, vi = pos[..., 0].round().long(), pos[..., 1].round().long()
-        in_img = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
-        lin = ((b_idx[:, None] * C + c_idx[:, None]) * H + vi.clamp(0, H - 1)) * W + ui.clamp(0, W - 1)
+        ui = (uv[:, 0:1] + t * nrm[:, 0:1]).round().long()                          # (M, S) sample pixels
+        vi = (uv[:, 1:2] + t * nrm[:, 1:2]).round().long()
+        uk, vk = ui.clamp(0, W - 1), vi.clamp(0, H - 1)
+        in_img = (uk == ui) & (vk == vi)
+        lin = ((b_idx[:, None] * C + c_idx[:, None]) * H + vk) * W + uk
         cells = torch.take(self.cells, lin)                                         # (M, S), −1 outside the ROI
         in_img &= cells >= 0
         cells = cells.clamp_min(0).long()
         # rendered link / group at the samples (outside the crop: background)
         uc, vc = ui - x0[bc][:, None], vi - y0[bc][:, None]
-        in_crop = (uc >= 0) & (uc < w) & (vc >= 0) & (vc < h)
-        cidx = (bc[:, None] * h + vc.clamp(0, h - 1)) * w + uc.clamp(0, w - 1)
+        uk, vk = uc.clamp(0, w - 1), vc.clamp(0, h - 1)
+        in_crop = (uk == uc) & (vk == vc)
+        cidx = (bc[:, None] * h + vk) * w + uk
         r_lab = torch.where(in_crop, torch.take(label, cidx), -1)
         r_grp = torch.where(in_crop, torch.take(group_img, cidx), -1)
         own = r_lab == lab[:, None]
