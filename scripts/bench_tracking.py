@@ -2,7 +2,8 @@
 and peak memory, for this checkout and, timed in the same run on the same frames, an earlier commit.
 
     .venv/bin/python scripts/bench_tracking.py --data DATA --baseline REF --out bench_tracking.json \
-        [--frames 200] [--rounds 2] [--threads 2] [--batch 8] [--recording examples/pose2sim_demo] [--scaling]
+        [--frames 200] [--rounds 2] [--paired 10] [--threads 2] [--batch 8] [--recording examples/pose2sim_demo] \
+        [--scaling]
 
 DATA is an S4-synth data set (``torchtrack synth --out DATA``: seed 0, no noise). Frames 1..frames−1 are
 tracked from frame 0's pose (B = 1; the first two tracked frames are warm-up and not timed; the mean includes
@@ -10,6 +11,9 @@ the leg-hypothesis frames, every ``tracker.leg_hypothesis_every``-th). This mach
 2.5× within minutes, so the ratio is the one that counts: REF (a commit, e.g. the code before a speed change)
 is checked out into a temporary ``git worktree`` and the two are run alternately, ``--rounds`` times each,
 the order swapped every round; the reported ratio is the median over rounds of baseline mean / this mean.
+``--paired CHUNK`` also runs the two in two live processes that take turns every CHUNK frames of the same
+sequence (the machine's drift is slow against a chunk, so it falls on both alike): the ratio of each chunk's
+total ms, its median and quartiles over the chunks, is the figure to trust for changes of 5–20 %.
 
 Each run is a fresh subprocess (its peak RSS is its own) that reads each frame when it tracks it. Further
 runs of this checkout only: ``--batch B`` (B copies of the sequence in one batched solve, fewer frames),
@@ -95,7 +99,8 @@ def source(spec: dict):
     return rig, ds.cameras, ds.init_pose, ds.frames, (rec_cfg or {}).get("track")
 
 
-def run_worker(spec: dict) -> dict:
+def make_tracker(spec: dict):
+    """The tracker of a run spec, started on frame 0: (tracker, cams, batch(t) -> (B, C, H, W, 3) uint8)."""
     import torch
 
     from torchtrack.core import load_config
@@ -117,6 +122,27 @@ def run_worker(spec: dict) -> dict:
     B = spec["B"]
     batch = (lambda t: frame(t)[None].repeat(B, 1, 1, 1, 1))
     tracker.start(pose0[None].repeat(B, 1), batch(0))
+    return tracker, cams, batch
+
+
+def paired_worker(spec: dict) -> None:
+    """Track on request: each line "a b" on stdin tracks frames a..b−1 (in order, from where the last request
+    ended) and answers one JSON line with their ms; the driver alternates two such workers (``paired``)."""
+    tracker, cams, batch = make_tracker(spec)
+    print(json.dumps({"ready": True}), flush=True)
+    for req in sys.stdin:
+        a, b = (int(x) for x in req.split())
+        ms = []
+        for t in range(a, b):
+            _, info = tracker.step(batch(t))
+            ms.append(info.ms)
+        print(json.dumps({"ms": ms, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}),
+              flush=True)
+
+
+def run_worker(spec: dict) -> dict:
+    tracker, cams, batch = make_tracker(spec)
+    B = spec["B"]
     prof = None
     if spec.get("profile"):
         import cProfile
@@ -169,6 +195,58 @@ def run(tree: Path, spec: dict) -> dict:
     res = summary(json.loads(proc.stdout.strip().splitlines()[-1]))
     res["wall_s"] = time.time() - t0
     return res
+
+
+def paired(trees: dict, spec: dict, chunk: int) -> dict:
+    """Both trees track the same frames in two live worker processes that take turns, ``chunk`` frames each
+    (the first of each pair alternating), so that the machine's drift, which is slow against a chunk, falls on
+    both alike. Frames 1 and 2 are warm-up. Returns per tree the summary of its timed frames, and the ratio
+    baseline / current of the chunks' total ms: its median over the chunks, its quartiles, and over all."""
+    procs = {}
+    for name, tree in trees.items():
+        env = dict(os.environ, PYTHONPATH=str(tree))
+        procs[name] = subprocess.Popen([sys.executable, __file__, "--_paired_worker", json.dumps(spec)], env=env,
+                                       cwd=tree, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+
+    def ask(name: str, req: str | None = None) -> dict:
+        proc = procs[name]
+        if req is not None:
+            proc.stdin.write(req + "\n")
+            proc.stdin.flush()
+        out = proc.stdout.readline()
+        if not out:
+            raise RuntimeError(f"paired worker {name} ({trees[name]}) died; exit code {proc.wait()}")
+        return json.loads(out)
+
+    try:
+        for name in procs:
+            ask(name)
+        for name in procs:                                                          # warm-up
+            ask(name, "1 3")
+        ms = {name: [] for name in procs}
+        chunks = []
+        order = list(procs)
+        for k, a in enumerate(range(3, spec["frames"], chunk)):
+            b = min(a + chunk, spec["frames"])
+            got = {}
+            for name in (order if k % 2 == 0 else order[::-1]):
+                got[name] = ask(name, f"{a} {b}")
+                ms[name] += got[name]["ms"]
+            chunks.append({name: sum(g["ms"]) for name, g in got.items()})
+            rss = {name: g["peak_rss_mb"] for name, g in got.items()}
+    finally:
+        for proc in procs.values():
+            proc.stdin.close()
+            proc.wait()
+    out = {"chunk_frames": chunk, "chunks": chunks}
+    for name in procs:
+        out[name] = summary({"B": spec["B"], "frames_timed": len(ms[name]), "ms": ms[name], "peak_rss_mb": rss[name]})
+    if "baseline" in procs:
+        r = sorted(c["baseline"] / c["current"] for c in chunks)
+        q = lambda f: r[min(len(r) - 1, int(f * len(r)))]
+        out["speedup"] = {"median_chunk": statistics.median(r), "quartiles": [q(0.25), q(0.75)],
+                          "total": sum(c["baseline"] for c in chunks) / sum(c["current"] for c in chunks)}
+    return out
 
 
 def reference_ms(repeats: int = 5) -> float:
@@ -225,11 +303,20 @@ def main() -> int:
     ap.add_argument("--scaling", action="store_true", help="also 1/2/4/8 views and 0.5x/1x/2x resolution")
     ap.add_argument("--scaling-frames", type=int, default=23)
     ap.add_argument("--profile-frames", type=int, default=40, help="cProfile this many frames (0 = no profile)")
+    ap.add_argument("--paired", type=int, default=0, metavar="CHUNK",
+                    help="also time both trees side by side on frames 0..frames-1, taking turns every CHUNK frames "
+                         "(needs --baseline; 0 = no)")
     ap.add_argument("--_worker", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--_paired_worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args._worker is not None:
         print(json.dumps(run_worker(json.loads(args._worker))))
         return 0
+    if args._paired_worker is not None:
+        paired_worker(json.loads(args._paired_worker))
+        return 0
+    if args.paired and not args.baseline:
+        ap.error("--paired needs --baseline")
     if args.data is None and args.recording is None and not args.scaling:
         ap.error("nothing to time: give --data, --recording or --scaling")
     trees = {"current": ROOT}
@@ -252,13 +339,23 @@ def main() -> int:
                     print(line(f"round {k + 1} {name}", got[name]), flush=True)
                 rounds.append(got)
             report["runs"]["s4_b1"] = {"spec": spec, "rounds": rounds}
-            if base is not None:
+            if base is not None and rounds:
                 ratios = [r["baseline"]["mean_ms_per_frame"] / r["current"]["mean_ms_per_frame"] for r in rounds]
                 med = [r["baseline"]["median_ms_per_frame"] / r["current"]["median_ms_per_frame"] for r in rounds]
                 report["speedup_mean"] = {"median": statistics.median(ratios), "per_round": ratios}
                 report["speedup_median_frame"] = {"median": statistics.median(med), "per_round": med}
                 print(f"speed-up (baseline / this, mean ms per frame): {statistics.median(ratios):.2f}x "
                       f"(rounds: {', '.join(f'{x:.2f}' for x in ratios)})", flush=True)
+            if args.paired:
+                report["runs"]["s4_b1_paired"] = pr = dict(paired(trees, spec, args.paired), spec=spec)
+                sp = pr["speedup"]
+                for name in trees:
+                    r = pr[name]
+                    print(f"paired {name}: {r['mean_ms_per_frame']:.0f} ms/frame mean, {r['median_ms_per_frame']:.0f} "
+                          f"median, {r['p95_ms_per_frame']:.0f} p95, peak RSS {r['peak_rss_mb']:.0f} MB", flush=True)
+                print(f"paired speed-up (baseline / this, per chunk of {args.paired} frames): median "
+                      f"{sp['median_chunk']:.2f}x, quartiles {sp['quartiles'][0]:.2f}-{sp['quartiles'][1]:.2f}x, "
+                      f"all frames {sp['total']:.2f}x", flush=True)
             if args.profile_frames:
                 pspec = dict(spec, frames=args.profile_frames + 3, profile=True)
                 report["profile"] = {name: run(tree, pspec) for name, tree in trees.items()}
