@@ -224,26 +224,3 @@ def test_renders_of_a_frame_are_reused_for_the_same_pose_and_margin(scene):
         assert torch.equal(x, y)
     mod.set_images(img[None])
     assert mod.render(pose[None], 5) is not a
-
-
-def test_views_shared_with_a_second_thread_give_the_same_correspondences(scene):
-    """``split_views``: half the cameras' renders, contours and lines in a second thread with its own GL context
-    give the same correspondences, field for field, at every line scale."""
-    rig, cams, renderer, bg, pose, img = scene
-    mod = RegionModality(rig, cams, small_region_config(), ColourConfig(bg_band_px=12), renderer=renderer)
-    mod.set_images(img[None])
-    mod.update_colours(pose[None], reset=True)
-    moved = pose.clone()
-    moved[0] += 0.02
-    for k in range(len(mod.cfg.scales)):
-        mod.set_iteration(k)
-        mod.split_views = False
-        mod.update_correspondences(moved[None])
-        one = mod.corr
-        mod.split_views = True
-        mod.update_correspondences(moved[None])
-        two = mod.corr
-        assert one.valid.sum() > 300
-        for name in one.__dataclass_fields__:
-            assert torch.equal(getattr(one, name), getattr(two, name)), (k, name)
-    assert mod._view_pool is not None

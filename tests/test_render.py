@@ -207,25 +207,6 @@ def test_window_equals_crop_of_full_render(renderer, figure):
         renderer.render(verts, faces, cams, window=(x0[:1], y0, w, h))
 
 
-def test_a_subset_of_views_at_its_slots_equals_those_views_of_the_whole_render(renderer, figure):
-    """``first_slot``: a call with the last camera only, drawn where the call with both puts it, gives that
-    view's pixels exactly (a thread that renders a share of the views gives the whole render's pixels)."""
-    _, verts, faces = figure
-    cams = cameras()
-    x0, y0, w, h = torch.tensor([37, 20]), torch.tensor([11, 30]), 90, 60
-    both = renderer.render(verts, faces, cams, outputs=("depth", "tri_id"), window=(x0, y0, w, h),
-                           cull_back_faces=True)
-    last = renderer.render(verts, faces, [cams[1]], outputs=("depth", "tri_id"), window=(x0[1:], y0[1:], w, h),
-                           cull_back_faces=True, first_slot=1)
-    assert (last["tri_id"] >= 0).any()
-    for k in ("depth", "tri_id"):
-        assert torch.equal(last[k][0], both[k][1]), k
-    with pytest.raises(InputError, match="first_slot"):
-        renderer.render(verts, faces, cams, outputs=("tri_id",), first_slot=-1)
-    with pytest.raises(InputError, match="first_slot"):
-        renderer.render(verts, faces, cams, outputs=("tri_id",), first_slot=renderer.max_views)
-
-
 def test_render_validation(renderer, figure):
     _, verts, faces = figure
     cams = cameras()

@@ -168,7 +168,7 @@ class Renderer:
                colors: torch.Tensor | None = None, background: torch.Tensor | None = None,
                normals: torch.Tensor | None = None, outputs: Sequence[str] = OUTPUTS,
                window: tuple[torch.Tensor, torch.Tensor, int, int] | None = None,
-               cull_back_faces: bool = False, first_slot: int = 0) -> dict[str, torch.Tensor]:
+               cull_back_faces: bool = False) -> dict[str, torch.Tensor]:
         """Render the mesh into every camera, or only into one window of each.
 
         Args:
@@ -182,10 +182,6 @@ class Renderer:
                 v ∈ [y0, y0 + h) of view c (one window size for all views, inside the image). The outputs are
                 then (C, h, w) crops, pixel for pixel equal to the same crops of the full render, at a fraction
                 of the rasterisation and read-back cost (the tracker's windows around the silhouettes).
-            first_slot: view c is drawn into row slot first_slot + c of the framebuffer (all in one pass; default
-                0). The rasteriser's snapping depends on that offset in the last bits, so a view gives the same
-                pixels in two calls only at the same slot: a call that renders cameras 2 and 3 of a set gives the
-                pixels of a call with all of them only with first_slot = 2.
             cull_back_faces: draw into each view only the triangles that face its camera, (X_c − v0)·n > 0 with
                 n = (v1 − v0) × (v2 − v0) (counter-clockwise = outward, as trimesh builds them). For a closed,
                 outward-oriented mesh seen from outside this changes no pixel and halves the triangles the
@@ -207,10 +203,6 @@ class Renderer:
                                                         f"renderer's {W}×{H}")
         vertices, faces = _check_mesh(vertices, faces)
         x0s, y0s, w, h = self._check_window(window, C)
-        s0 = int(first_slot)
-        if s0 < 0 or (s0 and s0 + C > self.max_views):
-            raise InputError(None, "first_slot", f"expected 0 ≤ first_slot and first_slot + {C} views ≤ "
-                                                 f"{self.max_views} (one framebuffer pass), got {first_slot}")
         if background is not None and window is not None:
             raise InputError(None, "background", "a background cannot be combined with a window")
         V = vertices.shape[0]
@@ -251,20 +243,20 @@ class Renderer:
         raw = {k: np.empty((C, h, w, spec[k][0]), dtype=np_dtype[spec[k][1]]) for k in kinds}
         for start in range(0, C, self.max_views):
             n = min(self.max_views, C - start)
-            fbo = self._framebuffer(kinds, min(s0 + C, self.max_views))
+            fbo = self._framebuffer(kinds, min(C, self.max_views))
             fbo.use()
-            fbo.scissor = None if window is None else (0, s0 * h, w, n * h)     # clear only what is read back
+            fbo.scissor = None if window is None else (0, 0, w, n * h)     # clear only what is read back
             fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
             if want_rgb and background is not None:
                 # The background goes straight into the colour attachment (alpha 0 = not the mesh).
                 bg = np.zeros((n, H, W, 4), dtype=np.uint8)
                 bg[..., :3] = background[start:start + n].numpy()
-                self._attachments["rgb"].write(bg, viewport=(0, s0 * H, W, n * H))
+                self._attachments["rgb"].write(bg, viewport=(0, 0, W, n * H))
             for i in range(n):
                 c = start + i
-                # view c's pixel (x0 + j, y0 + i') lands at framebuffer pixel (j, (s0 + i)·h + i'): shift the viewport
-                fbo.viewport = (-x0s[c], (s0 + i) * h - y0s[c], W, H)
-                fbo.scissor = (0, (s0 + i) * h, w, h)
+                # view c's pixel (x0 + j, y0 + i') lands at framebuffer pixel (j, i·h + i'): shift the viewport
+                fbo.viewport = (-x0s[c], i * h - y0s[c], W, H)
+                fbo.scissor = (0, i * h, w, h)
                 prog["mvp"].write(mvp[c].T.contiguous().numpy().tobytes())
                 if want_tri:
                     prog["id_offset"].value = draws[c][0]
@@ -278,8 +270,8 @@ class Renderer:
             fbo.scissor = None
             for a, k in enumerate(kinds):
                 comps, dtype = spec[k]
-                fbo.read_into(raw[k][start:start + n], viewport=(0, s0 * h, w, n * h), components=comps,
-                              attachment=a, dtype=dtype, alignment=1)
+                fbo.read_into(raw[k][start:start + n], viewport=(0, 0, w, n * h), components=comps, attachment=a,
+                              dtype=dtype, alignment=1)
         raw = {k: torch.from_numpy(v) for k, v in raw.items()}
         if pack:
             both = raw.pop("tridepth")
@@ -402,13 +394,13 @@ class Renderer:
                 self._buffers[key].write(data.contiguous().numpy().tobytes())
 
     def _framebuffer(self, kinds, views: int) -> moderngl.Framebuffer:
-        if views > self._fb_views:                       # more views than allocated: reallocate everything
+        if views != self._fb_views:                      # a new number of views: reallocate everything
             for obj in list(self._fbos.values()) + list(self._attachments.values()):
                 obj.release()
             self._fbos.clear()
             self._attachments.clear()
             self._fb_views = views
-        size = (self.width, self.height * self._fb_views)
+        size = (self.width, self.height * views)
         if kinds not in self._fbos:
             for name, comps, dtype in _ATTACHMENTS:
                 if name in kinds and name not in self._attachments:

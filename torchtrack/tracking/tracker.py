@@ -63,8 +63,7 @@ class TrackerConfig:
             the pose model's mean given the rest of the body; needs ``Tracker.pose_model``).
         workers: threads that solve the leg hypotheses side by side, each with its own GL context (1 = one after
             another in the calling thread). Used where every modality of the frame can be shared
-            (``_HypothesisWorkers.can_share``). With 2 or more, every other correspondence update also shares its
-            cameras with a second thread (``RegionModality.split_views``). The result does not depend on it.
+            (``_HypothesisWorkers.can_share``); the result does not depend on it.
     """
 
     correspondence_iters: int = 4
@@ -147,7 +146,6 @@ class Tracker:
         self.rig = rig
         self.cfg = cfg or TrackerConfig()
         self.region = RegionModality(rig, cameras, region, colour, renderer=renderer)
-        self.region.split_views = self.cfg.workers > 1       # each update's cameras shared with a second thread
         self.temporal = None
         if self.cfg.temporal_sigma_deg > 0:
             self.temporal = temporal_modality(rig.param_names, self.cfg.temporal_sigma_deg)
@@ -213,11 +211,7 @@ class Tracker:
         if self.cfg.workers > 1 and len(starts) > 1 and _HypothesisWorkers.can_share(self):
             if self._workers is None:
                 self._workers = _HypothesisWorkers(self, self.cfg.workers - 1)
-            split, self.region.split_views = self.region.split_views, False     # the threads are taken
-            try:
-                solved = self._workers.map(self, starts)
-            finally:
-                self.region.split_views = split
+            solved = self._workers.map(self, starts)
         else:
             solved = [self.solve_and_score(p) for p in starts]
         alts, scores = (torch.stack(x) for x in zip(*solved))                      # (N, B, P), (N, B)
@@ -373,7 +367,6 @@ class _HypothesisWorkers:
         shadow = getattr(self.local, "tracker", None)
         if shadow is None:
             shadow = self.local.tracker = Tracker(*self.args)
-            shadow.region.split_views = False                 # it runs in a worker thread already
         src, dst = tracker.region, shadow.region
         dst.images, dst.cells, dst._renders = src.images, src.cells, []
         dst.colour.hist = src.colour.hist

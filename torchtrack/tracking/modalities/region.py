@@ -50,8 +50,6 @@ it (thinner lines for forearms and hands).
 from __future__ import annotations
 
 import math
-import threading
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
@@ -284,9 +282,6 @@ class RegionModality(Modality):
         self.iteration = 0
         self.stats: dict = {}
         self._renders: list = []              # the last few (pose, margin, render) of this frame (``render``)
-        self.split_views = False              # share each correspondence update's cameras with a second thread
-        self._view_pool: Optional[ThreadPoolExecutor] = None
-        self._view_local = threading.local()  # that thread's own renderer (a GL context is current in one thread)
 
     # ------------------------------------------------------------------ per frame
     def set_images(self, images: torch.Tensor) -> None:
@@ -437,55 +432,29 @@ class RegionModality(Modality):
         return float(s), float(sig)
 
     # ------------------------------------------------------------------ correspondences
-    def _view_groups(self) -> list[list[int]]:
-        """The cameras of each thread's share of a correspondence update: all of them, or with ``split_views``
-        the first half here and the rest in the second thread."""
-        C = len(self.cams)
-        if not self.split_views or C < 2:
-            return [list(range(C))]
-        return [list(range(C // 2 + C % 2)), list(range(C // 2 + C % 2, C))]
-
-    def _view_lines(self, verts: torch.Tensor, views: list[int], x0: torch.Tensor, y0: torch.Tensor, w: int, h: int,
-                    renderer: Optional[Renderer]) -> tuple[torch.Tensor, ...]:
-        """Steps 1–5 of the module docstring for the cameras ``views`` of every problem: render their windows
-        (origins x0, y0 (B·C,) of one size w × h) with ``renderer`` (None: this thread's own, created on first
-        use), pick the contour lines and estimate their displacements. Touches nothing of ``self``.
-
-        Args: verts (B, V, 3) world vertices. Returns per line (M,): problem, camera, slot, link, pixel uv (M, 2),
-            normal (M, 2), valid, surface point X (M, 3) in the world and in its link's frame, μ and σ_d² (px).
-        """
+    def update_correspondences(self, pose: torch.Tensor) -> None:
+        """Render at ``pose`` (B, P), pick contour lines, estimate the contour displacements (module docstring,
+        steps 1–6) and store them as ``self.corr``."""
+        if self.images is None or self.colour.hist is None:
+            raise RuntimeError(f"{self.name}: set_images and update_colours before update_correspondences")
         cfg = self.cfg
-        B, Cs, C = verts.shape[0], len(views), len(self.cams)
-        L, K = len(self.body_links), cfg.lines_per_link
-        if renderer is None:
-            renderer = getattr(self._view_local, "renderer", None)
-            if renderer is None:
-                renderer = self._view_local.renderer = Renderer(self.W, self.H)
-        cams = self.cams if Cs == C else CameraSet([self.cams[c] for c in views])
-        view = torch.tensor(views)
-        x0, y0 = x0.reshape(B, C)[:, view].reshape(-1), y0.reshape(B, C)[:, view].reshape(-1)
-        tris, depths = [], []
-        for b in range(B):
-            win = (x0[b * Cs:(b + 1) * Cs], y0[b * Cs:(b + 1) * Cs], w, h)
-            out = renderer.render(verts[b], self.faces, cams, outputs=("depth", "tri_id"), window=win,
-                                  cull_back_faces=True,       # the rig mesh is closed and outward
-                                  first_slot=views[0])        # where the render of all cameras puts them
-            tris.append(out["tri_id"].long())
-            depths.append(out["depth"])
-        tri = tris[0] if B == 1 else torch.cat(tris)                               # (B·Cs, h, w)
-        depth = depths[0] if B == 1 else torch.cat(depths)
-        label = torch.take(self._face_link_bg, tri)                                 # (B·Cs, h, w), −1 = bg
+        B = pose.shape[0]
+        C = len(self.cams)
+        L, K, N = len(self.body_links), cfg.lines_per_link, self.n_slots
+        # 1. everything below runs on per-view windows around the silhouettes (rendered so)
+        tri, depth, y0, x0, verts = self.render(pose, cfg.normal_radius + 1)
+        h, w = tri.shape[1:]
+        label = torch.take(self._face_link_bg, tri)                                 # (BC, h, w), −1 = bg
         group_img = torch.take(self._face_group_bg, tri)
 
         # 2. contour pixels and their slots
         is_c, outside = contour_pixels(label, group_img, depth, self.n_groups, cfg.depth_margin, cfg.inner_contours)
-        flat = is_c.reshape(-1).nonzero().squeeze(1)                                # (M,) into (B·Cs, h, w)
+        flat = is_c.reshape(-1).nonzero().squeeze(1)                                # (M,) into (BC, h, w)
         pix = flat % (h * w)
-        bc = flat // (h * w)                                                        # b · Cs + index into views
+        bc = flat // (h * w)
         lab = torch.take(label, flat).long()
         v, u = pix // w + y0[bc], pix % w + x0[bc]                                  # full-image pixel
-        b_idx, c_idx = bc // Cs, view[bc % Cs]
-        group = (b_idx * C + c_idx) * L + lab                                       # (b, c, l) key
+        group = bc * L + lab                                                        # (b, c, l) key
         key = group * (1 << 31) + _hash(v * self.W + u)
         order = torch.argsort(key)
         flat, pix, bc, lab, group, u, v = (x[order] for x in (flat, pix, bc, lab, group, u, v))
@@ -494,7 +463,7 @@ class RegionModality(Modality):
         rank = torch.arange(flat.shape[0]) - starts[group]
         keep = rank < K
         flat, pix, bc, lab, rank, u, v = (x[keep] for x in (flat, pix, bc, lab, rank, u, v))
-        b_idx, c_idx = bc // Cs, view[bc % Cs]
+        b_idx, c_idx = bc // C, bc % C
         slot = (c_idx * L + lab) * K + rank                                         # (M',) slot within problem
         in_model = torch.take(group_img, flat).long()
         out_model = torch.take(outside, flat).long()
@@ -530,36 +499,10 @@ class RegionModality(Modality):
             ok[sel] &= sp.valid
 
         # 5. contour displacement along the normal line
-        s_base, _ = self._schedule()
+        s_base, sig_it = self._schedule()
         s_line = (s_base * self.link_mult[lab]).clamp_min(1.0)                      # (M',) px per segment
         mu, var = self._line_distribution(b_idx, c_idx, bc, lab, in_model, out_model, uvf, nrm, s_line,
                                           label, group_img, y0, x0)
-        return b_idx, c_idx, slot, lab, uvf, nrm, ok, X0, local, mu, var
-
-    def update_correspondences(self, pose: torch.Tensor) -> None:
-        """Render at ``pose`` (B, P), pick contour lines, estimate the contour displacements (module docstring,
-        steps 1–6) and store them as ``self.corr``. With ``split_views`` the cameras are shared between this
-        thread and a second one with its own renderer (``_view_lines`` is per view; the result is the same)."""
-        if self.images is None or self.colour.hist is None:
-            raise RuntimeError(f"{self.name}: set_images and update_colours before update_correspondences")
-        cfg = self.cfg
-        B = pose.shape[0]
-        N = self.n_slots
-        # 1. everything below runs on per-view windows around the silhouettes (rendered so)
-        verts = self.rig.mesh_vertices(pose.detach().float())                      # (B, V, 3)
-        self._ensure_cells(verts)
-        x0, y0, w, h = self._windows(verts, cfg.normal_radius + 1)
-        groups = self._view_groups()
-        if len(groups) == 1:
-            parts = [self._view_lines(verts, groups[0], x0, y0, w, h, self.renderer)]
-        else:
-            if self._view_pool is None:
-                self._view_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="torchtrack-views")
-            other = self._view_pool.submit(self._view_lines, verts, groups[1], x0, y0, w, h, None)
-            parts = [self._view_lines(verts, groups[0], x0, y0, w, h, self.renderer), other.result()]
-        b_idx, c_idx, slot, _, uvf, nrm, ok, X0, local, mu, var = (
-            torch.cat(x) if len(parts) > 1 else x[0] for x in zip(*parts))
-        s_base, sig_it = self._schedule()
 
         # 6. targets, Plücker lines, observed direction, pixel scale
         q = uvf + mu[:, None] * nrm                                                 # (M', 2)
@@ -609,9 +552,7 @@ class RegionModality(Modality):
         cfg = self.cfg
         M = uv.shape[0]
         n_seg = cfg.segments
-        # samples per segment: enough for the widest line of the iteration, whichever lines this call has (so
-        # that a line's samples do not depend on the other lines, views or problems)
-        P = int(math.ceil(max(self._schedule()[0] * float(self.link_mult.max()), 1.0)))
+        P = int(math.ceil(max(float(s_line.max()), 1.0))) if M else 1              # samples per segment
         H, W, C = self.H, self.W, len(self.cams)
         h, w = label.shape[1:]
         i = torch.arange(2 * n_seg, dtype=torch.float32)
