@@ -164,8 +164,7 @@ def test_rgb_background_and_output_subsets(renderer, figure):
     m = full["mask"]
     assert torch.equal(full["rgb"][~m], bg[~m])
     assert (full["rgb"][m][:, 1:] == 0).all() and full["rgb"][m][:, 0].float().mean() > 60
-    # depth with tri_id comes from one packed attachment, depth or tri_id alone from their own: the same values
-    for outputs in [("mask",), ("depth",), ("tri_id",), ("rgb",), ("mask", "depth"), ("depth", "tri_id")]:
+    for outputs in [("mask",), ("depth",), ("tri_id",), ("rgb",), ("mask", "depth")]:
         part = renderer.render(verts, faces, cams, colors=colors, background=bg, outputs=outputs)
         assert set(part) == set(outputs)
         for k in outputs:

@@ -66,17 +66,11 @@ layout(location = LOC_RGB) out vec4 f_rgb;
 #endif
 #ifdef WANT_TRI
 uniform int id_offset;     // index of the draw's first triangle in the uploaded triangle list
-#ifdef PACK_DEPTH
-layout(location = LOC_TRI) out ivec2 f_tri;    // (id, the bits of z_cam): one read-back for both
-#else
 layout(location = LOC_TRI) out int f_tri;
-#endif
 #endif
 #ifdef WANT_DEPTH
 in float v_z;
-#ifndef PACK_DEPTH
 layout(location = LOC_DEPTH) out float f_depth;
-#endif
 #endif
 void main() {
 #ifdef WANT_RGB
@@ -86,22 +80,16 @@ void main() {
     f_rgb = vec4(clamp(v_color * shade, 0.0, 1.0), 1.0);
 #endif
 #ifdef WANT_TRI
-    int id = gl_PrimitiveID + id_offset + 1;   // 0 = background (the clear value), read back as id - 1
-#ifdef PACK_DEPTH
-    f_tri = ivec2(id, floatBitsToInt(v_z));
-#else
-    f_tri = id;
+    f_tri = gl_PrimitiveID + id_offset + 1;    // 0 = background (the clear value), read back as id - 1
 #endif
-#endif
-#if defined(WANT_DEPTH) && !defined(PACK_DEPTH)
+#ifdef WANT_DEPTH
     f_depth = v_z;
 #endif
 }
 """
 
-# Attachments in framebuffer order: (name, components, dtype). "tridepth" holds the triangle id and the bits of
-# the depth where both are wanted, so that one read-back brings both.
-_ATTACHMENTS = (("rgb", 4, "f1"), ("tri", 1, "i4"), ("depth", 1, "f4"), ("tridepth", 2, "i4"))
+# Attachments in framebuffer order: (name, components, dtype).
+_ATTACHMENTS = (("rgb", 4, "f1"), ("tri", 1, "i4"), ("depth", 1, "f4"))
 
 
 def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
@@ -219,9 +207,7 @@ class Renderer:
                     raise InputError(None, "background", f"expected a uint8 tensor of shape {(C, H, W, 3)}, got "
                                                          f"{getattr(background, 'dtype', type(background))} "
                                                          f"{tuple(getattr(background, 'shape', ()))}")
-        pack = want_tri and want_depth
-        kinds = tuple(k for k, flag in (("rgb", want_rgb), ("tri", want_tri and not pack),
-                                        ("depth", want_depth and not pack), ("tridepth", pack)) if flag)
+        kinds = tuple(k for k, flag in (("rgb", want_rgb), ("tri", want_tri), ("depth", want_depth)) if flag)
 
         draws = [(0, faces.shape[0])] * C                    # (first triangle, count) per view
         face_ids = None                                      # uploaded triangle -> mesh triangle (culled)
@@ -273,9 +259,6 @@ class Renderer:
                 fbo.read_into(raw[k][start:start + n], viewport=(0, 0, w, n * h), components=comps, attachment=a,
                               dtype=dtype, alignment=1)
         raw = {k: torch.from_numpy(v) for k, v in raw.items()}
-        if pack:
-            both = raw.pop("tridepth")
-            raw["tri"], raw["depth"] = both[..., :1], both[..., 1:].contiguous().view(torch.float32)
 
         if want_tri:
             if face_ids is None:
@@ -352,9 +335,6 @@ class Renderer:
     def _program(self, kinds: tuple[str, ...]) -> moderngl.Program:
         if kinds not in self._programs:
             defines = "".join(f"#define WANT_{k.upper()}\n#define LOC_{k.upper()} {i}\n" for i, k in enumerate(kinds))
-            if "tridepth" in kinds:
-                defines += ("#define WANT_TRI\n#define WANT_DEPTH\n#define PACK_DEPTH\n"
-                            f"#define LOC_TRI {kinds.index('tridepth')}\n")
             vs = _VERTEX_SHADER.replace("#version 330\n", "#version 330\n" + defines, 1)
             fs = _FRAGMENT_SHADER.replace("#version 330\n", "#version 330\n" + defines, 1)
             prog = self.ctx.program(vertex_shader=vs, fragment_shader=fs)
