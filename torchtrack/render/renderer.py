@@ -212,13 +212,13 @@ class Renderer:
         draws = [(0, faces.shape[0])] * C                    # (first triangle, count) per view
         face_ids = None                                      # uploaded triangle -> mesh triangle (culled)
         if cull_back_faces:
-            v0, v1, v2 = vertices[faces].unbind(1)
+            v0, v1, v2 = vertices.index_select(0, faces.reshape(-1)).reshape(-1, 3, 3).unbind(1)
             n = torch.linalg.cross(v1 - v0, v2 - v0, dim=-1)                            # (F, 3)
             front = (n @ cams.centers.to(n.dtype).T - (n * v0).sum(-1, keepdim=True)).T > 0   # (C, F)
             counts = front.sum(1).tolist()
             draws = [(sum(counts[:c]), counts[c]) for c in range(C)]
             face_ids = front.nonzero()[:, 1]                 # view-major, as the draws take them
-            faces = faces[face_ids]
+            faces = faces.index_select(0, face_ids)
         self._upload(vertices, faces, normals if want_rgb else None, colors if want_rgb else None)
         prog = self._program(kinds)
         vao = self._vao(kinds, prog)

@@ -301,12 +301,12 @@ class RegionModality(Modality):
         The projected vertices bound the rendered silhouette, so nothing rendered falls outside its window."""
         H, W = self.H, self.W
         uv, z = self.cams.project_points(verts.float())                            # (B, V, C, 2), (B, V, C)
-        u, v = uv[..., 0].transpose(1, 2), uv[..., 1].transpose(1, 2)               # (B, C, V)
+        lo, hi = uv.amin(1), uv.amax(1)                                             # (B, C, 2) over the vertices
         behind = (z <= 1e-3).any(1)                                                 # (B, C): whole image
-        x_lo = torch.where(behind, 0, u.amin(-1).floor().long() - margin).clamp(0, W - 1).reshape(-1)
-        x_hi = torch.where(behind, W - 1, u.amax(-1).ceil().long() + margin).clamp(0, W - 1).reshape(-1)
-        y_lo = torch.where(behind, 0, v.amin(-1).floor().long() - margin).clamp(0, H - 1).reshape(-1)
-        y_hi = torch.where(behind, H - 1, v.amax(-1).ceil().long() + margin).clamp(0, H - 1).reshape(-1)
+        x_lo = torch.where(behind, 0, lo[..., 0].floor().long() - margin).clamp(0, W - 1).reshape(-1)
+        x_hi = torch.where(behind, W - 1, hi[..., 0].ceil().long() + margin).clamp(0, W - 1).reshape(-1)
+        y_lo = torch.where(behind, 0, lo[..., 1].floor().long() - margin).clamp(0, H - 1).reshape(-1)
+        y_hi = torch.where(behind, H - 1, hi[..., 1].ceil().long() + margin).clamp(0, H - 1).reshape(-1)
         w = int((x_hi - x_lo).clamp_min(0).max()) + 1
         h = int((y_hi - y_lo).clamp_min(0).max()) + 1
         return x_lo.clamp(max=W - w), y_lo.clamp(max=H - h), w, h
