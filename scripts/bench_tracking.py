@@ -134,10 +134,10 @@ def paired_worker(spec: dict) -> None:
         a, b = (int(x) for x in req.split())
         ms = []
         for t in range(a, b):
-            _, info = tracker.step(batch(t))
+            pose, info = tracker.step(batch(t))
             ms.append(info.ms)
-        print(json.dumps({"ms": ms, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}),
-              flush=True)
+        print(json.dumps({"ms": ms, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                          "pose": pose.tolist()}), flush=True)
 
 
 def run_worker(spec: dict) -> dict:
@@ -201,7 +201,8 @@ def paired(trees: dict, spec: dict, chunk: int) -> dict:
     """Both trees track the same frames in two live worker processes that take turns, ``chunk`` frames each
     (the first of each pair alternating), so that the machine's drift, which is slow against a chunk, falls on
     both alike. Frames 1 and 2 are warm-up. Returns per tree the summary of its timed frames, and the ratio
-    baseline / current of the chunks' total ms: its median over the chunks, its quartiles, and over all."""
+    baseline / current of the chunks' total ms: its median over the chunks, its quartiles, and over all; and the
+    largest difference between the two trees' poses at the last frame (0 where they compute the same)."""
     procs = {}
     for name, tree in trees.items():
         env = dict(os.environ, PYTHONPATH=str(tree))
@@ -234,11 +235,14 @@ def paired(trees: dict, spec: dict, chunk: int) -> dict:
                 ms[name] += got[name]["ms"]
             chunks.append({name: sum(g["ms"]) for name, g in got.items()})
             rss = {name: g["peak_rss_mb"] for name, g in got.items()}
+            last = {name: g["pose"] for name, g in got.items()}
     finally:
         for proc in procs.values():
             proc.stdin.close()
             proc.wait()
-    out = {"chunk_frames": chunk, "chunks": chunks}
+    poses = list(last.values())
+    out = {"chunk_frames": chunk, "chunks": chunks,
+           "last_pose_max_abs_diff": max(abs(x - y) for rx, ry in zip(poses[0], poses[-1]) for x, y in zip(rx, ry))}
     for name in procs:
         out[name] = summary({"B": spec["B"], "frames_timed": len(ms[name]), "ms": ms[name], "peak_rss_mb": rss[name]})
     if "baseline" in procs:
@@ -353,6 +357,7 @@ def main() -> int:
                     r = pr[name]
                     print(f"paired {name}: {r['mean_ms_per_frame']:.0f} ms/frame mean, {r['median_ms_per_frame']:.0f} "
                           f"median, {r['p95_ms_per_frame']:.0f} p95, peak RSS {r['peak_rss_mb']:.0f} MB", flush=True)
+                print(f"paired: the last frame's poses differ by at most {pr['last_pose_max_abs_diff']:.3g}", flush=True)
                 print(f"paired speed-up (baseline / this, per chunk of {args.paired} frames): median "
                       f"{sp['median_chunk']:.2f}x, quartiles {sp['quartiles'][0]:.2f}-{sp['quartiles'][1]:.2f}x, "
                       f"all frames {sp['total']:.2f}x", flush=True)

@@ -539,3 +539,17 @@ def test_pose_prior_joins_only_prior_free_frames_and_waits_for_the_gate(tiny, mo
                 assert on == list(range(REFERENCE_FRAMES + 1 + frames, T))
     finally:
         ds.close()
+
+
+def test_bench_tracking_paired_workers_take_turns_on_the_same_frames():
+    """scripts/bench_tracking.py --paired: two live worker processes (here both of this checkout) track the
+    same frames of the rendered rig scene in turns of ``chunk`` frames; every chunk is timed in both, and they
+    end at the same pose."""
+    bench = _script("bench_tracking")
+    spec = {"kind": "scene", "views": 2, "scale": 0.25, "frames": 9, "B": 1, "threads": 1}
+    out = bench.paired({"current": bench.ROOT, "baseline": bench.ROOT}, spec, chunk=3)
+    assert len(out["chunks"]) == 2 and all(set(c) == {"current", "baseline"} for c in out["chunks"])
+    for name in ("current", "baseline"):
+        assert out[name]["frames_timed"] == 6 and out[name]["mean_ms_per_frame"] > 0
+    assert out["last_pose_max_abs_diff"] == 0.0
+    assert out["speedup"]["total"] > 0
