@@ -308,8 +308,8 @@ def main() -> int:
     ap.add_argument("--scaling-frames", type=int, default=23)
     ap.add_argument("--profile-frames", type=int, default=40, help="cProfile this many frames (0 = no profile)")
     ap.add_argument("--paired", type=int, default=0, metavar="CHUNK",
-                    help="also time both trees side by side on frames 0..frames-1, taking turns every CHUNK frames "
-                         "(needs --baseline; 0 = no)")
+                    help="also time both trees side by side on frames 0..frames-1 (and the recording's), taking "
+                         "turns every CHUNK frames (needs --baseline; 0 = no)")
     ap.add_argument("--_worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--_paired_worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -375,8 +375,16 @@ def main() -> int:
                                                       "frames": args.batch_frames, "B": args.batch,
                                                       "threads": args.threads})
         if args.recording:
-            each_tree("recording", "recording", {"kind": "recording", "path": str(Path(args.recording).resolve()),
-                                                 "frames": args.recording_frames, "B": 1, "threads": args.threads})
+            rspec = {"kind": "recording", "path": str(Path(args.recording).resolve()),
+                     "frames": args.recording_frames, "B": 1, "threads": args.threads}
+            if args.paired:
+                report["runs"]["recording_paired"] = pr = dict(paired(trees, rspec, args.paired), spec=rspec)
+                sp = pr["speedup"]
+                print(f"recording paired: {pr['current']['mean_ms_per_frame']:.0f} against "
+                      f"{pr['baseline']['mean_ms_per_frame']:.0f} ms/frame, speed-up per chunk median "
+                      f"{sp['median_chunk']:.2f}x, all frames {sp['total']:.2f}x", flush=True)
+            else:
+                each_tree("recording", "recording", rspec)
         if args.scaling:
             rows = []
             for views, scale in ((1, 1.0), (2, 1.0), (4, 1.0), (8, 1.0), (4, 0.5), (4, 2.0)):
