@@ -168,8 +168,11 @@ class Renderer:
             outputs: any of "rgb", "mask", "depth", "tri_id"; only these are computed.
             window: optional (x0 (C,), y0 (C,), w, h): render and read back only pixels u ∈ [x0, x0 + w),
                 v ∈ [y0, y0 + h) of view c (one window size for all views, inside the image). The outputs are
-                then (C, h, w) crops, pixel for pixel equal to the same crops of the full render, at a fraction
-                of the rasterisation and read-back cost (the tracker's windows around the silhouettes).
+                then (C, h, w) crops of the full render, at a fraction of the rasterisation and read-back cost
+                (the tracker's windows around the silhouettes). Equal to the full render's crops but for a few
+                pixels on triangle edges: the rasteriser's sub-pixel snapping depends on the viewport offset (7
+                of 606 264 window pixels differed on four S4-synth views). The same window and view order give
+                the same pixels every time.
             cull_back_faces: draw into each view only the triangles that face its camera, (X_c − v0)·n > 0 with
                 n = (v1 − v0) × (v2 − v0) (counter-clockwise = outward, as trimesh builds them). For a closed,
                 outward-oriented mesh seen from outside this changes no pixel and halves the triangles the
