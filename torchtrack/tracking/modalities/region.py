@@ -415,8 +415,8 @@ class RegionModality(Modality):
         tri_c, _, y0, x0, _ = self.render(pose, self._split_margin)
         B, C, H, W = self.cells.shape
         h, w = tri_c.shape[1:]
-        flat = self.cells.reshape(B * C, H, W)
-        cells = torch.stack([flat[i, y:y + h, x:x + w] for i, (y, x) in enumerate(zip(y0.tolist(), x0.tolist()))])
+        per_view = self.cells.reshape(B * C, H, W)
+        cells = torch.stack([per_view[i, y:y + h, x:x + w] for i, (y, x) in enumerate(zip(y0.tolist(), x0.tolist()))])
         groups = torch.take(self._face_group_bg, tri_c).long()                      # −1 on background
         links = torch.take(self._face_link_bg, tri_c).long()
         self.colour.update(cells.reshape(B, C, h, w), groups.reshape(B, C, h, w), reset=reset,
