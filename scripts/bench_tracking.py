@@ -203,6 +203,8 @@ def paired(trees: dict, spec: dict, chunk: int) -> dict:
     both alike. Frames 1 and 2 are warm-up. Returns per tree the summary of its timed frames, and the ratio
     baseline / current of the chunks' total ms: its median over the chunks, its quartiles, and over all; and the
     largest difference between the two trees' poses at the last frame (0 where they compute the same)."""
+    if spec["frames"] <= 3:
+        raise ValueError(f"paired: frames 3.. are timed, so frames must exceed 3 (got {spec['frames']})")
     procs = {}
     for name, tree in trees.items():
         env = dict(os.environ, PYTHONPATH=str(tree))
@@ -234,23 +236,34 @@ def paired(trees: dict, spec: dict, chunk: int) -> dict:
                 got[name] = ask(name, f"{a} {b}")
                 ms[name] += got[name]["ms"]
             chunks.append({name: sum(g["ms"]) for name, g in got.items()})
-            rss = {name: g["peak_rss_mb"] for name, g in got.items()}
-            last = {name: g["pose"] for name, g in got.items()}
     finally:
         for proc in procs.values():
             proc.stdin.close()
             proc.wait()
-    poses = list(last.values())
+    first, last = (got[name]["pose"] for name in (order[0], order[-1]))          # the last chunk's answers
     out = {"chunk_frames": chunk, "chunks": chunks,
-           "last_pose_max_abs_diff": max(abs(x - y) for rx, ry in zip(poses[0], poses[-1]) for x, y in zip(rx, ry))}
+           "last_pose_max_abs_diff": max(abs(x - y) for rx, ry in zip(first, last) for x, y in zip(rx, ry))}
     for name in procs:
-        out[name] = summary({"B": spec["B"], "frames_timed": len(ms[name]), "ms": ms[name], "peak_rss_mb": rss[name]})
+        out[name] = summary({"B": spec["B"], "frames_timed": len(ms[name]), "ms": ms[name],
+                             "peak_rss_mb": got[name]["peak_rss_mb"]})
     if "baseline" in procs:
         r = sorted(c["baseline"] / c["current"] for c in chunks)
         q = lambda f: r[min(len(r) - 1, int(f * len(r)))]
         out["speedup"] = {"median_chunk": statistics.median(r), "quartiles": [q(0.25), q(0.75)],
                           "total": sum(c["baseline"] for c in chunks) / sum(c["current"] for c in chunks)}
     return out
+
+
+def paired_lines(label: str, pr: dict) -> str:
+    """The console summary of a ``paired`` result."""
+    sp = pr["speedup"]
+    rows = [f"{label} {name}: {pr[name]['mean_ms_per_frame']:.0f} ms/frame mean, {pr[name]['median_ms_per_frame']:.0f} "
+            f"median, {pr[name]['p95_ms_per_frame']:.0f} p95, peak RSS {pr[name]['peak_rss_mb']:.0f} MB"
+            for name in ("current", "baseline")]
+    rows.append(f"{label}: the last frame's poses differ by at most {pr['last_pose_max_abs_diff']:.3g}; speed-up "
+                f"(baseline / this, per chunk of {pr['chunk_frames']} frames): median {sp['median_chunk']:.2f}x, "
+                f"quartiles {sp['quartiles'][0]:.2f}-{sp['quartiles'][1]:.2f}x, all frames {sp['total']:.2f}x")
+    return "\n".join(rows)
 
 
 def reference_ms(repeats: int = 5) -> float:
@@ -352,15 +365,7 @@ def main() -> int:
                       f"(rounds: {', '.join(f'{x:.2f}' for x in ratios)})", flush=True)
             if args.paired:
                 report["runs"]["s4_b1_paired"] = pr = dict(paired(trees, spec, args.paired), spec=spec)
-                sp = pr["speedup"]
-                for name in trees:
-                    r = pr[name]
-                    print(f"paired {name}: {r['mean_ms_per_frame']:.0f} ms/frame mean, {r['median_ms_per_frame']:.0f} "
-                          f"median, {r['p95_ms_per_frame']:.0f} p95, peak RSS {r['peak_rss_mb']:.0f} MB", flush=True)
-                print(f"paired: the last frame's poses differ by at most {pr['last_pose_max_abs_diff']:.3g}", flush=True)
-                print(f"paired speed-up (baseline / this, per chunk of {args.paired} frames): median "
-                      f"{sp['median_chunk']:.2f}x, quartiles {sp['quartiles'][0]:.2f}-{sp['quartiles'][1]:.2f}x, "
-                      f"all frames {sp['total']:.2f}x", flush=True)
+                print(paired_lines("paired", pr), flush=True)
             if args.profile_frames:
                 pspec = dict(spec, frames=args.profile_frames + 3, profile=True)
                 report["profile"] = {name: run(tree, pspec) for name, tree in trees.items()}
@@ -379,10 +384,7 @@ def main() -> int:
                      "frames": args.recording_frames, "B": 1, "threads": args.threads}
             if args.paired:
                 report["runs"]["recording_paired"] = pr = dict(paired(trees, rspec, args.paired), spec=rspec)
-                sp = pr["speedup"]
-                print(f"recording paired: {pr['current']['mean_ms_per_frame']:.0f} against "
-                      f"{pr['baseline']['mean_ms_per_frame']:.0f} ms/frame, speed-up per chunk median "
-                      f"{sp['median_chunk']:.2f}x, all frames {sp['total']:.2f}x", flush=True)
+                print(paired_lines("recording paired", pr), flush=True)
             else:
                 each_tree("recording", "recording", rspec)
         if args.scaling:

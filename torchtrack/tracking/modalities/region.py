@@ -210,6 +210,11 @@ def contour_pixels(label: torch.Tensor, group: torch.Tensor, depth: torch.Tensor
     return is_contour, outside
 
 
+def _crops(x: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor, w: int, h: int) -> torch.Tensor:
+    """The windows of size h × w at origins (x0, y0) (N,) of images x (N, H, W, ...): (N, h, w, ...)."""
+    return torch.stack([x[i, y:y + h, u:u + w] for i, (y, u) in enumerate(zip(y0.tolist(), x0.tolist()))])
+
+
 def _hash(x: torch.Tensor) -> torch.Tensor:
     """Deterministic pseudo-random 31-bit integers from int64 keys (an integer hash; batch-independent)."""
     x = (x * 2654435761 + 0x9E3779B9) % 2147483647
@@ -320,8 +325,7 @@ class RegionModality(Modality):
             return
         B, C, H, W = self.images.shape[:4]
         x0, y0, w, h = self._windows(verts, int(self.cfg.roi_margin))
-        imgs = self.images.reshape(B * C, H, W, 3)
-        crop = torch.stack([imgs[i, y:y + h, x:x + w] for i, (y, x) in enumerate(zip(y0.tolist(), x0.tolist()))])
+        crop = _crops(self.images.reshape(B * C, H, W, 3), x0, y0, w, h)
         # the narrowest signed type that holds every cell: the lines gather from this frame-sized table
         small = torch.int16 if self.colour.n_cells < (1 << 15) else torch.int32
         q = quantise_images(crop, self.colour.cfg, small)                            # (BC, h, w)
@@ -415,8 +419,7 @@ class RegionModality(Modality):
         tri_c, _, y0, x0, _ = self.render(pose, self._split_margin)
         B, C, H, W = self.cells.shape
         h, w = tri_c.shape[1:]
-        per_view = self.cells.reshape(B * C, H, W)
-        cells = torch.stack([per_view[i, y:y + h, x:x + w] for i, (y, x) in enumerate(zip(y0.tolist(), x0.tolist()))])
+        cells = _crops(self.cells.reshape(B * C, H, W), x0, y0, w, h)
         groups = torch.take(self._face_group_bg, tri_c).long()                      # −1 on background
         links = torch.take(self._face_link_bg, tri_c).long()
         self.colour.update(cells.reshape(B, C, h, w), groups.reshape(B, C, h, w), reset=reset,
