@@ -125,16 +125,46 @@ def make_tracker(spec: dict):
     return tracker, cams, batch
 
 
+class Stepper:
+    """``tracker.step`` frame after frame as ``pipeline.track_pass`` runs it: the frames are read in a thread
+    while the one before is tracked (``pipeline.read_ahead``), and each step is given the next frame's images
+    where the tracker takes them (``next_images``: the next frame's quantisation overlaps this frame's tail;
+    older checkouts have no such argument). The reading is outside each step's timing, as there."""
+
+    def __init__(self, tracker, batch, n_frames: int):
+        import inspect
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.tracker, self.batch, self.n = tracker, batch, int(n_frames)
+        self.ahead = "next_images" in inspect.signature(tracker.step).parameters
+        self.pool = ThreadPoolExecutor(1)
+        self.reads: dict = {}
+
+    def _read(self, t: int):
+        if t not in self.reads and t < self.n:
+            self.reads[t] = self.pool.submit(self.batch, t)
+        return self.reads.get(t)
+
+    def __call__(self, t: int):
+        images = self._read(t).result()
+        nxt = self._read(t + 1) if self.ahead else None
+        nxt = None if nxt is None else nxt.result()
+        self._read(t + 2 if self.ahead else t + 1)                 # read while this frame is tracked
+        self.reads.pop(t)
+        return self.tracker.step(images) if nxt is None else self.tracker.step(images, next_images=nxt)
+
+
 def paired_worker(spec: dict) -> None:
     """Track on request: each line "a b" on stdin tracks frames a..b−1 (in order, from where the last request
     ended) and answers one JSON line with their ms; the driver alternates two such workers (``paired``)."""
     tracker, cams, batch = make_tracker(spec)
+    step = Stepper(tracker, batch, spec["frames"])
     print(json.dumps({"ready": True}), flush=True)
     for req in sys.stdin:
         a, b = (int(x) for x in req.split())
         ms = []
         for t in range(a, b):
-            pose, info = tracker.step(batch(t))
+            pose, info = step(t)
             ms.append(info.ms)
         print(json.dumps({"ms": ms, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                           "pose": pose.tolist()}), flush=True)
@@ -148,11 +178,11 @@ def run_worker(spec: dict) -> dict:
         import cProfile
         prof = cProfile.Profile()
     ms, iters, stages = [], [], []
+    step = Stepper(tracker, batch, spec["frames"])
     for t in range(1, spec["frames"]):
-        images = batch(t)
         if prof is not None and t == 3:
             prof.enable()
-        _, info = tracker.step(images)
+        _, info = step(t)
         if t > 2:
             ms.append(info.ms)
             iters.append(float(info.lm_iterations.float().mean()))

@@ -246,3 +246,20 @@ def test_back_face_culling_keeps_every_visible_triangle(figure, renderer):
     inward = renderer.render(verts, faces[:, [0, 2, 1]], cams, outputs=("tri_id",), cull_back_faces=True)
     seen = inward["tri_id"][fg]
     assert (seen < 0).float().mean() < 0.5 and (seen != full["tri_id"][fg]).float().mean() > 0.9
+
+
+def test_renderers_of_one_thread_each_draw_into_their_own_context(renderer, figure):
+    """A renderer created after another one, and another released, in the same thread: each still renders its
+    own image (its context is made current for its GL calls)."""
+    _, verts, faces = figure
+    cams = cameras()
+    before = renderer.render(verts, faces, cams, outputs=("depth", "tri_id"))
+    other = Renderer(W, H)
+    moved = verts + torch.tensor([0.3, 0.0, 0.0])
+    other_first = other.render(moved, faces, cams, outputs=("tri_id",))["tri_id"]
+    after = renderer.render(verts, faces, cams, outputs=("depth", "tri_id"))
+    assert torch.equal(after["tri_id"], before["tri_id"]) and torch.equal(after["depth"], before["depth"])
+    assert torch.equal(other.render(moved, faces, cams, outputs=("tri_id",))["tri_id"], other_first)
+    assert not torch.equal(other_first, before["tri_id"])
+    other.release()
+    assert torch.equal(renderer.render(verts, faces, cams, outputs=("tri_id",))["tri_id"], before["tri_id"])

@@ -4,6 +4,7 @@ command's outputs (atomic, with an error naming an unreadable frame). Small imag
 import json
 import math
 import os
+import threading
 
 import numpy as np
 import pytest
@@ -121,6 +122,47 @@ def test_step_tracks_a_moving_subject_with_constant_velocity(scene):
         assert info.lines[0] > 500 and info.ms > 0
     pred = tracker.predict()[0]
     assert abs(float(pred[0] - est[0, 0]) - tc.velocity * 0.03) < 0.01, "prediction continues the velocity"
+
+
+def test_next_images_prepared_in_a_thread_change_nothing(scene):
+    """``step(next_images=...)``: the next frame's colour cells, quantised in the tail thread at the next
+    prediction, are those the next step would make itself, so poses and agreements are the same as without;
+    cells prepared for other images than the step gets are not used."""
+    rig, cams, renderer, bg, pose, _ = scene
+    names = list(rig.param_names)
+    frames = []
+    for t in range(5):
+        p = pose.clone()
+        p[0] += 0.03 * t
+        p[names.index("right_knee")] -= 0.05 * t
+        frames.append(render_subject(rig, cams, p, bg, renderer)[None])
+    runs = {}
+    for mode in ("plain", "ahead", "wrong"):
+        tc, rc, cc = small_configs(2)
+        tc.leg_hypothesis_every, tc.leg_hypotheses = 2, ("mirror_left",)
+        tracker = Tracker(rig, cams, tc, rc, cc, renderer=renderer)
+        threads, quantise = [], tracker.region._cells
+        tracker.region._cells = lambda *a: threads.append(threading.current_thread().name) or quantise(*a)
+        nxt = (lambda t: None) if mode == "plain" else \
+            (lambda t: frames[t + 1] if mode == "ahead" else frames[t + 1].clone())
+        tracker.start(pose[None], frames[0], next_images=nxt(0))
+        out = []
+        for t in range(1, 4):
+            if mode == "ahead":
+                assert tracker._ahead is not None and tracker._ahead[0] is frames[t]
+            est, info = tracker.step(frames[t], next_images=nxt(t))
+            out.append((est, info.agreement, info.pixels, tracker.region.cells.clone()))
+        tracker.close()
+        runs[mode] = out
+        tail = [n.startswith("torchtrack-tail") for n in threads]
+        assert tail == ([False] + [True] * 4 if mode == "ahead" else [False] * 4 if mode == "plain"
+                        else [False] + [True, False] * 3 + [True]), (mode, threads)
+    for mode in ("ahead", "wrong"):
+        for a, b in zip(runs["plain"], runs[mode]):
+            for x, y in zip(a, b):
+                assert torch.equal(x, y), mode
+    with pytest.raises(ValueError, match="cells"):
+        tracker.region.set_images(frames[0], torch.zeros(1, 1, 2, 2, dtype=torch.int16))
 
 
 # ---------------------------------------------------------------------------------------------- command

@@ -147,6 +147,19 @@ def read_ahead(dataset, n: int):
             yield images
 
 
+def with_next(items):
+    """(item, the next item) for every item of an iterable; the last one's next is None."""
+    it = iter(items)
+    cur = next(it, _END)
+    while cur is not _END:
+        nxt = next(it, _END)
+        yield cur, (None if nxt is _END else nxt)
+        cur = nxt
+
+
+_END = object()
+
+
 def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[dict] = None,
                gt_markers: Optional[torch.Tensor] = None, board=None, progress: bool = True,
                desc: str = "track", earlier: Optional[torch.Tensor] = None,
@@ -200,10 +213,9 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
     # the next frame is read while this one is tracked, unless the overlay drawer reads the data set too
     frames = read_ahead(dataset, T) if drawer is None else (dataset.frames(t) for t in range(T))
     try:
-        for t, images in enumerate(frames):
-            images = images[None]                                      # (1, C, H, W, 3)
+        for t, (images, next_images) in enumerate(with_next(f[None] for f in frames)):   # (1, C, H, W, 3)
             if t == 0:
-                pose = tracker.start(dataset.init_pose[None], images)
+                pose = tracker.start(dataset.init_pose[None], images, next_images=next_images)
                 info = None
                 agree.append(tracker.agreement0[0].numpy())
                 pixels.append(tracker.pixels0[0].numpy())
@@ -218,7 +230,7 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                 if earlier is not None and (earlier_at_priors or earlier_margin is not None or not mods):
                     cand = earlier[t][None] if earlier.dim() == 2 else earlier[:, t, None]
                 pose, info = tracker.step(images, candidates=cand, margin=earlier_margin,
-                                          dominance=earlier_at_priors or not mods)
+                                          dominance=earlier_at_priors or not mods, next_images=next_images)
                 if earlier is not None:
                     result.taken.append(info.timing.get("candidate_taken", 0.0))
                 result.ms.append(info.ms)
@@ -244,6 +256,7 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
     finally:
         bar.close()
         frames.close()
+        tracker.close()
         if drawer is not None:
             drawer.close()
     result.pose = torch.stack(poses)

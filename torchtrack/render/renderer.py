@@ -222,45 +222,48 @@ class Renderer:
             draws = [(sum(counts[:c]), counts[c]) for c in range(C)]
             face_ids = front.nonzero()[:, 1]                 # view-major, as the draws take them
             faces = faces.index_select(0, face_ids)
-        self._upload(vertices, faces, normals if want_rgb else None, colors if want_rgb else None)
-        prog = self._program(kinds)
-        vao = self._vao(kinds, prog)
-        mvp, z_row = self._view_matrices(cams)
+        # this renderer's context made current for the GL calls (another renderer created in this thread since
+        # would otherwise take them)
+        with self.ctx:
+            self._upload(vertices, faces, normals if want_rgb else None, colors if want_rgb else None)
+            prog = self._program(kinds)
+            vao = self._vao(kinds, prog)
+            mvp, z_row = self._view_matrices(cams)
 
-        np_dtype = {"f1": np.uint8, "i4": np.int32, "f4": np.float32}
-        spec = {name: (comps, dtype) for name, comps, dtype in _ATTACHMENTS}
-        raw = {k: np.empty((C, h, w, spec[k][0]), dtype=np_dtype[spec[k][1]]) for k in kinds}
-        for start in range(0, C, self.max_views):
-            n = min(self.max_views, C - start)
-            fbo = self._framebuffer(kinds, min(C, self.max_views))
-            fbo.use()
-            fbo.scissor = None if window is None else (0, 0, w, n * h)     # clear only what is read back
-            fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-            if want_rgb and background is not None:
-                # The background goes straight into the colour attachment (alpha 0 = not the mesh).
-                bg = np.zeros((n, H, W, 4), dtype=np.uint8)
-                bg[..., :3] = background[start:start + n].numpy()
-                self._attachments["rgb"].write(bg, viewport=(0, 0, W, n * H))
-            for i in range(n):
-                c = start + i
-                # view c's pixel (x0 + j, y0 + i') lands at framebuffer pixel (j, i·h + i'): shift the viewport
-                fbo.viewport = (-x0s[c], i * h - y0s[c], W, H)
-                fbo.scissor = (0, i * h, w, h)
-                prog["mvp"].write(mvp[c].T.contiguous().numpy().tobytes())
-                if want_tri:
-                    prog["id_offset"].value = draws[c][0]
-                if want_depth:
-                    prog["z_row"].value = tuple(z_row[c].tolist())
-                if want_rgb:
-                    prog["cam_center"].value = tuple(cams.centers[c].tolist())
-                first, count = draws[c]
-                if count:
-                    vao.render(moderngl.TRIANGLES, vertices=count * 3, first=first * 3)
-            fbo.scissor = None
-            for a, k in enumerate(kinds):
-                comps, dtype = spec[k]
-                fbo.read_into(raw[k][start:start + n], viewport=(0, 0, w, n * h), components=comps, attachment=a,
-                              dtype=dtype, alignment=1)
+            np_dtype = {"f1": np.uint8, "i4": np.int32, "f4": np.float32}
+            spec = {name: (comps, dtype) for name, comps, dtype in _ATTACHMENTS}
+            raw = {k: np.empty((C, h, w, spec[k][0]), dtype=np_dtype[spec[k][1]]) for k in kinds}
+            for start in range(0, C, self.max_views):
+                n = min(self.max_views, C - start)
+                fbo = self._framebuffer(kinds, min(C, self.max_views))
+                fbo.use()
+                fbo.scissor = None if window is None else (0, 0, w, n * h)     # clear only what is read back
+                fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+                if want_rgb and background is not None:
+                    # The background goes straight into the colour attachment (alpha 0 = not the mesh).
+                    bg = np.zeros((n, H, W, 4), dtype=np.uint8)
+                    bg[..., :3] = background[start:start + n].numpy()
+                    self._attachments["rgb"].write(bg, viewport=(0, 0, W, n * H))
+                for i in range(n):
+                    c = start + i
+                    # view c's pixel (x0 + j, y0 + i') lands at framebuffer pixel (j, i·h + i'): shift the viewport
+                    fbo.viewport = (-x0s[c], i * h - y0s[c], W, H)
+                    fbo.scissor = (0, i * h, w, h)
+                    prog["mvp"].write(mvp[c].T.contiguous().numpy().tobytes())
+                    if want_tri:
+                        prog["id_offset"].value = draws[c][0]
+                    if want_depth:
+                        prog["z_row"].value = tuple(z_row[c].tolist())
+                    if want_rgb:
+                        prog["cam_center"].value = tuple(cams.centers[c].tolist())
+                    first, count = draws[c]
+                    if count:
+                        vao.render(moderngl.TRIANGLES, vertices=count * 3, first=first * 3)
+                fbo.scissor = None
+                for a, k in enumerate(kinds):
+                    comps, dtype = spec[k]
+                    fbo.read_into(raw[k][start:start + n], viewport=(0, 0, w, n * h), components=comps, attachment=a,
+                                  dtype=dtype, alignment=1)
         raw = {k: torch.from_numpy(v) for k, v in raw.items()}
 
         if want_tri:
@@ -288,10 +291,11 @@ class Renderer:
 
     def release(self) -> None:
         """Free the GL context and everything in it (the renderer is unusable afterwards)."""
-        for group in (self._vaos, self._fbos, self._attachments, self._buffers, self._programs):
-            for obj in group.values():
-                obj.release()
-            group.clear()
+        with self.ctx:
+            for group in (self._vaos, self._fbos, self._attachments, self._buffers, self._programs):
+                for obj in group.values():
+                    obj.release()
+                group.clear()
         self.ctx.release()
 
     def __enter__(self):

@@ -165,26 +165,32 @@ class Tracker:
         self.switches = 0.0                 # problems (summed over frames) that took a leg hypothesis
         self.pose_model = None              # motion.posemodel.PoseGMM for the "model_*" leg hypotheses
         self._workers: Optional[_HypothesisWorkers] = None
+        self._tail: Optional[ThreadPoolExecutor] = None          # overlaps a frame's tail (``step``)
+        self._ahead: Optional[tuple] = None                       # (next images, prediction, future of its cells)
 
     def clamp(self, pose: torch.Tensor) -> torch.Tensor:
         return torch.minimum(torch.maximum(pose, self.lower), self.upper)
 
-    def start(self, pose0: torch.Tensor, images: torch.Tensor) -> torch.Tensor:
+    def start(self, pose0: torch.Tensor, images: torch.Tensor, next_images: Optional[torch.Tensor] = None
+              ) -> torch.Tensor:
         """Begin at frame 0 with the given pose (B, P) and images (B, C, H, W, 3) uint8: the colour models are
-        initialised from the split at ``pose0``. Returns the (clamped) pose."""
+        initialised from the split at ``pose0``. ``next_images``: as in ``step``. Returns the (clamped) pose."""
         pose0 = self.clamp(pose0.float())
+        self._ahead = None
         self.region.set_images(images)
         self.region.update_colours(pose0, reset=True)
         self.agreement0, self.pixels0 = self.agreement(pose0)     # the reference of ``confidence.py``
         self.history = [pose0]
         self.frame = 0
         self.switches = 0.0
+        self._prepare(next_images)
         return pose0
 
-    def agreement(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per body link the silhouette agreement (B, L) at ``pose`` (B, P) over all views, pixel-weighted, and its
-        pixel counts (B, L) (``RegionModality.link_agreement``)."""
-        a, n = self.region.link_agreement(pose)
+    def agreement(self, pose: torch.Tensor, hist: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per body link the silhouette agreement (B, L) at ``pose`` (B, P) over all views, pixel-weighted, under the
+        colour models ``hist`` (default the current ones), and its pixel counts (B, L)
+        (``RegionModality.link_agreement``)."""
+        a, n = self.region.link_agreement(pose, hist)
         count = n.sum(1)
         return (a * n).sum(1) / count.clamp_min(1), count
 
@@ -264,16 +270,21 @@ class Tracker:
         return torch.where(better[:, None], cand, pose), better
 
     def step(self, images: torch.Tensor, candidates: Optional[torch.Tensor] = None,
-             margin: Optional[float] = None, dominance: bool = True) -> tuple[torch.Tensor, FrameInfo]:
+             margin: Optional[float] = None, dominance: bool = True, next_images: Optional[torch.Tensor] = None
+             ) -> tuple[torch.Tensor, FrameInfo]:
         """Track the next frame from its images (B, C, H, W, 3) uint8; returns the pose (B, P) and a FrameInfo.
 
         ``candidates`` (B, P) or (K, B, P), optional: poses of this frame from elsewhere (the loop passes the
         earlier iterations' poses, ``pipeline.track_pass``); each replaces the tracked pose where it is better on
         the images and no worse on every other modality (``dominance``), or better on the images by more than
         ``margin`` (``keep_better``; FrameInfo.timing["candidate_taken"]). K candidates are offered in turn, each
-        against the pose the ones before it left."""
+        against the pose the ones before it left.
+
+        ``next_images`` (B, C, H, W, 3), optional: the frame that the next ``step`` will be given. Its colour cells
+        are then quantised in a second thread while this frame's agreement and colour update run, and the next
+        ``step`` uses them where it gets the same tensor; the poses are the same as without it."""
         t0 = time.perf_counter()
-        self.region.set_images(images)
+        self._set_images(images)
         pose = self.predict()
         if self.temporal is not None:
             self.temporal.set_target(pose)
@@ -294,15 +305,57 @@ class Tracker:
                 taken |= took
             info.timing["candidate_ms"] = 1000 * (time.perf_counter() - tc)
             info.timing["candidate_taken"] = float(taken.float().mean())
+        self.history = [self.history[-1], pose]
+        # The frame's tail: the agreement (under the colour models before this frame's update) in a second
+        # thread while the colour models are updated here, and the next frame's colour cells after it. Both read
+        # the one render of the tracked pose, made here first (a GL context belongs to one thread).
         ta = time.perf_counter()
-        info.agreement, info.pixels = self.agreement(pose)
-        info.timing["agreement_ms"] = 1000 * (time.perf_counter() - ta)
+        self.region.render(pose, self.region._split_margin)
+        agreement = self._thread().submit(self.agreement, pose, self.region.colour.hist)
+        self._prepare(next_images)
         t1 = time.perf_counter()
         self.region.update_colours(pose)
-        info.timing["colour_ms"] = 1000 * (time.perf_counter() - t1)
-        self.history = [self.history[-1], pose]
-        info.ms = 1000 * (time.perf_counter() - t0)
+        t2 = time.perf_counter()
+        info.agreement, info.pixels = agreement.result()
+        t3 = time.perf_counter()
+        info.timing["colour_ms"] = 1000 * (t2 - t1)
+        info.timing["agreement_ms"] = 1000 * ((t1 - ta) + (t3 - t2))   # the render, and the wait for the thread
+        info.ms = 1000 * (t3 - t0)
         return pose, info
+
+    def close(self) -> None:
+        """Stop the tracker's threads (the tail's and the hypothesis workers'); it can still track after, starting
+        them again."""
+        if self._tail is not None:
+            self._tail.shutdown(wait=True)
+            self._tail, self._ahead = None, None
+        if self._workers is not None:
+            self._workers.pool.shutdown(wait=True)
+            self._workers = None
+
+    def _thread(self) -> ThreadPoolExecutor:
+        """The one thread that overlaps a frame's tail (``step``)."""
+        if self._tail is None:
+            self._tail = ThreadPoolExecutor(max_workers=1, thread_name_prefix="torchtrack-tail")
+        return self._tail
+
+    def _prepare(self, next_images: Optional[torch.Tensor]) -> None:
+        """Start quantising ``next_images`` (or nothing, if None) at the next frame's prediction in the tail thread."""
+        self._ahead = None
+        if next_images is not None:
+            pred = self.predict()
+            self._ahead = (next_images, pred, self._thread().submit(self.region.quantised_cells, next_images, pred))
+
+    def _set_images(self, images: torch.Tensor) -> None:
+        """``region.set_images``, with the cells ``_prepare`` made where they are of these images and of the pose
+        the frame starts from."""
+        ahead, self._ahead = self._ahead, None
+        cells = None
+        if ahead is not None:
+            cells = ahead[2].result()
+            if ahead[0] is not images or not torch.equal(ahead[1], self.predict()):
+                cells = None
+        self.region.set_images(images, cells)
 
     def solve(self, pose: torch.Tensor) -> tuple[torch.Tensor, FrameInfo]:
         """K correspondence iterations × ``update_iters`` LM steps from ``pose`` (B, P) on the current images."""

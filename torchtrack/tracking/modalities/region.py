@@ -289,14 +289,19 @@ class RegionModality(Modality):
         self._renders: list = []              # the last few (pose, margin, render) of this frame (``render``)
 
     # ------------------------------------------------------------------ per frame
-    def set_images(self, images: torch.Tensor) -> None:
-        """Images of the current frame, (B, C, H, W, 3) uint8 (quantised to colour cells once here)."""
+    def set_images(self, images: torch.Tensor, cells: Optional[torch.Tensor] = None) -> None:
+        """Images of the current frame, (B, C, H, W, 3) uint8, quantised to colour cells around the silhouettes at
+        the frame's first render, or given as ``cells`` (``quantised_cells`` of these images at the pose that
+        will be rendered first)."""
         if images.dim() != 5 or tuple(images.shape[1:]) != (len(self.cams), self.H, self.W, 3) \
                 or images.dtype != torch.uint8:
             raise ValueError(f"{self.name}: images must be uint8 (B, C={len(self.cams)}, H={self.H}, W={self.W}, 3),"
                              f" got {images.dtype} {tuple(images.shape)}")
+        if cells is not None and tuple(cells.shape) != tuple(images.shape[:4]):
+            raise ValueError(f"{self.name}: cells must be (B, C, H, W) = {tuple(images.shape[:4])}, "
+                             f"got {tuple(cells.shape)}")
         self.images = images
-        self.cells = None                     # quantised lazily around the silhouettes (``_ensure_cells``)
+        self.cells = cells                    # None: quantised lazily (``_ensure_cells``)
         self._renders = []
 
     def _windows(self, verts: torch.Tensor, margin: int) -> tuple[torch.Tensor, torch.Tensor, int, int]:
@@ -317,22 +322,30 @@ class RegionModality(Modality):
         return x_lo.clamp(max=W - w), y_lo.clamp(max=H - h), w, h
 
     def _ensure_cells(self, verts: torch.Tensor) -> None:
-        """Colour cells (B, C, H, W) of the current images (int16; int32 past 2¹⁵ cells), −1 outside a window of
-        ``roi_margin`` pixels around the projected mesh at ``verts`` (B, V, 3) (the frame's first render):
-        blurring and quantising only there is several times cheaper than the whole image, and no line or
-        histogram reaches farther within one frame."""
-        if self.cells is not None:
-            return
-        B, C, H, W = self.images.shape[:4]
+        """Quantise the current images around the projected mesh at ``verts`` (B, V, 3) (the frame's first render)
+        unless that is done (``_cells``)."""
+        if self.cells is None:
+            self.cells = self._cells(self.images, verts)
+
+    def _cells(self, images: torch.Tensor, verts: torch.Tensor) -> torch.Tensor:
+        """Colour cells (B, C, H, W) of ``images`` (int16; int32 past 2¹⁵ cells), −1 outside a window of
+        ``roi_margin`` pixels around the projected mesh at ``verts`` (B, V, 3): blurring and quantising only there
+        is several times cheaper than the whole image, and no line or histogram reaches farther within one frame."""
+        B, C, H, W = images.shape[:4]
         x0, y0, w, h = self._windows(verts, int(self.cfg.roi_margin))
-        crop = _crops(self.images.reshape(B * C, H, W, 3), x0, y0, w, h)
+        crop = _crops(images.reshape(B * C, H, W, 3), x0, y0, w, h)
         # the narrowest signed type that holds every cell: the lines gather from this frame-sized table
         small = torch.int16 if self.colour.n_cells < (1 << 15) else torch.int32
         q = quantise_images(crop, self.colour.cfg, small)                            # (BC, h, w)
         cells = torch.full((B * C, H, W), -1, dtype=small)
         for i, (y, x) in enumerate(zip(y0.tolist(), x0.tolist())):
             cells[i, y:y + h, x:x + w] = q[i]
-        self.cells = cells.reshape(B, C, H, W)
+        return cells.reshape(B, C, H, W)
+
+    def quantised_cells(self, images: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+        """The colour cells (B, C, H, W) that ``set_images(images)`` and a first render at ``pose`` (B, P) would
+        make; no GL and no state, so a thread can prepare the next frame's (``set_images(images, cells)``)."""
+        return self._cells(images, self.rig.mesh_vertices(pose.detach().float()))
 
     def render(self, pose: torch.Tensor, margin: int = 0):
         """Render every problem into windows around its projected mesh (``_windows`` with ``margin`` pixels),
@@ -367,10 +380,12 @@ class RegionModality(Modality):
         """Window margin of the renders that score, check and split the tracked pose (the colour band's)."""
         return self.colour.cfg.bg_band_px + 2
 
-    def silhouette_posteriors(self, pose: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    def silhouette_posteriors(self, pose: torch.Tensor, hist: Optional[torch.Tensor] = None
+                              ) -> tuple[torch.Tensor, ...]:
         """Every rendered silhouette pixel at ``pose`` (B, P) inside the quantised window: its problem b, camera c,
         body link (compact index) and p_f, its group's posterior against the background next to its link,
-        clipped like the line posteriors. Returns four (M,) tensors (p_f float32)."""
+        clipped like the line posteriors, under the colour models ``hist`` (default the current ones). Returns
+        four (M,) tensors (p_f float32)."""
         tri, _, y0, x0, _ = self.render(pose, self._split_margin)       # the window of ``update_colours``
         C, H, W = len(self.cams), self.H, self.W
         h, w = tri.shape[1:]
@@ -381,7 +396,7 @@ class RegionModality(Modality):
         cell = torch.take(self.cells, (bc * H + v) * W + u)
         inside = cell >= 0
         bc, t, cell = bc[inside], t[inside], cell[inside].long()
-        hist = self.colour.hist                                                     # (B, C, R, K)
+        hist = self.colour.hist if hist is None else hist                          # (B, C, R, K)
         R, K = hist.shape[2:]
         link = torch.take(self.face_link, t)
         hf = torch.take(hist, (bc * R + torch.take(self.face_group, t)) * K + cell)
@@ -398,13 +413,14 @@ class RegionModality(Modality):
         pf = pf.double()
         return torch.zeros(pose.shape[0], dtype=torch.float64).index_add_(0, b, torch.log(pf) - torch.log1p(-pf))
 
-    def link_agreement(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """How well each link's projected silhouette at ``pose`` (B, P) is explained by the colour models: the
-        mean over its pixels of p_f (``silhouette_posteriors``). A limb that slid onto the background covers
-        pixels of background colour and scores low. Returns the means (B, C, L) (0 where a link has no pixel in
+    def link_agreement(self, pose: torch.Tensor, hist: Optional[torch.Tensor] = None
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+        """How well each link's projected silhouette at ``pose`` (B, P) is explained by the colour models ``hist``
+        (default the current ones): the mean over its pixels of p_f (``silhouette_posteriors``). A limb that slid
+        onto the background covers pixels of background colour and scores low. Returns the means (B, C, L) (0 where a link has no pixel in
         a view) and the pixel counts (B, C, L) float; L = the body links (``self.link_names``)."""
         B, C, L = pose.shape[0], len(self.cams), len(self.link_names)
-        b, c, link, pf = self.silhouette_posteriors(pose)
+        b, c, link, pf = self.silhouette_posteriors(pose, hist)
         key = (b * C + c) * L + link
         total = torch.zeros(B * C * L).index_add_(0, key, pf.float())
         count = torch.zeros(B * C * L).index_add_(0, key, torch.ones_like(pf, dtype=torch.float32))
