@@ -112,6 +112,9 @@ def make_tracker(spec: dict):
     if extra:
         from torchtrack.core import merge_config
         cfg = merge_config(cfg, extra, "configs/recording.toml [track]")
+    if spec.get("set"):
+        from torchtrack.core.config import apply_overrides
+        cfg = apply_overrides(cfg, spec["set"])
     tracker = Tracker(rig, cams, *config_from_dict(cfg))
     if any(h.startswith("model_") for h in tracker.cfg.leg_hypotheses) and tracker.cfg.leg_hypothesis_every > 0:
         # as pipeline.track_pass does; written out because the worker also runs on older checkouts
@@ -214,6 +217,14 @@ def summary(res: dict) -> dict:
     return res
 
 
+OVERRIDES: list = []      # --set KEY=VALUE: settings of this checkout's tracker only (``for_tree``)
+
+
+def for_tree(name: str, spec: dict) -> dict:
+    """The run spec of tree ``name``: this checkout ("current") with the ``--set`` overrides, the baseline without."""
+    return dict(spec, set=list(OVERRIDES) if name == "current" else [])
+
+
 def run(tree: Path, spec: dict) -> dict:
     """One worker on the source tree ``tree`` (this checkout or the baseline's worktree)."""
     env = dict(os.environ, PYTHONPATH=str(tree))
@@ -238,7 +249,8 @@ def paired(trees: dict, spec: dict, chunk: int) -> dict:
     procs = {}
     for name, tree in trees.items():
         env = dict(os.environ, PYTHONPATH=str(tree))
-        procs[name] = subprocess.Popen([sys.executable, __file__, "--_paired_worker", json.dumps(spec)], env=env,
+        arg = json.dumps(for_tree(name, spec))
+        procs[name] = subprocess.Popen([sys.executable, __file__, "--_paired_worker", arg], env=env,
                                        cwd=tree, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
 
     def ask(name: str, req: str | None = None) -> dict:
@@ -353,6 +365,9 @@ def main() -> int:
     ap.add_argument("--paired", type=int, default=0, metavar="CHUNK",
                     help="also time both trees side by side on frames 0..frames-1 (and the recording's), taking "
                          "turns every CHUNK frames (needs --baseline; 0 = no)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a tracker setting of this checkout only (track.toml / recording.toml [track] keys, e.g. "
+                         "tracker.correspondence_iters=3); the baseline keeps its defaults. Repeatable")
     ap.add_argument("--_worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--_paired_worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -362,6 +377,7 @@ def main() -> int:
     if args._paired_worker is not None:
         paired_worker(json.loads(args._paired_worker))
         return 0
+    OVERRIDES[:] = args.set
     if args.paired and not args.baseline:
         ap.error("--paired needs --baseline")
     if args.data is None and args.recording is None and not args.scaling:
@@ -372,7 +388,7 @@ def main() -> int:
         trees["baseline"] = base
     report = {"machine": {"cpu_count": os.cpu_count(), "python": platform.python_version(),
                           "load_avg_1min_start": os.getloadavg()[0], "reference_ms_start": reference_ms()},
-              "threads": args.threads, "baseline": args.baseline, "runs": {}}
+              "threads": args.threads, "baseline": args.baseline, "set": args.set, "runs": {}}
     try:
         if args.data:
             spec = {"kind": "dataset", "path": str(Path(args.data).resolve()), "frames": args.frames, "B": 1,
@@ -382,7 +398,7 @@ def main() -> int:
                 order = list(trees) if k % 2 == 0 else list(trees)[::-1]
                 got = {}
                 for name in order:
-                    got[name] = run(trees[name], spec)
+                    got[name] = run(trees[name], for_tree(name, spec))
                     print(line(f"round {k + 1} {name}", got[name]), flush=True)
                 rounds.append(got)
             report["runs"]["s4_b1"] = {"spec": spec, "rounds": rounds}
@@ -398,11 +414,11 @@ def main() -> int:
                 print(paired_lines("paired", pr), flush=True)
             if args.profile_frames:
                 pspec = dict(spec, frames=args.profile_frames + 3, profile=True)
-                report["profile"] = {name: run(tree, pspec) for name, tree in trees.items()}
+                report["profile"] = {name: run(tree, for_tree(name, pspec)) for name, tree in trees.items()}
         def each_tree(key: str, label: str, spec: dict) -> None:
             report["runs"][key] = {"spec": spec, "results": {}}
             for name, tree in trees.items():
-                report["runs"][key]["results"][name] = r = run(tree, spec)
+                report["runs"][key]["results"][name] = r = run(tree, for_tree(name, spec))
                 print(line(f"{label} {name}", r), flush=True)
 
         if args.batch:
