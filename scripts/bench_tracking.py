@@ -13,12 +13,14 @@ is checked out into a temporary ``git worktree`` and the two are run alternately
 the order swapped every round; the reported ratio is the median over rounds of baseline mean / this mean.
 ``--paired CHUNK`` also runs the two in two live processes that take turns every CHUNK frames of the same
 sequence (the machine's drift is slow against a chunk, so it falls on both alike): the ratio of each chunk's
-total ms, its median and quartiles over the chunks, is the figure to trust for changes of 5–20 %.
+total ms, its median and quartiles over the chunks, is the figure to trust for changes of 5–20 %. With
+``--paired`` the batch and the recording below are paired too. ``--set KEY=VALUE`` changes a tracker setting
+of this checkout only (against ``--baseline HEAD``: a setting against the defaults).
 
-Each run is a fresh subprocess (its peak RSS is its own) that reads each frame when it tracks it. Further
-runs of this checkout only: ``--batch B`` (B copies of the sequence in one batched solve, fewer frames),
-``--recording DIR`` (a user's recording at its working scale with configs/recording.toml's tracker settings),
-``--scaling`` (the rendered rig scene of ``scene`` with 1, 2, 4, 8 views at 656×490 and 4 views at 0.5×, 1×,
+Each run is a fresh subprocess (its peak RSS is its own) that reads the frames as ``pipeline.track_pass`` does,
+one ahead in a thread (``Stepper``). Further runs: ``--batch B`` (B copies of the sequence in one batched
+solve, fewer frames), ``--recording DIR`` (a user's recording at its working scale with configs/recording.toml's
+tracker settings), and of this checkout only ``--scaling`` (the rendered rig scene of ``scene`` with 1, 2, 4, 8 views at 656×490 and 4 views at 0.5×, 1×,
 2× that size). ``--profile-frames`` frames of both versions run under cProfile for the top functions.
 """
 
@@ -363,8 +365,8 @@ def main() -> int:
     ap.add_argument("--scaling-frames", type=int, default=23)
     ap.add_argument("--profile-frames", type=int, default=40, help="cProfile this many frames (0 = no profile)")
     ap.add_argument("--paired", type=int, default=0, metavar="CHUNK",
-                    help="also time both trees side by side on frames 0..frames-1 (and the recording's), taking "
-                         "turns every CHUNK frames (needs --baseline; 0 = no)")
+                    help="also time both trees side by side on frames 0..frames-1 (and the batch's and the "
+                         "recording's), taking turns every CHUNK frames (needs --baseline; 0 = no)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a tracker setting of this checkout only (track.toml / recording.toml [track] keys, e.g. "
                          "tracker.correspondence_iters=3); the baseline keeps its defaults. Repeatable")
@@ -422,9 +424,13 @@ def main() -> int:
                 print(line(f"{label} {name}", r), flush=True)
 
         if args.batch:
-            each_tree("s4_batch", f"B={args.batch}", {"kind": "dataset", "path": str(Path(args.data).resolve()),
-                                                      "frames": args.batch_frames, "B": args.batch,
-                                                      "threads": args.threads})
+            bspec = {"kind": "dataset", "path": str(Path(args.data).resolve()), "frames": args.batch_frames,
+                     "B": args.batch, "threads": args.threads}
+            if args.paired:
+                report["runs"]["s4_batch_paired"] = pr = dict(paired(trees, bspec, args.paired), spec=bspec)
+                print(paired_lines(f"B={args.batch} paired", pr), flush=True)
+            else:
+                each_tree("s4_batch", f"B={args.batch}", bspec)
         if args.recording:
             rspec = {"kind": "recording", "path": str(Path(args.recording).resolve()),
                      "frames": args.recording_frames, "B": 1, "threads": args.threads}
