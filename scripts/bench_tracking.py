@@ -15,7 +15,8 @@ the order swapped every round; the reported ratio is the median over rounds of b
 sequence (the machine's drift is slow against a chunk, so it falls on both alike): the ratio of each chunk's
 total ms, its median and quartiles over the chunks, is the figure to trust for changes of 5–20 %. With
 ``--paired`` the batch and the recording below are paired too. ``--set KEY=VALUE`` changes a tracker setting
-of this checkout only (against ``--baseline HEAD``: a setting against the defaults).
+and ``--env NAME=VALUE`` an environment variable of this checkout only (against ``--baseline HEAD``: a setting
+against the defaults).
 
 Each run is a fresh subprocess (its peak RSS is its own) that reads the frames as ``pipeline.track_pass`` does,
 one ahead in a thread (``Stepper``). Further runs: ``--batch B`` (B copies of the sequence in one batched
@@ -220,6 +221,7 @@ def summary(res: dict) -> dict:
 
 
 OVERRIDES: list = []      # --set KEY=VALUE: settings of this checkout's tracker only (``for_tree``)
+ENV: dict = {}            # --env NAME=VALUE: environment of this checkout's processes only (``tree_env``)
 
 
 def for_tree(name: str, spec: dict) -> dict:
@@ -227,9 +229,15 @@ def for_tree(name: str, spec: dict) -> dict:
     return dict(spec, set=list(OVERRIDES) if name == "current" else [])
 
 
+def tree_env(tree: Path) -> dict:
+    """The environment of a worker process of ``tree``: its package first on the path; this checkout's with the
+    ``--env`` variables."""
+    return dict(os.environ, PYTHONPATH=str(tree), **(ENV if Path(tree) == ROOT else {}))
+
+
 def run(tree: Path, spec: dict) -> dict:
     """One worker on the source tree ``tree`` (this checkout or the baseline's worktree)."""
-    env = dict(os.environ, PYTHONPATH=str(tree))
+    env = tree_env(tree)
     t0 = time.time()
     proc = subprocess.run([sys.executable, __file__, "--_worker", json.dumps(spec)], env=env, capture_output=True,
                           text=True, cwd=tree)
@@ -250,7 +258,7 @@ def paired(trees: dict, spec: dict, chunk: int) -> dict:
         raise ValueError(f"paired: frames 3.. are timed, so frames must exceed 3 (got {spec['frames']})")
     procs = {}
     for name, tree in trees.items():
-        env = dict(os.environ, PYTHONPATH=str(tree))
+        env = tree_env(tree)
         arg = json.dumps(for_tree(name, spec))
         procs[name] = subprocess.Popen([sys.executable, __file__, "--_paired_worker", arg], env=env,
                                        cwd=tree, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
@@ -370,6 +378,9 @@ def main() -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a tracker setting of this checkout only (track.toml / recording.toml [track] keys, e.g. "
                          "tracker.correspondence_iters=3); the baseline keeps its defaults. Repeatable")
+    ap.add_argument("--env", action="append", default=[], metavar="NAME=VALUE",
+                    help="an environment variable of this checkout's processes only (e.g. LP_NUM_THREADS=1, "
+                         "Mesa's rasteriser threads). Repeatable")
     ap.add_argument("--_worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--_paired_worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -380,6 +391,11 @@ def main() -> int:
         paired_worker(json.loads(args._paired_worker))
         return 0
     OVERRIDES[:] = args.set
+    for item in args.env:
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            ap.error(f"--env: expected NAME=VALUE, got {item!r}")
+        ENV[name] = value
     if args.paired and not args.baseline:
         ap.error("--paired needs --baseline")
     if args.data is None and args.recording is None and not args.scaling:
@@ -390,7 +406,7 @@ def main() -> int:
         trees["baseline"] = base
     report = {"machine": {"cpu_count": os.cpu_count(), "python": platform.python_version(),
                           "load_avg_1min_start": os.getloadavg()[0], "reference_ms_start": reference_ms()},
-              "threads": args.threads, "baseline": args.baseline, "set": args.set, "runs": {}}
+              "threads": args.threads, "baseline": args.baseline, "set": args.set, "env": ENV, "runs": {}}
     try:
         if args.data:
             spec = {"kind": "dataset", "path": str(Path(args.data).resolve()), "frames": args.frames, "B": 1,
