@@ -520,8 +520,11 @@ class RegionModality(Modality):
         # 5. contour displacement along the normal line
         s_base, sig_it = self._schedule()
         s_line = (s_base * self.link_mult[lab]).clamp_min(1.0)                      # (M',) px per segment
+        # samples per segment: enough for the widest line any link can have at this scale, so that a problem's
+        # lines do not depend on which links the other problems of the batch show
+        n_samples = int(math.ceil(max(s_base * float(self.link_mult.max()), 1.0)))
         mu, var = self._line_distribution(b_idx, c_idx, bc, lab, in_model, out_model, uvf, nrm, s_line,
-                                          label, group_img, y0, x0)
+                                          label, group_img, y0, x0, n_samples)
 
         # 6. targets, Plücker lines, observed direction, pixel scale
         q = uvf + mu[:, None] * nrm                                                 # (M', 2)
@@ -556,7 +559,7 @@ class RegionModality(Modality):
                       "scale_px": s_base}
 
     def _line_distribution(self, b_idx, c_idx, bc, lab, in_model, out_model, uv, nrm, s_line, label, group_img,
-                           y0, x0):
+                           y0, x0, n_samples: int):
         """Mean and variance (pixels, pixels²) of the contour displacement on M lines (module docstring, 5).
 
         A sample says nothing about this contour — and counts as p = ½ — where the render at the current pose
@@ -566,12 +569,13 @@ class RegionModality(Modality):
 
         Args: b_idx, c_idx, bc, lab, in_model, out_model: (M,) long problem, camera, problem·C + camera, link,
             inner and outer colour model; uv (M, 2) contour pixel; nrm (M, 2) outward normal; s_line (M,) pixels
-            per segment; label, group_img (BC, h, w) rendered link and group crops with origins y0, x0 (BC,).
+            per segment; label, group_img (BC, h, w) rendered link and group crops with origins y0, x0 (BC,);
+            n_samples: P samples per segment (at least max s_line), each standing for s_line / P pixels.
         """
         cfg = self.cfg
         M = uv.shape[0]
         n_seg = cfg.segments
-        P = int(math.ceil(max(float(s_line.max()), 1.0))) if M else 1              # samples per segment
+        P = int(n_samples)                                                          # samples per segment
         H, W, C = self.H, self.W, len(self.cams)
         h, w = label.shape[1:]
         i = torch.arange(2 * n_seg, dtype=torch.float32)
