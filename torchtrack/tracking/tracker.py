@@ -14,7 +14,9 @@ Per frame t, for B independent problems at once:
    holds a limb whose contours carry no information instead of letting it slide onto background edges.
    Every ``leg_hypothesis_every`` frames the leg hypotheses (``hypotheses.py``) are tracked too and the one that
    explains the images best is kept.
-3. The colour models are updated from the tracked pose (temporal learning rate; ``colour.py``).
+3. The colour models are updated from the tracked pose (temporal learning rate; ``colour.py``). Given the next
+   frame's images, a second thread computes the silhouette agreement meanwhile and then quantises the next
+   frame around its prediction (``step``'s ``next_images``).
 
 The tracker never sees ground truth; the first frame's pose is given (HumanEva's protocol allows it).
 """
