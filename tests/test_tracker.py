@@ -374,6 +374,17 @@ def test_hypotheses_solved_side_by_side_equal_one_after_another(scene):
     for extra in ("prior", "point"):
         assert torch.equal(results[extra, 1], results[extra, 2]), extra
     assert not torch.equal(results["prior", 1], lost[None])
+    # close() releases the workers' renderers and stops them; the tracker then starts new ones
+    tracker = started_tracker(scene, 2)
+    tracker.cfg.leg_hypotheses, tracker.cfg.workers = ("uncrossed", "mirror_left", "mirror_right"), 2
+    first = tracker.try_leg_hypotheses(lost[None])[0]
+    shadow = tracker._workers.pool.submit(lambda: tracker._workers.local.tracker).result()
+    tracker.close()
+    assert tracker._workers is None
+    with pytest.raises(RuntimeError, match="released"):
+        shadow.region.renderer.render(rig.mesh_vertices(pose[None])[0], rig.mesh.faces, shadow.region.cams)
+    assert torch.equal(tracker.try_leg_hypotheses(lost[None])[0], first)
+    tracker.close()
 
 
 def test_leg_hypotheses_are_validated():

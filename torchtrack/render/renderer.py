@@ -182,6 +182,8 @@ class Renderer:
             background), tri_id (C, H, W) int32 (−1 on background). Row = v, column = u. With ``window``,
             H, W are its h, w.
         """
+        if self.ctx is None:
+            raise RuntimeError("Renderer.render: this renderer was released")
         cams = CameraSet.of(cameras)
         C, H, W = len(cams), self.height, self.width
         outputs = tuple(outputs)
@@ -290,13 +292,17 @@ class Renderer:
         return out
 
     def release(self) -> None:
-        """Free the GL context and everything in it (the renderer is unusable afterwards)."""
+        """Free the GL context and everything in it (the renderer is unusable afterwards; a second call does
+        nothing)."""
+        if self.ctx is None:
+            return
         with self.ctx:
             for group in (self._vaos, self._fbos, self._attachments, self._buffers, self._programs):
                 for obj in group.values():
                     obj.release()
                 group.clear()
         self.ctx.release()
+        self.ctx = None
 
     def __enter__(self):
         return self

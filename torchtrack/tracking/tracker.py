@@ -332,7 +332,7 @@ class Tracker:
             self._tail.shutdown(wait=True)
             self._tail, self._ahead = None, None
         if self._workers is not None:
-            self._workers.pool.shutdown(wait=True)
+            self._workers.close()
             self._workers = None
 
     def _thread(self) -> ThreadPoolExecutor:
@@ -439,6 +439,21 @@ class _HypothesisWorkers:
         shadow.cfg, shadow.tikhonov, shadow.free_mask = tracker.cfg, tracker.tikhonov, tracker.free_mask
         shadow.lower, shadow.upper = tracker.lower, tracker.upper
         return shadow
+
+    def close(self) -> None:
+        """Release every thread's renderer (in the thread whose GL context it is) and stop the threads."""
+        barrier = threading.Barrier(self.n)
+
+        def release():
+            barrier.wait(timeout=60)                       # so that each thread takes one of these jobs
+            shadow = getattr(self.local, "tracker", None)
+            if shadow is not None:
+                shadow.region.renderer.release()
+                self.local.tracker = None
+
+        for job in [self.pool.submit(release) for _ in range(self.n)]:
+            job.result()
+        self.pool.shutdown(wait=True)
 
     def _job(self, tracker: Tracker, start: torch.Tensor):
         return self._shadow(tracker).solve_and_score(start)
