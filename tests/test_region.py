@@ -154,6 +154,42 @@ def test_lines_find_the_contour_at_the_true_pose_and_point_to_a_shift(scene):
     assert agree > 0.75, f"only {agree:.2f} of the lines move towards the true contour"
 
 
+def test_an_iteration_without_render_moves_the_extracted_contour_with_the_pose(scene):
+    """``rerender`` False for iteration 1: its lines are the extracted contour points of iteration 0, moved with
+    their links; at the extraction's pose they are where they were, and at another pose at the projection of the
+    same link-bound points, along the projected normal."""
+    rig, cams, renderer, bg, pose, img = scene
+    mod = RegionModality(rig, cams, small_region_config(rerender=(True, False)), ColourConfig(bg_band_px=12),
+                         renderer=renderer)
+    mod.set_images(img[None])
+    mod.update_colours(pose[None], reset=True)
+    mod.set_iteration(0)
+    mod.update_correspondences(pose[None])
+    first = mod.corr
+    mod.set_iteration(1)
+    mod.update_correspondences(pose[None])
+    same = mod.corr
+    v = first.valid[0]
+    assert v.sum() > 600 and torch.equal(same.valid[0], v) and torch.equal(same.local, first.local)
+    torch.testing.assert_close(same.uv[0][v], first.uv[0][v], atol=1e-3, rtol=0)
+    torch.testing.assert_close(same.normal[0][v], first.normal[0][v], atol=1e-3, rtol=0)
+    moved = pose.clone()
+    moved[0] += 0.04
+    moved[list(rig.param_names).index("left_knee")] -= 0.2
+    mod.update_correspondences(moved[None])
+    c = mod.corr
+    v = c.valid[0]
+    X = rig.bound_points(moved, mod.slot_rig_link[v], c.local[0][v])
+    uv = torch.stack([cams[k].project(X[i])[0] for i, k in enumerate(mod.slot_cam[v].tolist())])
+    torch.testing.assert_close(c.uv[0][v], uv.float(), atol=1e-3, rtol=0)
+    assert (c.uv[0][v] - first.uv[0][v]).norm(dim=1).median() > 1.5, "the contour moved with the pose"
+    torch.testing.assert_close(c.normal[0][v].norm(dim=1), torch.ones(int(v.sum())), atol=1e-5, rtol=0)
+    # a new frame renders again at iteration 1 (no contour kept from the frame before)
+    mod.set_images(img[None])
+    mod.update_correspondences(moved[None])
+    assert not torch.equal(mod.corr.uv[0][mod.corr.valid[0]][:50], c.uv[0][v][:50])
+
+
 @pytest.mark.parametrize("kind", ["normal", "full"])
 def test_residual_jacobian_matches_finite_differences(scene, kind):
     rig, cams, renderer, bg, pose, img = scene

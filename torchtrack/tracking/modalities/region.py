@@ -87,6 +87,9 @@ class RegionConfig:
             background band of the colour model).
         residual: "normal" or "full" (module docstring).
         loss, loss_scale: robust loss on the whitened residual r/σ (``robust.LOSSES``).
+        rerender: per correspondence iteration, whether it renders and extracts the contour anew (empty: every
+            one does; iterations past its end do too). One that does not moves the last extracted contour points
+            and their normals with the pose instead (``update_correspondences``); iteration 0 always renders.
     """
 
     lines_per_link: int = 24
@@ -105,6 +108,7 @@ class RegionConfig:
     residual: str = "normal"
     loss: str = "huber"
     loss_scale: float = 2.0
+    rerender: Sequence[bool] = ()
 
     def __post_init__(self):
         if self.inner_contours not in INNER_CONTOURS:
@@ -287,6 +291,7 @@ class RegionModality(Modality):
         self.iteration = 0
         self.stats: dict = {}
         self._renders: list = []              # the last few (pose, margin, render) of this frame (``render``)
+        self._contour: Optional[dict] = None
 
     # ------------------------------------------------------------------ per frame
     def set_images(self, images: torch.Tensor, cells: Optional[torch.Tensor] = None) -> None:
@@ -303,6 +308,7 @@ class RegionModality(Modality):
         self.images = images
         self.cells = cells                    # None: quantised lazily (``_ensure_cells``)
         self._renders = []
+        self._contour = None                  # the last extracted contour of this frame (``rerender``)
 
     def _windows(self, verts: torch.Tensor, margin: int) -> tuple[torch.Tensor, torch.Tensor, int, int]:
         """One window size (h, w) for all B·C views that holds each view's projected mesh plus ``margin`` pixels.
@@ -460,62 +466,74 @@ class RegionModality(Modality):
         B = pose.shape[0]
         C = len(self.cams)
         L, K, N = len(self.body_links), cfg.lines_per_link, self.n_slots
-        # 1. everything below runs on per-view windows around the silhouettes (rendered so)
-        tri, depth, y0, x0, verts = self.render(pose, cfg.normal_radius + 1)
-        h, w = tri.shape[1:]
-        label = torch.take(self._face_link_bg, tri)                                 # (BC, h, w), −1 = bg
-        group_img = torch.take(self._face_group_bg, tri)
+        k = self.iteration
+        reuse = 0 < k < len(cfg.rerender) and not cfg.rerender[k] and self._contour is not None \
+            and self._contour["B"] == B
+        if reuse:
+            b_idx, c_idx, bc, lab, in_model, out_model, slot, local, uvf, nrm, ok, X0, label, group_img, y0, x0 = \
+                self._moved_contour(pose)
+        else:
+            # 1. everything below runs on per-view windows around the silhouettes (rendered so)
+            tri, depth, y0, x0, verts = self.render(pose, cfg.normal_radius + 1)
+            h, w = tri.shape[1:]
+            label = torch.take(self._face_link_bg, tri)                                 # (BC, h, w), −1 = bg
+            group_img = torch.take(self._face_group_bg, tri)
 
-        # 2. contour pixels and their slots
-        is_c, outside = contour_pixels(label, group_img, depth, self.n_groups, cfg.depth_margin, cfg.inner_contours)
-        flat = is_c.reshape(-1).nonzero().squeeze(1)                                # (M,) into (BC, h, w)
-        pix = flat % (h * w)
-        bc = flat // (h * w)
-        lab = torch.take(label, flat).long()
-        v, u = pix // w + y0[bc], pix % w + x0[bc]                                  # full-image pixel
-        group = bc * L + lab                                                        # (b, c, l) key
-        key = group * (1 << 31) + _hash(v * self.W + u)
-        order = torch.argsort(key)
-        flat, pix, bc, lab, group, u, v = (x[order] for x in (flat, pix, bc, lab, group, u, v))
-        counts = torch.bincount(group, minlength=B * C * L)
-        starts = torch.cumsum(counts, 0) - counts
-        rank = torch.arange(flat.shape[0]) - starts[group]
-        keep = rank < K
-        flat, pix, bc, lab, rank, u, v = (x[keep] for x in (flat, pix, bc, lab, rank, u, v))
-        b_idx, c_idx = bc // C, bc % C
-        slot = (c_idx * L + lab) * K + rank                                         # (M',) slot within problem
-        in_model = torch.take(group_img, flat).long()
-        out_model = torch.take(outside, flat).long()
+            # 2. contour pixels and their slots
+            is_c, outside = contour_pixels(label, group_img, depth, self.n_groups, cfg.depth_margin,
+                                           cfg.inner_contours)
+            flat = is_c.reshape(-1).nonzero().squeeze(1)                                # (M,) into (BC, h, w)
+            pix = flat % (h * w)
+            bc = flat // (h * w)
+            lab = torch.take(label, flat).long()
+            v, u = pix // w + y0[bc], pix % w + x0[bc]                                  # full-image pixel
+            group = bc * L + lab                                                        # (b, c, l) key
+            key = group * (1 << 31) + _hash(v * self.W + u)
+            order = torch.argsort(key)
+            flat, pix, bc, lab, group, u, v = (x[order] for x in (flat, pix, bc, lab, group, u, v))
+            counts = torch.bincount(group, minlength=B * C * L)
+            starts = torch.cumsum(counts, 0) - counts
+            rank = torch.arange(flat.shape[0]) - starts[group]
+            keep = rank < K
+            flat, pix, bc, lab, rank, u, v = (x[keep] for x in (flat, pix, bc, lab, rank, u, v))
+            b_idx, c_idx = bc // C, bc % C
+            slot = (c_idx * L + lab) * K + rank                                         # (M',) slot within problem
+            in_model = torch.take(group_img, flat).long()
+            out_model = torch.take(outside, flat).long()
 
-        # 3. normals: −∇(G_σ ∗ 1[label = own link]) at the pixel (window inside the crop, whose border is bg)
-        r = cfg.normal_radius
-        off = torch.arange(-r, r + 1)
-        dv, du = torch.meshgrid(off, off, indexing="ij")
-        dv, du = dv.reshape(-1), du.reshape(-1)
-        gw = torch.exp(-(dv ** 2 + du ** 2).float() / (2 * cfg.normal_sigma ** 2))
-        vc, uc = pix // w, pix % w
-        vv = (vc[:, None] + dv).clamp(0, h - 1)
-        uu = (uc[:, None] + du).clamp(0, w - 1)
-        inside = (torch.take(label, (bc * (h * w))[:, None] + vv * w + uu) == lab[:, None]).float()
-        g = torch.stack([(inside * gw * du).sum(1), (inside * gw * dv).sum(1)], 1)  # (M', 2) in (u, v)
-        gn = g.norm(dim=1, keepdim=True)
-        ok = gn[:, 0] > 1e-3
-        nrm = -g / gn.clamp_min(1e-6)
+            # 3. normals: −∇(G_σ ∗ 1[label = own link]) at the pixel (window inside the crop, whose border is bg)
+            r = cfg.normal_radius
+            off = torch.arange(-r, r + 1)
+            dv, du = torch.meshgrid(off, off, indexing="ij")
+            dv, du = dv.reshape(-1), du.reshape(-1)
+            gw = torch.exp(-(dv ** 2 + du ** 2).float() / (2 * cfg.normal_sigma ** 2))
+            vc, uc = pix // w, pix % w
+            vv = (vc[:, None] + dv).clamp(0, h - 1)
+            uu = (uc[:, None] + du).clamp(0, w - 1)
+            inside = (torch.take(label, (bc * (h * w))[:, None] + vv * w + uu) == lab[:, None]).float()
+            g = torch.stack([(inside * gw * du).sum(1), (inside * gw * dv).sum(1)], 1)  # (M', 2) in (u, v)
+            gn = g.norm(dim=1, keepdim=True)
+            ok = gn[:, 0] > 1e-3
+            nrm = -g / gn.clamp_min(1e-6)
 
-        # 4. surface points behind the contour pixels, in link coordinates
-        uvf = torch.stack([u, v], 1).float()
-        X0 = torch.zeros(flat.shape[0], 3)
-        local = torch.zeros(flat.shape[0], 3)
-        tri_sel = torch.take(tri, flat)
-        mesh_v = self.rig.mesh.vertices.float()
-        for b in range(B):
-            sel = (b_idx == b).nonzero().squeeze(1)
-            if sel.numel() == 0:
-                continue
-            sp = surface_points(self.cams, c_idx[sel], uvf[sel], tri_sel[sel], verts[b], self.faces)
-            X0[sel] = sp.X
-            local[sel] = (sp.bary[:, :, None] * mesh_v[self.faces[tri_sel[sel]]]).sum(1)
-            ok[sel] &= sp.valid
+            # 4. surface points behind the contour pixels, in link coordinates
+            uvf = torch.stack([u, v], 1).float()
+            X0 = torch.zeros(flat.shape[0], 3)
+            local = torch.zeros(flat.shape[0], 3)
+            tri_sel = torch.take(tri, flat)
+            mesh_v = self.rig.mesh.vertices.float()
+            for b in range(B):
+                sel = (b_idx == b).nonzero().squeeze(1)
+                if sel.numel() == 0:
+                    continue
+                sp = surface_points(self.cams, c_idx[sel], uvf[sel], tri_sel[sel], verts[b], self.faces)
+                X0[sel] = sp.X
+                local[sel] = (sp.bary[:, :, None] * mesh_v[self.faces[tri_sel[sel]]]).sum(1)
+                ok[sel] &= sp.valid
+
+            if not all(cfg.rerender):
+                self._keep_contour(pose, B, b_idx, c_idx, bc, lab, in_model, out_model, slot, local, uvf, nrm, ok,
+                                   X0, label, group_img, y0, x0)
 
         # 5. contour displacement along the normal line
         s_base, sig_it = self._schedule()
@@ -557,6 +575,44 @@ class RegionModality(Modality):
         nv = self.corr.valid.sum(1).float()
         self.stats = {"lines": nv, "abs_mu_px": (self.corr.mu.abs() * self.corr.valid).sum(1) / nv.clamp_min(1),
                       "scale_px": s_base}
+
+    def _keep_contour(self, pose, B, b_idx, c_idx, bc, lab, in_model, out_model, slot, local, uvf, nrm, ok, X0,
+                      label, group_img, y0, x0) -> None:
+        """Keep an extracted contour for the iterations that do not render (``RegionConfig.rerender``): its lines'
+        fields, and a second link-bound point per line, at the contour point's depth one pixel along its image
+        normal, whose projection gives the normal at another pose."""
+        Kinv, Rt, Cc = self._Kinv[c_idx], self._Rt[c_idx], self._centers[c_idx]
+        z = ((X0 - Cc) * Rt[:, :, 2]).sum(1, keepdim=True)                          # camera depth of X0
+        px = torch.cat([uvf + nrm, torch.ones_like(uvf[:, :1])], 1)
+        X1 = Cc + (Rt @ (Kinv @ px[..., None]))[..., 0] * z
+        T = self.rig.link_transforms(pose.detach().float())[b_idx, self.body_links[lab]]   # (M, 4, 4)
+        local1 = (T[:, :3, :3].transpose(1, 2) @ (X1 - T[:, :3, 3])[..., None])[..., 0]
+        self._contour = dict(B=B, lines=(b_idx, c_idx, bc, lab, in_model, out_model, slot, local), local1=local1,
+                             ok=ok, crops=(label, group_img, y0, x0))
+
+    def _moved_contour(self, pose):
+        """The kept contour's lines at ``pose``: their points and normals moved with their links and projected
+        again; the render's link and group crops (for the samples' usability) stay those of the extraction."""
+        b_idx, c_idx, bc, lab, in_model, out_model, slot, local = self._contour["lines"]
+        T = self.rig.link_transforms(pose.detach().float())[b_idx, self.body_links[lab]]   # (M, 4, 4)
+        R, t = T[:, :3, :3], T[:, :3, 3]
+        X0 = (R @ local[..., None])[..., 0] + t
+        X1 = (R @ self._contour["local1"][..., None])[..., 0] + t
+        K, Rc = self.cams._K64.float()[c_idx], self.cams._R64.float()[c_idx]
+        Cc = self._centers[c_idx]
+
+        def project(X):
+            x = (Rc @ (X - Cc)[..., None])[..., 0]
+            z = x[:, 2:3]
+            return (K[:, :2, :2] @ (x[:, :2] / z.clamp_min(1e-6))[..., None])[..., 0] + K[:, :2, 2], z[:, 0]
+
+        uv0, z0 = project(X0)
+        uv1, _ = project(X1)
+        d = uv1 - uv0
+        dn = d.norm(dim=1, keepdim=True)
+        ok = self._contour["ok"] & (z0 > 1e-3) & (dn[:, 0] > 1e-6)
+        nrm = d / dn.clamp_min(1e-6)
+        return (b_idx, c_idx, bc, lab, in_model, out_model, slot, local, uv0, nrm, ok, X0, *self._contour["crops"])
 
     def _line_distribution(self, b_idx, c_idx, bc, lab, in_model, out_model, uv, nrm, s_line, label, group_img,
                            y0, x0, n_samples: int):
