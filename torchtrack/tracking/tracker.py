@@ -423,7 +423,7 @@ class _HypothesisWorkers:
         if shadow is None:
             shadow = self.local.tracker = Tracker(*self.args)
         src, dst = tracker.region, shadow.region
-        dst.images, dst.cells, dst._renders = src.images, src.cells, []
+        dst.images, dst.cells, dst._renders, dst._contour = src.images, src.cells, [], None
         dst.colour.hist = src.colour.hist
         mods = []
         for m in tracker.modalities:
