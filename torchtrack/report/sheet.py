@@ -63,7 +63,13 @@ def contact_sheet(dataset, markers: np.ndarray | None, marker_names: list[str], 
     cams = dataset.cameras
     C, R = len(cams), len(frames)
     W, H = cams[0].width, cams[0].height
-    fig, axes = plt.subplots(R, C, figsize=(C * W * scale / 100, R * H * scale / 100 + 0.3 * R), dpi=100,
+    # a panel title that would run into the next one (about 7 px per character at 8 pt) takes two lines
+    longest = max(len(cam.name) for cam in cams) + len("  frame ") + len(str(max(frames)))
+    if labels is not None:
+        longest += 4 + max(len(str(labels[t])) for t in frames)
+    two_lines = longest * 7 > W * scale
+    title_in = 0.45 if two_lines else 0.3
+    fig, axes = plt.subplots(R, C, figsize=(C * W * scale / 100, R * (H * scale / 100 + title_in)), dpi=100,
                              squeeze=False)
     idx = {n: i for i, n in enumerate(marker_names)}
     sets = {} if markers is None else {"ground truth": (markers, "#00ff66")}
@@ -88,7 +94,7 @@ def contact_sheet(dataset, markers: np.ndarray | None, marker_names: list[str], 
             ax.set_xticks([])
             ax.set_yticks([])
             label = f"  [{labels[t]}]" if labels is not None else ""
-            ax.set_title(f"{cam.name}  frame {t}{label}", fontsize=8)
+            ax.set_title(f"{cam.name}{chr(10) if two_lines else '  '}frame {t}{label}", fontsize=8)
     if len(sets) > 1 or (sets and outlines is not None):
         handles = [plt.Line2D([], [], color=col, lw=2, label=n) for n, (_, col) in sets.items()]
         fig.legend(handles=handles, loc="lower center", ncol=len(sets), fontsize=8)
