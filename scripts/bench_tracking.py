@@ -135,7 +135,8 @@ class Stepper:
     """``tracker.step`` frame after frame as ``pipeline.track_pass`` runs it: the frames are read in a thread
     while the one before is tracked (``pipeline.read_ahead``), and each step is given the next frame's images
     where the tracker takes them (``next_images``: the next frame's quantisation overlaps this frame's tail;
-    older checkouts have no such argument). The reading is outside each step's timing, as there."""
+    older checkouts have no such argument). The reading is outside each step's timing, as there. Written out
+    rather than taken from ``pipeline`` because the worker also runs on older checkouts."""
 
     def __init__(self, tracker, batch, n_frames: int):
         import inspect

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import shutil
 import copy
+import itertools
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -149,15 +150,9 @@ def read_ahead(dataset, n: int):
 
 def with_next(items):
     """(item, the next item) for every item of an iterable; the last one's next is None."""
-    it = iter(items)
-    cur = next(it, _END)
-    while cur is not _END:
-        nxt = next(it, _END)
-        yield cur, (None if nxt is _END else nxt)
-        cur = nxt
-
-
-_END = object()
+    now, ahead = itertools.tee(items)
+    next(ahead, None)
+    return itertools.zip_longest(now, ahead)
 
 
 def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[dict] = None,

@@ -51,7 +51,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Optional, Sequence
+from typing import NamedTuple, Optional, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -147,6 +147,35 @@ class Correspondences:
     uv: torch.Tensor
     normal: torch.Tensor
     valid: torch.Tensor
+
+
+class ContourLines(NamedTuple):
+    """The M contour lines of one extraction (``RegionModality.update_correspondences``, steps 1–4).
+
+    Attributes:
+        b_idx, c_idx, bc, lab: (M,) long problem, camera, problem·C + camera, body link (compact).
+        in_model, out_model: (M,) long inner and outer colour model.  slot: (M,) long slot within its problem.
+        local: (M, 3) surface point in link coordinates.  uv: (M, 2) contour pixel.  nrm: (M, 2) outward normal.
+        ok: (M,) bool usable.  X0: (M, 3) surface point in the world.
+        label, group_img: (BC, h, w) rendered link and group crops with origins y0, x0 (BC,).
+    """
+
+    b_idx: torch.Tensor
+    c_idx: torch.Tensor
+    bc: torch.Tensor
+    lab: torch.Tensor
+    in_model: torch.Tensor
+    out_model: torch.Tensor
+    slot: torch.Tensor
+    local: torch.Tensor
+    uv: torch.Tensor
+    nrm: torch.Tensor
+    ok: torch.Tensor
+    X0: torch.Tensor
+    label: torch.Tensor
+    group_img: torch.Tensor
+    y0: torch.Tensor
+    x0: torch.Tensor
 
 
 _NEIGHBOURS = ((-1, 0), (1, 0), (0, -1), (0, 1))
@@ -291,7 +320,7 @@ class RegionModality(Modality):
         self.iteration = 0
         self.stats: dict = {}
         self._renders: list = []              # the last few (pose, margin, render) of this frame (``render``)
-        self._contour: Optional[dict] = None
+        self._contour: Optional[tuple] = None  # (ContourLines, second points) of this frame (``rerender``)
 
     # ------------------------------------------------------------------ per frame
     def set_images(self, images: torch.Tensor, cells: Optional[torch.Tensor] = None) -> None:
@@ -464,76 +493,16 @@ class RegionModality(Modality):
             raise RuntimeError(f"{self.name}: set_images and update_colours before update_correspondences")
         cfg = self.cfg
         B = pose.shape[0]
-        C = len(self.cams)
-        L, K, N = len(self.body_links), cfg.lines_per_link, self.n_slots
+        C, N = len(self.cams), self.n_slots
         k = self.iteration
-        reuse = 0 < k < len(cfg.rerender) and not cfg.rerender[k] and self._contour is not None \
-            and self._contour["B"] == B
-        if reuse:
-            b_idx, c_idx, bc, lab, in_model, out_model, slot, local, uvf, nrm, ok, X0, label, group_img, y0, x0 = \
-                self._moved_contour(pose)
+        kept = self._contour is not None and self._contour[0].y0.shape[0] == B * C     # of this frame and B
+        if 0 < k < len(cfg.rerender) and not cfg.rerender[k] and kept:
+            lines = self._moved_contour(pose)
         else:
-            # 1. everything below runs on per-view windows around the silhouettes (rendered so)
-            tri, depth, y0, x0, verts = self.render(pose, cfg.normal_radius + 1)
-            h, w = tri.shape[1:]
-            label = torch.take(self._face_link_bg, tri)                                 # (BC, h, w), −1 = bg
-            group_img = torch.take(self._face_group_bg, tri)
-
-            # 2. contour pixels and their slots
-            is_c, outside = contour_pixels(label, group_img, depth, self.n_groups, cfg.depth_margin,
-                                           cfg.inner_contours)
-            flat = is_c.reshape(-1).nonzero().squeeze(1)                                # (M,) into (BC, h, w)
-            pix = flat % (h * w)
-            bc = flat // (h * w)
-            lab = torch.take(label, flat).long()
-            v, u = pix // w + y0[bc], pix % w + x0[bc]                                  # full-image pixel
-            group = bc * L + lab                                                        # (b, c, l) key
-            key = group * (1 << 31) + _hash(v * self.W + u)
-            order = torch.argsort(key)
-            flat, pix, bc, lab, group, u, v = (x[order] for x in (flat, pix, bc, lab, group, u, v))
-            counts = torch.bincount(group, minlength=B * C * L)
-            starts = torch.cumsum(counts, 0) - counts
-            rank = torch.arange(flat.shape[0]) - starts[group]
-            keep = rank < K
-            flat, pix, bc, lab, rank, u, v = (x[keep] for x in (flat, pix, bc, lab, rank, u, v))
-            b_idx, c_idx = bc // C, bc % C
-            slot = (c_idx * L + lab) * K + rank                                         # (M',) slot within problem
-            in_model = torch.take(group_img, flat).long()
-            out_model = torch.take(outside, flat).long()
-
-            # 3. normals: −∇(G_σ ∗ 1[label = own link]) at the pixel (window inside the crop, whose border is bg)
-            r = cfg.normal_radius
-            off = torch.arange(-r, r + 1)
-            dv, du = torch.meshgrid(off, off, indexing="ij")
-            dv, du = dv.reshape(-1), du.reshape(-1)
-            gw = torch.exp(-(dv ** 2 + du ** 2).float() / (2 * cfg.normal_sigma ** 2))
-            vc, uc = pix // w, pix % w
-            vv = (vc[:, None] + dv).clamp(0, h - 1)
-            uu = (uc[:, None] + du).clamp(0, w - 1)
-            inside = (torch.take(label, (bc * (h * w))[:, None] + vv * w + uu) == lab[:, None]).float()
-            g = torch.stack([(inside * gw * du).sum(1), (inside * gw * dv).sum(1)], 1)  # (M', 2) in (u, v)
-            gn = g.norm(dim=1, keepdim=True)
-            ok = gn[:, 0] > 1e-3
-            nrm = -g / gn.clamp_min(1e-6)
-
-            # 4. surface points behind the contour pixels, in link coordinates
-            uvf = torch.stack([u, v], 1).float()
-            X0 = torch.zeros(flat.shape[0], 3)
-            local = torch.zeros(flat.shape[0], 3)
-            tri_sel = torch.take(tri, flat)
-            mesh_v = self.rig.mesh.vertices.float()
-            for b in range(B):
-                sel = (b_idx == b).nonzero().squeeze(1)
-                if sel.numel() == 0:
-                    continue
-                sp = surface_points(self.cams, c_idx[sel], uvf[sel], tri_sel[sel], verts[b], self.faces)
-                X0[sel] = sp.X
-                local[sel] = (sp.bary[:, :, None] * mesh_v[self.faces[tri_sel[sel]]]).sum(1)
-                ok[sel] &= sp.valid
-
+            lines = self._extracted_contour(pose)
             if not all(cfg.rerender):
-                self._keep_contour(pose, B, b_idx, c_idx, bc, lab, in_model, out_model, slot, local, uvf, nrm, ok,
-                                   X0, label, group_img, y0, x0)
+                self._keep_contour(pose, lines)
+        b_idx, c_idx, bc, lab, in_model, out_model, slot, local, uvf, nrm, ok, X0, label, group_img, y0, x0 = lines
 
         # 5. contour displacement along the normal line
         s_base, sig_it = self._schedule()
@@ -576,32 +545,97 @@ class RegionModality(Modality):
         self.stats = {"lines": nv, "abs_mu_px": (self.corr.mu.abs() * self.corr.valid).sum(1) / nv.clamp_min(1),
                       "scale_px": s_base}
 
-    def _keep_contour(self, pose, B, b_idx, c_idx, bc, lab, in_model, out_model, slot, local, uvf, nrm, ok, X0,
-                      label, group_img, y0, x0) -> None:
-        """Keep an extracted contour for the iterations that do not render (``RegionConfig.rerender``): its lines'
-        fields, and a second link-bound point per line, at the contour point's depth one pixel along its image
-        normal, whose projection gives the normal at another pose."""
+    def _extracted_contour(self, pose: torch.Tensor) -> ContourLines:
+        """Steps 1–4 of ``update_correspondences``: render at ``pose`` (B, P) and extract its contour lines."""
+        cfg = self.cfg
+        B = pose.shape[0]
+        C = len(self.cams)
+        L, K = len(self.body_links), cfg.lines_per_link
+        # 1. everything below runs on per-view windows around the silhouettes (rendered so)
+        tri, depth, y0, x0, verts = self.render(pose, cfg.normal_radius + 1)
+        h, w = tri.shape[1:]
+        label = torch.take(self._face_link_bg, tri)                                 # (BC, h, w), −1 = bg
+        group_img = torch.take(self._face_group_bg, tri)
+
+        # 2. contour pixels and their slots
+        is_c, outside = contour_pixels(label, group_img, depth, self.n_groups, cfg.depth_margin,
+                                       cfg.inner_contours)
+        flat = is_c.reshape(-1).nonzero().squeeze(1)                                # (M,) into (BC, h, w)
+        pix = flat % (h * w)
+        bc = flat // (h * w)
+        lab = torch.take(label, flat).long()
+        v, u = pix // w + y0[bc], pix % w + x0[bc]                                  # full-image pixel
+        group = bc * L + lab                                                        # (b, c, l) key
+        key = group * (1 << 31) + _hash(v * self.W + u)
+        order = torch.argsort(key)
+        flat, pix, bc, lab, group, u, v = (x[order] for x in (flat, pix, bc, lab, group, u, v))
+        counts = torch.bincount(group, minlength=B * C * L)
+        starts = torch.cumsum(counts, 0) - counts
+        rank = torch.arange(flat.shape[0]) - starts[group]
+        keep = rank < K
+        flat, pix, bc, lab, rank, u, v = (x[keep] for x in (flat, pix, bc, lab, rank, u, v))
+        b_idx, c_idx = bc // C, bc % C
+        slot = (c_idx * L + lab) * K + rank                                         # (M',) slot within problem
+        in_model = torch.take(group_img, flat).long()
+        out_model = torch.take(outside, flat).long()
+
+        # 3. normals: −∇(G_σ ∗ 1[label = own link]) at the pixel (window inside the crop, whose border is bg)
+        r = cfg.normal_radius
+        off = torch.arange(-r, r + 1)
+        dv, du = torch.meshgrid(off, off, indexing="ij")
+        dv, du = dv.reshape(-1), du.reshape(-1)
+        gw = torch.exp(-(dv ** 2 + du ** 2).float() / (2 * cfg.normal_sigma ** 2))
+        vc, uc = pix // w, pix % w
+        vv = (vc[:, None] + dv).clamp(0, h - 1)
+        uu = (uc[:, None] + du).clamp(0, w - 1)
+        inside = (torch.take(label, (bc * (h * w))[:, None] + vv * w + uu) == lab[:, None]).float()
+        g = torch.stack([(inside * gw * du).sum(1), (inside * gw * dv).sum(1)], 1)  # (M', 2) in (u, v)
+        gn = g.norm(dim=1, keepdim=True)
+        ok = gn[:, 0] > 1e-3
+        nrm = -g / gn.clamp_min(1e-6)
+
+        # 4. surface points behind the contour pixels, in link coordinates
+        uvf = torch.stack([u, v], 1).float()
+        X0 = torch.zeros(flat.shape[0], 3)
+        local = torch.zeros(flat.shape[0], 3)
+        tri_sel = torch.take(tri, flat)
+        mesh_v = self.rig.mesh.vertices.float()
+        for b in range(B):
+            sel = (b_idx == b).nonzero().squeeze(1)
+            if sel.numel() == 0:
+                continue
+            sp = surface_points(self.cams, c_idx[sel], uvf[sel], tri_sel[sel], verts[b], self.faces)
+            X0[sel] = sp.X
+            local[sel] = (sp.bary[:, :, None] * mesh_v[self.faces[tri_sel[sel]]]).sum(1)
+            ok[sel] &= sp.valid
+        return ContourLines(b_idx, c_idx, bc, lab, in_model, out_model, slot, local, uvf, nrm, ok, X0, label,
+                            group_img, y0, x0)
+
+    def _keep_contour(self, pose: torch.Tensor, lines: ContourLines) -> None:
+        """Keep an extracted contour for the iterations that do not render (``RegionConfig.rerender``), with a
+        second link-bound point per line, at the contour point's depth one pixel along its image normal, whose
+        projection gives the normal at another pose."""
+        c_idx, uvf, nrm, X0 = lines.c_idx, lines.uv, lines.nrm, lines.X0
         Kinv, Rt, Cc = self._Kinv[c_idx], self._Rt[c_idx], self._centers[c_idx]
         z = ((X0 - Cc) * Rt[:, :, 2]).sum(1, keepdim=True)                          # camera depth of X0
         px = torch.cat([uvf + nrm, torch.ones_like(uvf[:, :1])], 1)
         X1 = Cc + (Rt @ (Kinv @ px[..., None]))[..., 0] * z
-        T = self.rig.link_transforms(pose.detach().float())[b_idx, self.body_links[lab]]   # (M, 4, 4)
+        T = self.rig.link_transforms(pose.detach().float())[lines.b_idx, self.body_links[lines.lab]]   # (M, 4, 4)
         local1 = (T[:, :3, :3].transpose(1, 2) @ (X1 - T[:, :3, 3])[..., None])[..., 0]
-        self._contour = dict(B=B, lines=(b_idx, c_idx, bc, lab, in_model, out_model, slot, local), local1=local1,
-                             ok=ok, crops=(label, group_img, y0, x0))
+        self._contour = (lines, local1)
 
-    def _moved_contour(self, pose):
+    def _moved_contour(self, pose: torch.Tensor) -> ContourLines:
         """The kept contour's lines at ``pose``: their points and normals moved with their links and projected
         again; the render's link and group crops (for the samples' usability) stay those of the extraction."""
-        b_idx, c_idx, bc, lab, in_model, out_model, slot, local = self._contour["lines"]
-        T = self.rig.link_transforms(pose.detach().float())[b_idx, self.body_links[lab]]   # (M, 4, 4)
+        lines, local1 = self._contour
+        T = self.rig.link_transforms(pose.detach().float())[lines.b_idx, self.body_links[lines.lab]]   # (M, 4, 4)
         R, t = T[:, :3, :3], T[:, :3, 3]
-        X0 = (R @ local[..., None])[..., 0] + t
-        X1 = (R @ self._contour["local1"][..., None])[..., 0] + t
-        K, Rc = self.cams._K64.float()[c_idx], self.cams._R64.float()[c_idx]
-        Cc = self._centers[c_idx]
+        X0 = (R @ lines.local[..., None])[..., 0] + t
+        X1 = (R @ local1[..., None])[..., 0] + t
+        c_idx = lines.c_idx
+        K, Rc, Cc = self.cams._K64.float()[c_idx], self.cams._R64.float()[c_idx], self._centers[c_idx]
 
-        def project(X):
+        def project(X):   # into each line's own camera, the depth kept off zero (behind: not ok below)
             x = (Rc @ (X - Cc)[..., None])[..., 0]
             z = x[:, 2:3]
             return (K[:, :2, :2] @ (x[:, :2] / z.clamp_min(1e-6))[..., None])[..., 0] + K[:, :2, 2], z[:, 0]
@@ -610,9 +644,8 @@ class RegionModality(Modality):
         uv1, _ = project(X1)
         d = uv1 - uv0
         dn = d.norm(dim=1, keepdim=True)
-        ok = self._contour["ok"] & (z0 > 1e-3) & (dn[:, 0] > 1e-6)
-        nrm = d / dn.clamp_min(1e-6)
-        return (b_idx, c_idx, bc, lab, in_model, out_model, slot, local, uv0, nrm, ok, X0, *self._contour["crops"])
+        ok = lines.ok & (z0 > 1e-3) & (dn[:, 0] > 1e-6)
+        return lines._replace(uv=uv0, nrm=d / dn.clamp_min(1e-6), ok=ok, X0=X0)
 
     def _line_distribution(self, b_idx, c_idx, bc, lab, in_model, out_model, uv, nrm, s_line, label, group_img,
                            y0, x0, n_samples: int):
