@@ -220,6 +220,50 @@ def test_pose_prior_subset_and_errors(rig):
         mod.set_target(torch.zeros(1, 3))
 
 
+def test_pose_prior_deferring_to_the_images_moves_only_what_they_leave_open(rig):
+    """With an image modality and κ > 0 (information.py) the prior's pull is masked by the images' curvature: the
+    joints the images pin stay at the images' angles while the prior still sets a joint they do not see; the
+    masked rows are exact against finite differences; κ = 0, or no update yet, is the plain prior, bit for bit."""
+    pinned, free = ["right_knee", "left_knee", "right_elbow"], "left_elbow"
+    joints = pinned + [free]
+    image = _image_holding(rig, pinned, [0.2, -0.3, 0.4], weight=1e4)            # curvature 1e4 per rad²
+    target = torch.tensor([[0.9, 0.5, 1.2, 1.0]], dtype=DT)                    # far from the images on the pinned
+    start = pose_with(rig, right_knee=0.2, left_knee=-0.3, right_elbow=0.4)
+
+    def run(scale):
+        mod = PosePriorModality(rig.param_names, target, joints=joints, sigma_deg=5.0, image=image,
+                                information_scale=scale, weight=50.0)
+        x = start
+        for _ in range(4):                                                     # as the tracker alternates
+            image.update_correspondences(x)
+            mod.update_correspondences(x)
+            x, _ = solve(x, [image, mod])
+        return x, mod
+
+    plain, mod0 = run(0.0)
+    deferring, mod = run(100.0)
+    assert mod0.mask is None and mod.factors.shape == (1, 4)
+    f = mod.factors[0].sort().values
+    assert f[:3].max() < 0.02 and f[3] > 0.999                                 # three pinned, one open direction
+    M = mod.mask[0]
+    torch.testing.assert_close(M, M.T)
+    pin = [idx(rig, n) for n in pinned]
+    off_plain = (plain[0, pin] - start[0, pin]).abs().max()
+    off_deferring = (deferring[0, pin] - start[0, pin]).abs().max()
+    assert off_plain > 0.1 and off_deferring < 0.1 * off_plain, (off_plain, off_deferring)
+    assert abs(float(deferring[0, idx(rig, free)]) - 1.0) < 1e-3                 # the open joint reaches the target
+    check_jacobian(mod, deferring + 0.05)
+
+    again = PosePriorModality(rig.param_names, target, joints=joints, sigma_deg=5.0, image=image,
+                              information_scale=0.0, weight=50.0)
+    again.update_correspondences(start)
+    bare = PosePriorModality(rig.param_names, target, joints=joints, sigma_deg=5.0, weight=50.0)
+    assert torch.equal(again.residuals(start).r, bare.residuals(start).r)
+    assert torch.equal(again.residuals(start).J, bare.residuals(start).J)
+    with pytest.raises(ValueError, match="information_scale"):
+        PosePriorModality(rig.param_names, target, joints=joints, information_scale=-1.0)
+
+
 # ---------------------------------------------------------------------------------------------------------
 # safeguard and factory
 
@@ -312,6 +356,10 @@ def test_factory_builds_every_kind(rig):
     assert mods["foot_to_front"].min_displacement == pytest.approx(0.3 / 60)
     assert mods["hand_to_front"].loss == "huber" and mods["pose"].weight == 0.25
     assert mods["foot_to_front"].name == "foot_to_front_left"
+    image = _image_holding(rig, ["left_knee"], [0.1], weight=1.0)
+    deferring = build_prior_modality(rig, "pose", "left", target=torch.zeros(28), image=image,
+                                     options={"information_scale": 50.0})
+    assert deferring.image is image and deferring.information_scale == 50.0
     with pytest.raises(ValueError, match="previous_pose"):
         build_prior_modality(rig, "hand_to_front", "left", options={})
     with pytest.raises(ValueError, match="unknown prior kind"):

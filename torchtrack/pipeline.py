@@ -74,12 +74,14 @@ class PassResult:
 
 def prior_modalities(specs, frame: int, rig, tracker: Tracker, prior_cfg: dict, fps: float) -> list:
     """The soft-constraint modalities of the priors active at ``frame`` (paper Sect. 4), safeguarded when the
-    config says so. The "moves to front" priors take the previous frame's tracked pose as their reference."""
+    config says so. The "moves to front" priors take the previous frame's tracked pose as their reference; a pose
+    prior with ``information_scale`` > 0 defers to the tracker's region modality."""
     mods = []
     for spec in active_specs(specs, frame):
         kind = spec.kind
         mods.append(build_prior_modality(rig, **spec.modality_args(frame), previous_pose=tracker.history[-1],
-                                         dt=1.0 / fps, options=prior_cfg["modalities"][kind]))
+                                         dt=1.0 / fps, options=prior_cfg["modalities"][kind],
+                                         image=tracker.region))
     guard = dict(prior_cfg.get("safeguard", {}))
     if mods and guard.pop("enabled", False):
         mods = safeguard_priors(mods, tracker.region, tikhonov=tracker.tikhonov, **guard)

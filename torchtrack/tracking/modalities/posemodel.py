@@ -9,12 +9,10 @@ SMPLify's max-component approximation of the mixture), and the rows are that com
 so within one LM run the cost is one fixed function, as the solver requires.
 
 Where the images determine the pose, the prior must not pull it off them. With an image modality and an
-information scale κ > 0 the prior acts only in the directions the images leave undetermined: at each update the
-image energy's Gauss–Newton matrix over the joint angles, H_J = V diag(λ) Vᵀ (cost units per rad²), gives per
-eigen-direction the factor f_i = κ / (κ + λ_i) — near 1 where the contours say little (a leg over floor tiles
-of its own colour), near 0 where they pin the pose — and the rows become
+information scale κ > 0 the prior acts only in the directions the images leave undetermined
+(``information.py``): the rows become
 
-    r = L_k⁻¹ M (θ − μ_k),    M = V diag(√f) Vᵀ,
+    r = L_k⁻¹ M (θ − μ_k),    M = V diag(√f) Vᵀ,    f_i = κ / (κ + λ_i) over the image's Gauss–Newton H_J,
 
 again fixed within one LM run. κ = 0 is the plain mixture term.
 """
@@ -26,6 +24,7 @@ from typing import Optional
 import torch
 
 from torchtrack.motion.posemodel import PoseGMM
+from torchtrack.tracking.modalities.information import information_mask
 from torchtrack.tracking.modality import Modality, Residuals
 
 
@@ -61,15 +60,8 @@ class PoseModelModality(Modality):
         self.component = self.gmm.responsible(pose[:, self.gmm.joint_idx].double())
         self.mask = self.factors = None
         if self.image is not None and self.information_scale > 0:
-            from torchtrack.tracking.solver import normal_equations
-
-            blk = self.image.residuals(pose.double(), with_jacobian=True)
-            H, _ = normal_equations([blk], [self.image])                              # (B, P, P)
-            idx = self.gmm.joint_idx
-            lam, V = torch.linalg.eigh(H[:, idx][:, :, idx])
-            f = self.information_scale / (self.information_scale + lam.clamp_min(0))
-            self.mask = (V * f.sqrt()[:, None, :]) @ V.transpose(1, 2)
-            self.factors = f
+            self.mask, self.factors = information_mask(self.image, pose, self.gmm.joint_idx,
+                                                       self.information_scale)
 
     def residuals(self, pose: torch.Tensor, with_jacobian: bool = True) -> Residuals:
         B, P = pose.shape

@@ -23,7 +23,8 @@ are zero there too), so a satisfied prior does not pull at all.
   at least d_min per frame.
 - ``ElbowBentModality`` (F7/8): the interior elbow angle a = ∠(shoulder − elbow, wrist − elbow) of the feature
   points, hinge r = max(0, a − a_max)/σ (a_max = the feature's strict 110° by default).
-- ``PosePriorModality``: joint angles Θ (not the root) toward a target Θ* (the source frame's), r = (Θ − Θ*)/σ.
+- ``PosePriorModality``: joint angles Θ (not the root) toward a target Θ* (the source frame's), r = (Θ − Θ*)/σ;
+  optionally deferring to the images (``information.py``: only in the directions they leave undetermined).
 - ``SafeguardedPrior`` wraps any of them and lowers its weight where it fights the image evidence (beyond the
   paper; see its docstring).
 
@@ -37,6 +38,7 @@ from typing import Optional, Sequence
 
 import torch
 
+from torchtrack.tracking.modalities.information import information_mask
 from torchtrack.tracking.modality import Modality, Residuals
 from torchtrack.tracking.solver import normal_equations, robust_cost
 
@@ -275,17 +277,28 @@ class PosePriorModality(Modality):
     Computed as a difference first (not as A·χ − b), so r is exactly zero at χ_j = Θ*_j. J is the constant
     selection matrix / σ (B, J, P).
 
+    With an image modality and an information scale κ > 0 (ours, as the class-agnostic pose model does) the
+    prior defers to the images: at each ``update_correspondences`` the mask M of ``information.py`` is taken from
+    the image's Gauss–Newton matrix over these joints, and the rows become r = M (χ_J − Θ*)/σ, J = M·S/σ, fixed
+    until the next update. A target that disagrees with what the images pin (the subject's own style of holding
+    the head, say) then hardly pulls; where the images leave a direction open (a limb over background of its
+    colour, a turn they cannot see) the prior decides as before.
+
     Args:
         param_names: the P pose parameter names; the joints are those not starting with ``root_`` (or
             ``joints`` when given).
         target: (B|1, J) or (J,) target angles Θ* (radians) of the J selected joints, in parameter order.
         sigma_deg: degrees per unit residual.
         joints: optional names of the parameters to constrain.
+        image: the image modality to defer to, updated before this one at each correspondence iteration (the
+            tracker updates modalities in list order); None = the plain prior.
+        information_scale: κ, cost units per rad² (0 = the plain prior, whatever ``image`` is).
         (name, weight, loss, loss_scale): see ``Modality``.
     """
 
     def __init__(self, param_names: Sequence[str], target: torch.Tensor, *, sigma_deg: float = 10.0,
-                 joints: Optional[Sequence[str]] = None, name: str = "pose_prior",
+                 joints: Optional[Sequence[str]] = None, image: Optional[Modality] = None,
+                 information_scale: float = 0.0, name: str = "pose_prior",
                  weight: float | torch.Tensor = 1.0, loss: str = "l2", loss_scale: float = 1.0):
         super().__init__(name, weight, loss, loss_scale)
         names = list(param_names)
@@ -295,10 +308,15 @@ class PosePriorModality(Modality):
             raise ValueError(f"{name}: unknown joints {unknown}")
         if not sigma_deg > 0:
             raise ValueError(f"{name}: sigma_deg must be positive, got {sigma_deg}")
+        if not information_scale >= 0:
+            raise ValueError(f"{name}: information_scale must be ≥ 0, got {information_scale}")
         self.n_params = len(names)
         self.joint_idx = torch.tensor([names.index(j) for j in joints], dtype=torch.long)
         self.joint_names = tuple(joints)
         self.sigma = math.radians(sigma_deg)
+        self.image, self.information_scale = image, float(information_scale)
+        self.mask: Optional[torch.Tensor] = None          # (B, J, J) M, or None (= I)
+        self.factors: Optional[torch.Tensor] = None       # (B, J) f_i of the last update, for logs
         self.set_target(target)
 
     def set_target(self, target: torch.Tensor) -> None:
@@ -311,16 +329,28 @@ class PosePriorModality(Modality):
                              f"{tuple(target.shape)}")
         self.target = target
 
+    def update_correspondences(self, pose: torch.Tensor) -> None:
+        """With an image modality and κ > 0, fix the mask M at ``pose`` (B, P)."""
+        self.mask = self.factors = None
+        if self.image is not None and self.information_scale > 0:
+            self.mask, self.factors = information_mask(self.image, pose, self.joint_idx, self.information_scale)
+
     def residuals(self, pose: torch.Tensor, with_jacobian: bool = True) -> Residuals:
         B, P = pose.shape
         if P != self.n_params:
             raise ValueError(f"{self.name}: pose has P = {P}, expected {self.n_params}")
         r = (pose[:, self.joint_idx] - self.target.to(pose.dtype).expand(B, -1)) / self.sigma
+        mask = self.mask.to(pose.dtype) if self.mask is not None and self.mask.shape[0] == B else None
+        if mask is not None:
+            r = (mask @ r[..., None])[..., 0]
         J = None
         if with_jacobian:
             n = len(self.joint_names)
             J = pose.new_zeros(B, n, P)
-            J[:, torch.arange(n), self.joint_idx] = 1.0 / self.sigma
+            if mask is None:
+                J[:, torch.arange(n), self.joint_idx] = 1.0 / self.sigma
+            else:
+                J[:, :, self.joint_idx] = mask / self.sigma
         return Residuals(r=r, J=J, name=self.name, group=1)
 
 
@@ -433,7 +463,8 @@ def safeguard_priors(priors: Sequence[Modality], image: Modality, **options) -> 
 
 def build_prior_modality(rig, kind: str, side: str, *, confidence: float = 1.0,
                          target: Optional[torch.Tensor] = None, previous_pose: Optional[torch.Tensor] = None,
-                         dt: Optional[float] = None, options: Optional[dict] = None) -> Modality:
+                         dt: Optional[float] = None, options: Optional[dict] = None,
+                         image: Optional[Modality] = None) -> Modality:
     """Build the soft constraint of one active prior at one frame.
 
     Args:
@@ -445,6 +476,7 @@ def build_prior_modality(rig, kind: str, side: str, *, confidence: float = 1.0,
         dt: frame time in seconds (turns ``min_speed`` into the per-frame ``min_displacement``).
         options: the kind's ``[modalities.<kind>]`` section of configs/priors.toml: ``weight``, ``loss``,
             ``loss_scale`` and the constructor's keywords (``min_speed`` in m/s for the "to front" kinds).
+        image: the frame's image modality, which a pose prior with ``information_scale`` > 0 defers to.
     """
     opts = dict(options or {})
     weight = float(opts.pop("weight", 1.0)) * float(confidence)
@@ -464,5 +496,5 @@ def build_prior_modality(rig, kind: str, side: str, *, confidence: float = 1.0,
     if kind == "pose":
         if target is None:
             raise ValueError("pose: needs the target joint angles")
-        return PosePriorModality(rig.param_names, torch.as_tensor(target), **opts, **common)
+        return PosePriorModality(rig.param_names, torch.as_tensor(target), image=image, **opts, **common)
     raise ValueError(f"unknown prior kind {kind!r}; expected one of {PRIOR_MODALITY_KINDS}")
