@@ -553,3 +553,36 @@ def test_bench_tracking_paired_workers_take_turns_on_the_same_frames():
         assert out[name]["frames_timed"] == 6 and out[name]["mean_ms_per_frame"] > 0
     assert out["last_pose_max_abs_diff"] == 0.0
     assert out["speedup"]["total"] > 0
+
+
+def test_prior_markers_script_splits_the_frames_by_pose_prior(tmp_path):
+    """scripts/prior_markers.py: per marker, the initial step's and the last iteration's mean error over the frames
+    where a template pose prior acts and over the others; a run without metrics.json is one clear error."""
+    mod = _script("prior_markers")
+    names = ["pelvis", "head"]
+    truth = np.zeros((6, 2, 3))
+    data, run = tmp_path / "data", tmp_path / "run"
+    data.mkdir()
+    np.savez(data / "groundtruth.npz", markers=truth, marker_names=np.array(names))
+    initial, last = truth.copy(), truth.copy()
+    initial[:, 1, 0] = 0.010                                   # the head 10 mm off everywhere at first
+    last[2:5, 1, 0] = 0.017                                    # 17 mm where the pose prior acts (frames 2-4) ...
+    last[:, 0, 1] = 0.004                                      # ... and the pelvis 4 mm off everywhere
+    for k, m in (("iter0", initial), ("iter2", last)):
+        (run / k).mkdir(parents=True)
+        np.savez(run / k / "markers.npz", markers=m)
+    (run / "iter2" / "priors.json").write_text(json.dumps({"priors": [
+        {"kind": "pose", "start": 2, "end": 4}, {"kind": "foot_on_ground", "start": 0, "end": 5}]}))
+    (run / "metrics.json").write_text(json.dumps({"dataset": str(data),
+                                                  "iterations": [{"iteration": 0}, {"iteration": 2}]}))
+    got = mod.run_figures(run)
+    assert got["iteration"] == 2
+    pose, other = got["kinds"]["pose_prior"], got["kinds"]["other"]
+    assert pose["frames"] == 3 and other["frames"] == 3
+    assert pose["initial"]["head"] == pytest.approx(10.0) and pose["last"]["head"] == pytest.approx(17.0)
+    assert other["last"]["head"] == pytest.approx(0.0) and other["last"]["pelvis"] == pytest.approx(4.0)
+    assert "+7.0" in mod.markdown([got], "pose_prior")
+    out = tmp_path / "m.json"
+    assert mod.main([str(run), "--out", str(out)]) == 0 and json.loads(out.read_text())["runs"][0]["iteration"] == 2
+    assert mod.main([str(tmp_path / "nothing"), "--out", str(tmp_path / "x.json")]) == 2
+    assert not (tmp_path / "x.json").exists()
