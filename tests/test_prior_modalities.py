@@ -264,6 +264,50 @@ def test_pose_prior_deferring_to_the_images_moves_only_what_they_leave_open(rig)
         PosePriorModality(rig.param_names, target, joints=joints, information_scale=-1.0)
 
 
+def test_a_deferring_prior_bends_only_the_elbow_the_images_leave_open(rig):
+    """DeferringPrior: the elbow-bent hinge, wrapped, bends the elbow the images do not see as the plain prior does,
+    and hardly moves the one they pin; the wrapped rows are exact against finite differences and equal the plain
+    prior's at the linearisation point; the factory wraps every kind but the pose prior when told to."""
+    from torchtrack.tracking.modalities.priors import DeferringPrior
+
+    joints = torch.tensor([i for i, n in enumerate(rig.param_names) if not n.startswith("root_")])
+    image = _image_holding(rig, ["right_elbow"], [0.3], weight=1e4)               # pins the right elbow
+    start = pose_with(rig, right_elbow=0.3, left_elbow=0.3, right_shoulder_x=-0.3)
+    bounds = dict(lower=rig.lower.double(), upper=rig.upper.double())
+
+    def run(wrap):
+        mods = [ElbowBentModality(rig, side, sigma_deg=5.0, weight=1e4) for side in ("right", "left")]
+        if wrap:
+            mods = [DeferringPrior(m, image, 10.0, joints) for m in mods]
+        x = start
+        for _ in range(4):
+            for m in [image, *mods]:
+                m.update_correspondences(x)
+            x, _ = solve(x, [image, *mods], **bounds)
+        return x, mods
+
+    plain, _ = run(False)
+    deferring, mods = run(True)
+    r, l = idx(rig, "right_elbow"), idx(rig, "left_elbow")
+    moved_plain = float(plain[0, r] - start[0, r])
+    moved_deferring = float(deferring[0, r] - start[0, r])
+    assert moved_plain > 0.5 and abs(moved_deferring) < 0.1 * moved_plain, (moved_plain, moved_deferring)
+    hinge = ElbowBentModality(rig, "left")
+    assert math.degrees(hinge.angle(deferring).item()) <= 110.0 + 0.05                # the open elbow still bends
+    assert abs(float(deferring[0, l] - plain[0, l])) < 1e-3
+
+    wrapped = mods[0]
+    wrapped.update_correspondences(start)
+    assert torch.equal(wrapped.residuals(start).r, wrapped.prior.residuals(start).r)
+    check_jacobian(wrapped, start + 0.01)
+    with pytest.raises(ValueError, match="information_scale"):
+        DeferringPrior(hinge, image, 0.0, joints)
+
+    opts = {"information_scale": 10.0, "sigma_deg": 5.0}
+    assert isinstance(build_prior_modality(rig, "elbow_bent", "left", options=opts, image=image), DeferringPrior)
+    assert isinstance(build_prior_modality(rig, "elbow_bent", "left", options=opts), ElbowBentModality)
+
+
 # ---------------------------------------------------------------------------------------------------------
 # safeguard and factory
 

@@ -27,6 +27,8 @@ are zero there too), so a satisfied prior does not pull at all.
   optionally deferring to the images (``information.py``: only in the directions they leave undetermined).
 - ``SafeguardedPrior`` wraps any of them and lowers its weight where it fights the image evidence (beyond the
   paper; see its docstring).
+- ``DeferringPrior`` wraps any of them so that it sees the joint angles only along the directions the images
+  leave undetermined (ours; ``information.py``).
 
 Jacobians are analytic, through ``rig.jacobian`` (dX/dχ of link-bound points).
 """
@@ -354,6 +356,55 @@ class PosePriorModality(Modality):
         return Residuals(r=r, J=J, name=self.name, group=1)
 
 
+class DeferringPrior(Modality):
+    """Any prior, seeing the joint angles only through the directions the images leave open (ours; the
+    nonlinear counterpart of ``PosePriorModality``'s ``information_scale``).
+
+    At ``update_correspondences(θ₀)`` (after the image modality's) the mask M of ``information.py`` is fixed
+    over the joint angles (identity on the root's parameters, whose units differ), and the prior is evaluated at
+
+        r'(θ) = r(θ₀ + M (θ − θ₀)),    J'(θ) = J(θ₀ + M (θ − θ₀)) · M,
+
+    an exact chain rule, so the solver minimises one fixed, consistent cost until the next update. At θ₀ the
+    prior's cost is unchanged, but its pull along a direction the contours pin (λ ≫ κ) is scaled by √(κ/(κ+λ)):
+    a foot or hand prior can still act where the images are silent, and hardly move what they see.
+
+    Args:
+        prior: the wrapped prior (its name, weight, loss are used).
+        image: the image modality to defer to.
+        information_scale: κ > 0, cost units per rad².
+        joint_idx: (J,) the joint-angle parameters (the rest pass through unmasked).
+    """
+
+    def __init__(self, prior: Modality, image: Modality, information_scale: float, joint_idx: torch.Tensor):
+        if not information_scale > 0:
+            raise ValueError(f"{prior.name}: information_scale must be positive, got {information_scale}")
+        super().__init__(prior.name, prior.weight, prior.loss, prior.loss_scale)
+        self.prior, self.image, self.information_scale = prior, image, float(information_scale)
+        self.joint_idx = torch.as_tensor(joint_idx, dtype=torch.long)
+        self.anchor: Optional[torch.Tensor] = None       # θ₀ (B, P)
+        self.mask: Optional[torch.Tensor] = None         # (B, P, P)
+        self.factors: Optional[torch.Tensor] = None      # (B, J), for logs
+
+    def update_correspondences(self, pose: torch.Tensor) -> None:
+        self.prior.update_correspondences(pose)
+        B, P = pose.shape
+        Mj, self.factors = information_mask(self.image, pose, self.joint_idx, self.information_scale)
+        M = torch.eye(P, dtype=torch.float64).expand(B, P, P).clone()
+        idx = self.joint_idx
+        M[:, idx[:, None], idx[None, :]] = Mj
+        self.anchor, self.mask = pose.detach().double().clone(), M
+
+    def residuals(self, pose: torch.Tensor, with_jacobian: bool = True) -> Residuals:
+        if self.mask is None or self.mask.shape[0] != pose.shape[0]:
+            return self.prior.residuals(pose, with_jacobian)
+        M, x0 = self.mask.to(pose.dtype), self.anchor.to(pose.dtype)
+        moved = x0 + ((M @ (pose - x0)[..., None])[..., 0])
+        blk = self.prior.residuals(moved, with_jacobian)
+        J = None if blk.J is None else blk.J @ M
+        return Residuals(r=blk.r, J=J, w=blk.w, name=blk.name, group=blk.group)
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Safeguard (beyond the paper): down-weight a prior where it fights the image evidence
 
@@ -476,9 +527,17 @@ def build_prior_modality(rig, kind: str, side: str, *, confidence: float = 1.0,
         dt: frame time in seconds (turns ``min_speed`` into the per-frame ``min_displacement``).
         options: the kind's ``[modalities.<kind>]`` section of configs/priors.toml: ``weight``, ``loss``,
             ``loss_scale`` and the constructor's keywords (``min_speed`` in m/s for the "to front" kinds).
-        image: the frame's image modality, which a pose prior with ``information_scale`` > 0 defers to.
+        image: the frame's image modality, which a prior with ``information_scale`` > 0 in its options defers
+            to: the pose prior by its own mask, the others wrapped in ``DeferringPrior``.
     """
     opts = dict(options or {})
+    if kind != "pose":
+        scale = float(opts.pop("information_scale", 0.0))
+        if scale > 0 and image is not None:
+            inner = build_prior_modality(rig, kind, side, confidence=confidence, target=target,
+                                         previous_pose=previous_pose, dt=dt, options=opts)
+            joints = torch.tensor([i for i, n in enumerate(rig.param_names) if not n.startswith("root_")])
+            return DeferringPrior(inner, image, scale, joints)
     weight = float(opts.pop("weight", 1.0)) * float(confidence)
     common = {"weight": weight, "loss": opts.pop("loss", "l2"), "loss_scale": float(opts.pop("loss_scale", 1.0))}
     if kind == "foot_on_ground":
