@@ -19,22 +19,24 @@ from pathlib import Path
 import numpy as np
 
 from torchtrack.core import InputError, atomic_write_json
+from torchtrack.report.table import load_metrics
 
 
-def _markers(path: Path) -> np.ndarray:
+def _markers(path: Path, shape: tuple) -> np.ndarray:
     if not path.is_file():
         raise InputError(path, "markers", "missing (not a finished iteration of a run?)")
-    return np.load(path)["markers"]
+    markers = np.load(path)["markers"]
+    if markers.shape != shape:
+        raise InputError(path, "markers", f"shape {markers.shape} does not match the truth's {shape}")
+    return markers
 
 
 def run_figures(run: Path, iteration: int | None = None) -> dict:
     """Per marker and kind of frame, the initial step's and iteration K's mean error in mm (see the module)."""
+    doc = load_metrics(run)
     metrics = run / "metrics.json"
-    if not metrics.is_file():
-        raise InputError(metrics, "metrics.json", "missing: not a run of `torchtrack track`")
-    doc = json.loads(metrics.read_text())
-    its = sorted(r["iteration"] for r in doc.get("iterations", []))
-    if not its or its[-1] < 1:
+    its = sorted(r["iteration"] for r in doc["iterations"])
+    if its[-1] < 1:
         raise InputError(metrics, "iterations", "needs a scored iteration after the initial step")
     k = its[-1] if iteration is None else int(iteration)
     if k not in its or k < 1:
@@ -44,10 +46,12 @@ def run_figures(run: Path, iteration: int | None = None) -> dict:
         raise InputError(gt_path, "groundtruth.npz", "missing: the data set RUN/metrics.json names has no truth")
     gt = np.load(gt_path)
     truth, names = gt["markers"], [str(n) for n in gt["marker_names"]]
-    err = {i: np.linalg.norm(_markers(run / f"iter{i}" / "markers.npz") - truth, axis=-1) * 1000 for i in (0, k)}
-    if err[0].shape != truth.shape[:2] or err[k].shape != truth.shape[:2]:
-        raise InputError(run, "markers", f"shape {err[k].shape} does not match the truth's {truth.shape[:2]}")
-    specs = json.loads((run / f"iter{k}" / "priors.json").read_text())["priors"]
+    err = {i: np.linalg.norm(_markers(run / f"iter{i}" / "markers.npz", truth.shape) - truth, axis=-1) * 1000
+           for i in (0, k)}
+    priors = run / f"iter{k}" / "priors.json"
+    if not priors.is_file():
+        raise InputError(priors, "priors", "missing (not an iteration of the loop?)")
+    specs = json.loads(priors.read_text())["priors"]
     pose = np.zeros(len(truth), bool)
     for s in specs:
         if s["kind"] == "pose":

@@ -40,6 +40,7 @@ from typing import Optional, Sequence
 
 import torch
 
+from torchtrack.motion.posemodel import joint_indices
 from torchtrack.tracking.modalities.information import information_mask
 from torchtrack.tracking.modality import Modality, Residuals
 from torchtrack.tracking.solver import normal_equations, robust_cost
@@ -536,8 +537,7 @@ def build_prior_modality(rig, kind: str, side: str, *, confidence: float = 1.0,
         if scale > 0 and image is not None:
             inner = build_prior_modality(rig, kind, side, confidence=confidence, target=target,
                                          previous_pose=previous_pose, dt=dt, options=opts)
-            joints = torch.tensor([i for i, n in enumerate(rig.param_names) if not n.startswith("root_")])
-            return DeferringPrior(inner, image, scale, joints)
+            return DeferringPrior(inner, image, scale, joint_indices(rig.param_names))
     weight = float(opts.pop("weight", 1.0)) * float(confidence)
     common = {"weight": weight, "loss": opts.pop("loss", "l2"), "loss_scale": float(opts.pop("loss_scale", 1.0))}
     if kind == "foot_on_ground":
