@@ -312,7 +312,7 @@ class Tracker:
         # thread while the colour models are updated here, and the next frame's colour cells after it. Both read
         # the one render of the tracked pose, made here first (a GL context belongs to one thread).
         ta = time.perf_counter()
-        self.region.render(pose, self.region._split_margin)
+        self.region.render_split(pose)
         agreement = self._thread().submit(self.agreement, pose, self.region.colour.hist)
         self._prepare(next_images)
         t1 = time.perf_counter()

@@ -410,10 +410,11 @@ class RegionModality(Modality):
         self._renders = [*self._renders[-(_RENDERS_KEPT - 1):], (pose.clone(), margin, out)]
         return out
 
-    @property
-    def _split_margin(self) -> int:
-        """Window margin of the renders that score, check and split the tracked pose (the colour band's)."""
-        return self.colour.cfg.bg_band_px + 2
+    def render_split(self, pose: torch.Tensor):
+        """``render`` at ``pose`` (B, P) in the windows that score, check and split it for the colour update
+        (their margin is the colour model's background band; ``image_score``, ``link_agreement`` and
+        ``update_colours`` share this render)."""
+        return self.render(pose, self.colour.cfg.bg_band_px + 2)
 
     def silhouette_posteriors(self, pose: torch.Tensor, hist: Optional[torch.Tensor] = None
                               ) -> tuple[torch.Tensor, ...]:
@@ -421,7 +422,7 @@ class RegionModality(Modality):
         body link (compact index) and p_f, its group's posterior against the background next to its link,
         clipped like the line posteriors, under the colour models ``hist`` (default the current ones). Returns
         four (M,) tensors (p_f float32)."""
-        tri, _, y0, x0, _ = self.render(pose, self._split_margin)       # the window of ``update_colours``
+        tri, _, y0, x0, _ = self.render_split(pose)
         C, H, W = len(self.cams), self.H, self.W
         h, w = tri.shape[1:]
         flat = (tri >= 0).reshape(-1).nonzero().squeeze(1)                          # row-major, as nonzero()
@@ -467,7 +468,7 @@ class RegionModality(Modality):
         if self.images is None:
             raise RuntimeError(f"{self.name}: set_images before update_colours")
         # the split only needs the silhouettes and their background band: render windows around them
-        tri_c, _, y0, x0, _ = self.render(pose, self._split_margin)
+        tri_c, _, y0, x0, _ = self.render_split(pose)
         B, C, H, W = self.cells.shape
         h, w = tri_c.shape[1:]
         cells = _crops(self.cells.reshape(B * C, H, W), x0, y0, w, h)
