@@ -586,3 +586,41 @@ def test_prior_markers_script_splits_the_frames_by_pose_prior(tmp_path):
     assert mod.main([str(run), "--out", str(out)]) == 0 and json.loads(out.read_text())["runs"][0]["iteration"] == 2
     assert mod.main([str(tmp_path / "nothing"), "--out", str(tmp_path / "x.json")]) == 2
     assert not (tmp_path / "x.json").exists()
+
+
+def test_hypothesis_gains_script_groups_the_kept_hypotheses_by_gain(tmp_path):
+    """scripts/hypothesis_gains.py: from a run's TensorBoard log and metrics.json, per gain bin the kept hypotheses
+    and the change of the error they brought; a run without the log is one clear error."""
+    from torchtrack.report.tb import TrackingBoard
+    from torchtrack.tracking.tracker import FrameInfo, HypothesisChoice
+
+    mod = _script("hypothesis_gains")
+    run = tmp_path / "run"
+    err = np.full(30, 10.0)
+    err[5:10] = 40.0                                            # a kept hypothesis at 5 with a small gain: +30 mm
+    err[15:20] = 4.0                                            # one at 15 with a large gain: -6 mm
+    board = TrackingBoard(run / "tb" / "iter0")                 # the tags as tracking writes them
+    one = torch.ones(1)
+    for t in range(1, 30):
+        info = FrameInfo(lm_iterations=one, cost=one, initial_cost=one, lines=one, abs_mu_px=one, ms=1.0)
+        hyp = {5: (0.002, 0), 10: (0.004, -1), 15: (0.03, 2), 20: (0.0, -1)}.get(t)
+        if hyp is not None:                                     # the tracked pose's energy 1000, three hypotheses
+            scores = torch.tensor([[1000.0], [1000.0], [1000.0]])
+            scores[max(hyp[1], 0), 0] = 1000.0 * (1 + hyp[0])
+            info.hypotheses = HypothesisChoice(torch.zeros(1, 3), ("uncrossed", "mirror_left", "mirror_right"),
+                                               torch.tensor([1000.0]), scores, torch.tensor([hyp[1]]))
+        board.frame(t, info, float(err[t]))
+    board.close()
+    (run / "metrics.json").write_text(json.dumps({"iterations": [{"iteration": 0, "per_frame_mm": err.tolist()}]}))
+    got = mod.run_figures(run, after=5, bins=[0.0, 1.0])
+    assert got["hypothesis_frames"] == 4 and got["kept"] == 2
+    small, large = got["table"]
+    assert small["kept"] == 1 and small["mean_change_mm"] == pytest.approx(30.0) and small["worse_20mm"] == 1
+    assert large["kept"] == 1 and large["mean_change_mm"] == pytest.approx(-6.0) and large["better_20mm"] == 0
+    assert "+30.0" in mod.markdown([got])
+    out = tmp_path / "g.json"
+    assert mod.main([str(run), "--out", str(out), "--bins", "0,1"]) == 0
+    assert json.loads(out.read_text())["runs"][0]["kept"] == 2
+    (run / "tb").rename(tmp_path / "tb_moved")
+    assert mod.main([str(run), "--out", str(tmp_path / "x.json")]) == 2
+    assert not (tmp_path / "x.json").exists()

@@ -152,6 +152,11 @@ def test_next_images_prepared_in_a_thread_change_nothing(scene):
                 assert tracker._ahead is not None and tracker._ahead[0] is frames[t]
             est, info = tracker.step(frames[t], next_images=nxt(t))
             out.append((est, info.agreement, info.pixels, tracker.region.cells.clone()))
+            hyp = info.hypotheses                                  # hypotheses at every 2nd frame only
+            assert (hyp is None) == (t % 2 == 1), t
+            if hyp is not None:
+                assert hyp.kinds == ("mirror_left",) and hyp.scores.shape == (1, 1) and hyp.kept.shape == (1,)
+                assert torch.equal(hyp.pose, est) and hyp.gain.shape == (1,)
         tracker.close()
         runs[mode] = out
         tail = [n.startswith("torchtrack-tail") for n in threads]
@@ -308,6 +313,28 @@ def test_mirrored_leg_copies_the_other_leg_and_the_better_hypothesis_is_kept(sce
     best, switched = tracker.try_leg_hypotheses(lost[None])
     s_best, s_lost = tracker.region.image_score(best), tracker.region.image_score(lost[None])
     assert switched == 1.0 and s_best[0] > s_lost[0]
+
+
+def test_a_hypothesis_is_kept_only_where_it_wins_by_more_than_the_margin(scene):
+    rig, pose = scene[0], scene[4]
+    names = list(rig.param_names)
+    lost = pose.clone()[None]
+    lost[0, names.index("left_hip_x")] += 0.9                     # the left leg swung out
+    lost[0, names.index("left_knee")] -= 0.8
+    tracker = started_tracker(scene, 2)
+    tracker.cfg.leg_hypotheses = ("mirror_left",)
+    alt, s_alt = tracker.solve_and_score(tracker.leg_hypothesis("mirror_left", lost))
+    s_lost = tracker.region.image_score(lost)
+    gain = float((s_alt - s_lost) / s_lost.abs())
+    assert gain > 0.01, "the refined hypothesis explains the images clearly better"
+    tracker.cfg.hypothesis_margin = 0.9 * gain
+    got, switched = tracker.try_leg_hypotheses(lost)
+    assert switched == 1.0 and torch.equal(got, alt)
+    tracker.cfg.hypothesis_margin = 1.1 * gain
+    got, switched = tracker.try_leg_hypotheses(lost)
+    assert switched == 0.0 and torch.equal(got, lost)
+    with pytest.raises(ValueError, match="hypothesis_margin"):
+        TrackerConfig(hypothesis_margin=-0.01)
 
 
 def exhaustive_leg_hypotheses(tracker, pose):

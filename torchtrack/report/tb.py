@@ -1,7 +1,10 @@
 """TensorBoard scalars of a tracking run (``RUN/tb``), through ``torch.utils.tensorboard``.
 
 Tags: ``error/frame_mm`` (when ground truth is known), ``lm/cost``, ``lm/initial_cost``, ``lm/iterations``,
-``region/lines``, ``region/abs_mu_px``, ``confidence/frame`` (``tracking/confidence.py``), ``time/frame_ms`` and per-stage ``time/<stage>``; the step is the frame.
+``region/lines``, ``region/abs_mu_px``, ``confidence/frame`` (``tracking/confidence.py``), ``time/frame_ms`` and
+per-stage ``time/<stage>``; on leg-hypothesis frames ``hypotheses/gain`` (the best hypothesis's relative gain in
+region energy) and ``hypotheses/kept`` (the index of the one kept in ``[tracker] leg_hypotheses``, −1 = none).
+The step is the frame.
 Every ``image_every`` frames also the image ``overlay/views``: all views side by side with the tracked mesh
 outline and skeleton drawn (``report.overlay``), so a long run can be watched while it runs.
 """
@@ -39,6 +42,10 @@ class TrackingBoard:
         w.add_scalar("time/frame_ms", float(info.ms), t)
         for k, v in info.timing.items():
             w.add_scalar(f"time/{k}", float(v), t)
+        hyp = getattr(info, "hypotheses", None)
+        if hyp is not None and len(hyp.kinds):
+            w.add_scalar("hypotheses/gain", float(hyp.gain[problem]), t)
+            w.add_scalar("hypotheses/kept", float(hyp.kept[problem]), t)
 
     def wants_image(self, t: int) -> bool:
         """Whether frame ``t`` gets an overlay image."""

@@ -63,6 +63,10 @@ class TrackerConfig:
         leg_hypotheses: which: "uncrossed" (knees and ankles swapped), "mirror_left" / "mirror_right" (that leg
             restarted from the mirror image of the other), "model_left" / "model_right" (that leg restarted from
             the pose model's mean given the rest of the body; needs ``Tracker.pose_model``).
+        hypothesis_margin: a leg hypothesis replaces the tracked pose only where its region energy is higher by
+            more than this fraction of the tracked pose's, s_h − s_p > margin·|s_p| (0 = wherever it is higher).
+            Where the energies differ by little more than their noise, a switch crosses the legs about as often
+            as it uncrosses them (docs/results.md, "Leg hypotheses that win by a margin").
         workers: threads that solve the leg hypotheses side by side, each with its own GL context (1 = one after
             another in the calling thread). Used where every modality of the frame can be shared
             (``_HypothesisWorkers.can_share``); the result does not depend on it.
@@ -79,12 +83,15 @@ class TrackerConfig:
     temporal_sigma_deg: float = 0.0
     leg_hypothesis_every: int = 0
     leg_hypotheses: Sequence[str] = ("uncrossed",)
+    hypothesis_margin: float = 0.0
     workers: int = 1
 
     def __post_init__(self):
         bad = [h for h in self.leg_hypotheses if h not in LEG_HYPOTHESES]
         if bad:
             raise ValueError(f"tracker.leg_hypotheses: unknown {bad}; expected some of {LEG_HYPOTHESES}")
+        if not float(self.hypothesis_margin) >= 0.0:
+            raise ValueError(f"tracker.hypothesis_margin: expected a fraction ≥ 0, got {self.hypothesis_margin}")
         if int(self.workers) < 1:
             raise ValueError(f"tracker.workers: expected at least 1, got {self.workers}")
 
@@ -102,6 +109,7 @@ class FrameInfo:
         agreement: (B, L) per body link, the mean posterior of its silhouette pixels in all views at the tracked
             pose under the colour models before this frame's update (``RegionModality.link_agreement``), or None;
             pixels: (B, L) their pixel counts. ``tracking/confidence.py`` turns them into a confidence.
+        hypotheses: on a leg-hypothesis frame, the ``HypothesisChoice`` made (None on other frames).
     """
 
     lm_iterations: torch.Tensor
@@ -113,6 +121,29 @@ class FrameInfo:
     timing: dict = field(default_factory=dict)
     agreement: Optional[torch.Tensor] = None
     pixels: Optional[torch.Tensor] = None
+    hypotheses: Optional["HypothesisChoice"] = None
+
+
+@dataclass
+class HypothesisChoice:
+    """What ``Tracker.choose_leg_hypothesis`` did, per problem.
+
+    Attributes:
+        pose: (B, P) the pose kept.  kinds: the N hypotheses tried (``TrackerConfig.leg_hypotheses``).
+        score: (B,) the tracked pose's ``RegionModality.image_score``; scores: (N, B) each refined hypothesis's.
+        kept: (B,) long, the index of the hypothesis kept, −1 where the tracked pose was.
+    """
+
+    pose: torch.Tensor
+    kinds: tuple
+    score: torch.Tensor
+    scores: torch.Tensor
+    kept: torch.Tensor
+
+    @property
+    def gain(self) -> torch.Tensor:
+        """(B,) the best hypothesis's relative gain in region energy, (s_h − s_p) / |s_p|."""
+        return (self.scores.max(0).values - self.score) / self.score.abs().clamp_min(1e-12)
 
 
 def config_from_dict(cfg: dict) -> tuple[TrackerConfig, RegionConfig, ColourConfig]:
@@ -207,15 +238,23 @@ class Tracker:
         return mirrored_leg(self.rig, pose, kind.split("_")[1], self.lower, self.upper)
 
     def try_leg_hypotheses(self, pose: torch.Tensor) -> tuple[torch.Tensor, float]:
+        """``choose_leg_hypothesis``'s pose (B, P) and the fraction of problems that switched."""
+        choice = self.choose_leg_hypothesis(pose)
+        return choice.pose, float((choice.kept >= 0).float().mean())
+
+    def choose_leg_hypothesis(self, pose: torch.Tensor) -> HypothesisChoice:
         """Track the configured leg hypotheses of ``pose`` (B, P) on the current images and keep, per problem, the
-        one with the highest ``RegionModality.image_score`` (the first of equals) where it beats ``pose``'s.
+        one with the highest ``RegionModality.image_score`` (the first of equals) where it beats ``pose``'s by
+        more than ``hypothesis_margin`` of it.
 
         With ``workers`` > 1 the hypotheses are solved side by side (``_HypothesisWorkers``); the result is the
-        same. Returns the pose and the fraction of problems that switched."""
-        if not self.cfg.leg_hypotheses:
-            return pose, 0.0
+        same."""
+        kinds = tuple(self.cfg.leg_hypotheses)
         score = self.region.image_score(pose)
-        starts = [self.leg_hypothesis(kind, pose) for kind in self.cfg.leg_hypotheses]
+        if not kinds:
+            B = pose.shape[0]
+            return HypothesisChoice(pose, kinds, score, score.new_zeros(0, B), torch.full((B,), -1))
+        starts = [self.leg_hypothesis(kind, pose) for kind in kinds]
         if self.cfg.workers > 1 and len(starts) > 1 and _HypothesisWorkers.can_share(self):
             if self._workers is None:
                 self._workers = _HypothesisWorkers(self, self.cfg.workers - 1)
@@ -225,8 +264,9 @@ class Tracker:
         alts, scores = (torch.stack(x) for x in zip(*solved))                      # (N, B, P), (N, B)
         top = scores.argmax(0)                                                     # (B,) first of the highest
         b = torch.arange(pose.shape[0])
-        best = torch.where((scores[top, b] > score)[:, None], alts[top, b], pose)
-        return best, float((best != pose).any(1).float().mean())
+        better = scores[top, b] > score + float(self.cfg.hypothesis_margin) * score.abs()
+        best = torch.where(better[:, None], alts[top, b], pose)
+        return HypothesisChoice(best, kinds, score, scores, torch.where(better, top, -1))
 
     def solve_and_score(self, start: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``solve`` from ``start`` (B, P); returns the pose and its ``RegionModality.image_score`` (B,)."""
@@ -294,9 +334,10 @@ class Tracker:
         self.frame += 1
         every = self.cfg.leg_hypothesis_every
         th = time.perf_counter()
-        if every > 0 and self.frame % every == 0:
-            pose, switched = self.try_leg_hypotheses(pose)
-            self.switches += switched
+        if every > 0 and self.frame % every == 0 and self.cfg.leg_hypotheses:
+            info.hypotheses = self.choose_leg_hypothesis(pose)
+            pose = info.hypotheses.pose
+            self.switches += float((info.hypotheses.kept >= 0).float().mean())
         info.timing["hypothesis_ms"] = 1000 * (time.perf_counter() - th)
         if candidates is not None:
             tc = time.perf_counter()
