@@ -333,8 +333,31 @@ def test_a_hypothesis_is_kept_only_where_it_wins_by_more_than_the_margin(scene):
     tracker.cfg.hypothesis_margin = 1.1 * gain
     got, switched = tracker.try_leg_hypotheses(lost)
     assert switched == 0.0 and torch.equal(got, lost)
+    # the "uncrossed" hypothesis has a margin of its own, which leaves the others alone
+    tracker.cfg.hypothesis_margin, tracker.cfg.uncrossed_margin = 0.0, 1.1 * gain
+    choice = tracker.choose_leg_hypothesis(lost)
+    assert choice.kept.tolist() == [0] and torch.equal(choice.pose, alt)
     with pytest.raises(ValueError, match="hypothesis_margin"):
         TrackerConfig(hypothesis_margin=-0.01)
+    with pytest.raises(ValueError, match="uncrossed_margin"):
+        TrackerConfig(uncrossed_margin=-0.01)
+
+
+def test_the_uncrossed_margin_holds_back_only_the_uncrossed_hypothesis(scene):
+    from torchtrack.tracking.hypotheses import uncrossed_legs
+
+    rig, pose = scene[0], scene[4]
+    tracker = started_tracker(scene, 2)
+    crossed = uncrossed_legs(rig, pose[None], tracker.lower, tracker.upper)      # each hip to the other foot
+    tracker.cfg.leg_hypotheses = ("uncrossed",)
+    free = tracker.choose_leg_hypothesis(crossed)
+    assert free.kept.tolist() == [0] and float(free.gain[0]) > 0, "uncrossing the crossed legs explains more"
+    tracker.cfg.hypothesis_margin = 2.0 * float(free.gain[0])                  # not this hypothesis's margin
+    assert torch.equal(tracker.choose_leg_hypothesis(crossed).pose, free.pose)
+    tracker.cfg.hypothesis_margin, tracker.cfg.uncrossed_margin = 0.0, 1.1 * float(free.gain[0])
+    held = tracker.choose_leg_hypothesis(crossed)
+    assert held.kept.tolist() == [-1] and torch.equal(held.pose, crossed)
+    torch.testing.assert_close(held.gain, free.gain)                          # the gain is logged all the same
 
 
 def exhaustive_leg_hypotheses(tracker, pose):

@@ -67,6 +67,8 @@ class TrackerConfig:
             more than this fraction of the tracked pose's, s_h − s_p > margin·|s_p| (0 = wherever it is higher).
             Where the energies differ by little more than their noise, a switch crosses the legs about as often
             as it uncrosses them (docs/results.md, "Leg hypotheses that win by a margin").
+        uncrossed_margin: the same for the "uncrossed" hypothesis, in place of ``hypothesis_margin``: crossed and
+            uncrossed legs have nearly the same silhouettes, so that switch's energy gain is small either way.
         workers: threads that solve the leg hypotheses side by side, each with its own GL context (1 = one after
             another in the calling thread). Used where every modality of the frame can be shared
             (``_HypothesisWorkers.can_share``); the result does not depend on it.
@@ -84,14 +86,16 @@ class TrackerConfig:
     leg_hypothesis_every: int = 0
     leg_hypotheses: Sequence[str] = ("uncrossed",)
     hypothesis_margin: float = 0.0
+    uncrossed_margin: float = 0.0
     workers: int = 1
 
     def __post_init__(self):
         bad = [h for h in self.leg_hypotheses if h not in LEG_HYPOTHESES]
         if bad:
             raise ValueError(f"tracker.leg_hypotheses: unknown {bad}; expected some of {LEG_HYPOTHESES}")
-        if not float(self.hypothesis_margin) >= 0.0:
-            raise ValueError(f"tracker.hypothesis_margin: expected a fraction ≥ 0, got {self.hypothesis_margin}")
+        for key in ("hypothesis_margin", "uncrossed_margin"):
+            if not float(getattr(self, key)) >= 0.0:
+                raise ValueError(f"tracker.{key}: expected a fraction ≥ 0, got {getattr(self, key)}")
         if int(self.workers) < 1:
             raise ValueError(f"tracker.workers: expected at least 1, got {self.workers}")
 
@@ -244,8 +248,9 @@ class Tracker:
 
     def choose_leg_hypothesis(self, pose: torch.Tensor) -> HypothesisChoice:
         """Track the configured leg hypotheses of ``pose`` (B, P) on the current images and keep, per problem, the
-        one with the highest ``RegionModality.image_score`` (the first of equals) where it beats ``pose``'s by
-        more than ``hypothesis_margin`` of it.
+        one whose ``RegionModality.image_score`` beats ``pose``'s by the most beyond its margin
+        (``hypothesis_margin``, or ``uncrossed_margin`` for "uncrossed", times |``pose``'s score|; the first of
+        equals), where it does.
 
         With ``workers`` > 1 the hypotheses are solved side by side (``_HypothesisWorkers``); the result is the
         same."""
@@ -262,9 +267,12 @@ class Tracker:
         else:
             solved = [self.solve_and_score(p) for p in starts]
         alts, scores = (torch.stack(x) for x in zip(*solved))                      # (N, B, P), (N, B)
-        top = scores.argmax(0)                                                     # (B,) first of the highest
+        margin = torch.tensor([self.cfg.uncrossed_margin if k == "uncrossed" else self.cfg.hypothesis_margin
+                               for k in kinds], dtype=scores.dtype)
+        excess = scores - score - margin[:, None] * score.abs()                    # (N, B) gain beyond the margin
+        top = excess.argmax(0)                                                     # (B,) first of the highest
         b = torch.arange(pose.shape[0])
-        better = scores[top, b] > score + float(self.cfg.hypothesis_margin) * score.abs()
+        better = excess[top, b] > 0
         best = torch.where(better[:, None], alts[top, b], pose)
         return HypothesisChoice(best, kinds, score, scores, torch.where(better, top, -1))
 
