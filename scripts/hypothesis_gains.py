@@ -2,7 +2,8 @@
 """Do the leg hypotheses that the tracker keeps make the track better? Per run: on every leg-hypothesis frame
 where a hypothesis was kept, its relative gain in region energy (``hypotheses/gain`` in the run's TensorBoard
 log) and the change of the error it brought, the mean error of that frame and the AFTER − 1 frames after it
-minus the error of the frame before; grouped by gain, as JSON and as a Markdown table on stdout.
+minus the error of the frame before; grouped by gain, over all hypotheses and per hypothesis (the run's
+``[tracker] leg_hypotheses``), as JSON and as a Markdown table on stdout.
 
     .venv/bin/python scripts/hypothesis_gains.py RUN [RUN ...] --out gains.json [--after 5] [--bins 0,0.5,1,2,5]
 
@@ -37,14 +38,16 @@ def hypothesis_frames(run: Path) -> dict:
     return {e.step: (100.0 * e.value, kept[e.step]) for e in events.Scalars("hypotheses/gain")}
 
 
-def gain_table(frames: dict, error_mm: np.ndarray, after: int, bins: list[float]) -> list[dict]:
-    """Per gain bin [lo, hi) (percent), over the frames t where a hypothesis was kept: their count, the mean of
-    Δ(t) = mean(error[t : t + after]) − error[t − 1] (mm), and how many had Δ > 20 and Δ < −20 mm."""
+def gain_table(frames: dict, error_mm: np.ndarray, after: int, bins: list[float], kind: int | None = None
+               ) -> list[dict]:
+    """Per gain bin [lo, hi) (percent), over the frames t where a hypothesis (with ``kind``: that index) was kept:
+    their count, the mean of Δ(t) = mean(error[t : t + after]) − error[t − 1] (mm), and how many had Δ > 20 and
+    Δ < −20 mm."""
     edges = [*bins, np.inf]
     rows = []
     for lo, hi in zip(edges[:-1], edges[1:]):
         d = np.array([error_mm[t:t + after].mean() - error_mm[t - 1] for t, (g, k) in sorted(frames.items())
-                      if k >= 0 and 0 < t < len(error_mm) and lo <= g < hi])
+                      if k >= 0 and (kind is None or k == kind) and 0 < t < len(error_mm) and lo <= g < hi])
         rows.append({"gain_lo": lo, "gain_hi": None if np.isinf(hi) else hi, "kept": int(d.size),
                      "mean_change_mm": float(d.mean()) if d.size else None,
                      "worse_20mm": int((d > 20).sum()), "better_20mm": int((d < -20).sum())})
@@ -57,20 +60,25 @@ def run_figures(run: Path, after: int, bins: list[float]) -> dict:
     if 0 not in rows or "per_frame_mm" not in rows[0]:
         raise InputError(run / "metrics.json", "iterations", "no scored initial step (iteration 0)")
     frames = hypothesis_frames(run)
+    error = np.asarray(rows[0]["per_frame_mm"], dtype=np.float64)
+    kinds = doc.get("config", {}).get("track", {}).get("tracker", {}).get("leg_hypotheses")
+    by_kind = {} if kinds is None else {name: gain_table(frames, error, after, bins, kind=i)
+                                        for i, name in enumerate(kinds)}
     return {"run": str(run), "hypothesis_frames": len(frames),
             "kept": sum(1 for _, k in frames.values() if k >= 0),
-            "table": gain_table(frames, np.asarray(rows[0]["per_frame_mm"], dtype=np.float64), after, bins)}
+            "table": gain_table(frames, error, after, bins), "by_kind": by_kind}
 
 
 def markdown(runs: list[dict]) -> str:
-    lines = ["| run | gain (%) | kept | mean change (mm) | worse by > 20 mm | better by > 20 mm |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| run | hypothesis | gain (%) | kept | mean change (mm) | worse by > 20 mm | better by > 20 mm |",
+             "|---|---|---|---|---|---|---|"]
     for r in runs:
-        for row in r["table"]:
-            hi = "" if row["gain_hi"] is None else f"{row['gain_hi']:g}"
-            mean = "–" if row["mean_change_mm"] is None else f"{row['mean_change_mm']:+.1f}"
-            lines.append(f"| {Path(r['run']).name} | {row['gain_lo']:g}–{hi} | {row['kept']} | {mean} | "
-                         f"{row['worse_20mm']} | {row['better_20mm']} |")
+        for kind, table in [("all", r["table"]), *r.get("by_kind", {}).items()]:
+            for row in table:
+                hi = "" if row["gain_hi"] is None else f"{row['gain_hi']:g}"
+                mean = "–" if row["mean_change_mm"] is None else f"{row['mean_change_mm']:+.1f}"
+                lines.append(f"| {Path(r['run']).name} | {kind} | {row['gain_lo']:g}–{hi} | {row['kept']} | {mean} | "
+                             f"{row['worse_20mm']} | {row['better_20mm']} |")
     return "\n".join(lines)
 
 

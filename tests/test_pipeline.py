@@ -611,9 +611,14 @@ def test_hypothesis_gains_script_groups_the_kept_hypotheses_by_gain(tmp_path):
                                                torch.tensor([1000.0]), scores, torch.tensor([hyp[1]]))
         board.frame(t, info, float(err[t]))
     board.close()
-    (run / "metrics.json").write_text(json.dumps({"iterations": [{"iteration": 0, "per_frame_mm": err.tolist()}]}))
+    kinds = ["uncrossed", "mirror_left", "mirror_right"]
+    (run / "metrics.json").write_text(json.dumps({"iterations": [{"iteration": 0, "per_frame_mm": err.tolist()}],
+                                                  "config": {"track": {"tracker": {"leg_hypotheses": kinds}}}}))
     got = mod.run_figures(run, after=5, bins=[0.0, 1.0])
     assert got["hypothesis_frames"] == 4 and got["kept"] == 2
+    assert [r["kept"] for r in got["by_kind"]["uncrossed"]] == [1, 0]          # frame 5
+    assert [r["kept"] for r in got["by_kind"]["mirror_right"]] == [0, 1]       # frame 15
+    assert [r["kept"] for r in got["by_kind"]["mirror_left"]] == [0, 0]
     small, large = got["table"]
     assert small["kept"] == 1 and small["mean_change_mm"] == pytest.approx(30.0) and small["worse_20mm"] == 1
     assert large["kept"] == 1 and large["mean_change_mm"] == pytest.approx(-6.0) and large["better_20mm"] == 0
