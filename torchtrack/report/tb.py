@@ -42,8 +42,8 @@ class TrackingBoard:
         w.add_scalar("time/frame_ms", float(info.ms), t)
         for k, v in info.timing.items():
             w.add_scalar(f"time/{k}", float(v), t)
-        hyp = getattr(info, "hypotheses", None)
-        if hyp is not None and len(hyp.kinds):
+        hyp = info.hypotheses
+        if hyp is not None:
             w.add_scalar("hypotheses/gain", float(hyp.gain[problem]), t)
             w.add_scalar("hypotheses/kept", float(hyp.kept[problem]), t)
 

@@ -145,6 +145,11 @@ class HypothesisChoice:
     kept: torch.Tensor
 
     @property
+    def switched(self) -> float:
+        """The fraction of problems that took a hypothesis."""
+        return float((self.kept >= 0).float().mean())
+
+    @property
     def gain(self) -> torch.Tensor:
         """(B,) the best hypothesis's relative gain in region energy, (s_h − s_p) / |s_p|."""
         return (self.scores.max(0).values - self.score) / self.score.abs().clamp_min(1e-12)
@@ -242,9 +247,12 @@ class Tracker:
         return mirrored_leg(self.rig, pose, kind.split("_")[1], self.lower, self.upper)
 
     def try_leg_hypotheses(self, pose: torch.Tensor) -> tuple[torch.Tensor, float]:
-        """``choose_leg_hypothesis``'s pose (B, P) and the fraction of problems that switched."""
+        """``choose_leg_hypothesis``'s pose (B, P) and the fraction of problems that switched (``pose`` and 0
+        where no hypothesis is configured)."""
+        if not self.cfg.leg_hypotheses:
+            return pose, 0.0
         choice = self.choose_leg_hypothesis(pose)
-        return choice.pose, float((choice.kept >= 0).float().mean())
+        return choice.pose, choice.switched
 
     def choose_leg_hypothesis(self, pose: torch.Tensor) -> HypothesisChoice:
         """Track the configured leg hypotheses of ``pose`` (B, P) on the current images and keep, per problem, the
@@ -253,12 +261,11 @@ class Tracker:
         equals), where it does.
 
         With ``workers`` > 1 the hypotheses are solved side by side (``_HypothesisWorkers``); the result is the
-        same."""
+        same. Needs at least one hypothesis in ``leg_hypotheses``."""
         kinds = tuple(self.cfg.leg_hypotheses)
-        score = self.region.image_score(pose)
         if not kinds:
-            B = pose.shape[0]
-            return HypothesisChoice(pose, kinds, score, score.new_zeros(0, B), torch.full((B,), -1))
+            raise ValueError("choose_leg_hypothesis: tracker.leg_hypotheses is empty")
+        score = self.region.image_score(pose)
         starts = [self.leg_hypothesis(kind, pose) for kind in kinds]
         if self.cfg.workers > 1 and len(starts) > 1 and _HypothesisWorkers.can_share(self):
             if self._workers is None:
@@ -345,7 +352,7 @@ class Tracker:
         if every > 0 and self.frame % every == 0 and self.cfg.leg_hypotheses:
             info.hypotheses = self.choose_leg_hypothesis(pose)
             pose = info.hypotheses.pose
-            self.switches += float((info.hypotheses.kept >= 0).float().mean())
+            self.switches += info.hypotheses.switched
         info.timing["hypothesis_ms"] = 1000 * (time.perf_counter() - th)
         if candidates is not None:
             tc = time.perf_counter()
