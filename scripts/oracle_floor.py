@@ -8,6 +8,8 @@ a diagnostic only: it says how low an iteration's error could go if the priors l
 at every frame, e.g. whether 0.6 x the initial step's error is within reach.
 
     .venv/bin/python scripts/oracle_floor.py data/s4 --out runs/floor_s4.json [--every 5] [--batch 8]
+
+The JSON gives, for both, mean / σ / max, the per-frame curve, and the means per segment and per marker.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ def main(argv=None) -> int:
 
     from torchtrack.core import atomic_write_json, load_config
     from torchtrack.data import load_dataset, load_groundtruth
-    from torchtrack.report.metrics import error_by_segment, per_frame_error_mm, summarize
+    from torchtrack.report.metrics import error_by_marker, error_by_segment, per_frame_error_mm, summarize
     from torchtrack.rig import Rig
     from torchtrack.tracking.tracker import Tracker, config_from_dict
 
@@ -48,6 +50,7 @@ def main(argv=None) -> int:
     frames = np.arange(1, gt.n_frames, args.every)
     tcfg, rcfg, ccfg = config_from_dict(load_config(args.config, "track.toml"))
     solved, nominal, t0 = [], [], time.perf_counter()
+    solved_markers, nominal_markers = [], []
     with load_dataset(args.dataset, param_names=rig.param_names) as ds:
         tracker = Tracker(rig, ds.cameras, tcfg, rcfg, ccfg)
         for i in tqdm(range(0, len(frames), args.batch), desc="oracle", unit="batch"):
@@ -56,16 +59,22 @@ def main(argv=None) -> int:
             truth = gt.pose[f].float()
             start = tracker.start(truth, images)                 # clamped to the rig's limits
             pose, _ = tracker.solve(start)
-            solved.append(per_frame_error_mm(rig.markers(pose.float()).double(), gt_markers[f]))
-            nominal.append(per_frame_error_mm(rig.markers(start.float()).double(), gt_markers[f]))
+            solved_markers.append(rig.markers(pose.float()).double())
+            nominal_markers.append(rig.markers(start.float()).double())
+            solved.append(per_frame_error_mm(solved_markers[-1], gt_markers[f]))
+            nominal.append(per_frame_error_mm(nominal_markers[-1], gt_markers[f]))
     solved, nominal = np.concatenate(solved), np.concatenate(nominal)
     labels = [gt.labels[int(t)] for t in frames]
+
+    def breakdown(per_frame, markers):
+        by_marker = error_by_marker(torch.cat(markers), gt_markers[frames])
+        return {**summarize(per_frame), "by_segment": error_by_segment(per_frame, labels),
+                "by_marker": {n: float(v) for n, v in zip(rig.marker_names, by_marker)}}
+
     doc = {"dataset": str(Path(args.dataset).resolve()), "frames": frames.tolist(), "every": args.every,
-           "oracle_solved": {**summarize(solved), "by_segment": error_by_segment(solved, labels)},
-           "true_pose_nominal_rig": {**summarize(nominal), "by_segment": error_by_segment(nominal, labels)},
+           "oracle_solved": breakdown(solved, solved_markers),
+           "true_pose_nominal_rig": breakdown(nominal, nominal_markers),
            "seconds": time.perf_counter() - t0}
-    for d in (doc["oracle_solved"], doc["true_pose_nominal_rig"]):
-        d.pop("per_frame_mm", None)
     atomic_write_json(Path(args.out), doc)
     print(f"{args.dataset}: true pose on the nominal rig {nominal.mean():.1f} mm; solved from the true pose "
           f"{solved.mean():.1f} / {solved.std():.1f} / {solved.max():.1f} mm (mean / std / max, {len(frames)} frames)")

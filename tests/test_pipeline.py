@@ -415,6 +415,11 @@ def test_oracle_floor_script(tiny, tmp_path):
     assert doc["true_pose_nominal_rig"]["mean_mm"] == pytest.approx(float(np.mean(want)), rel=1e-4)
     assert 0 < doc["oracle_solved"]["mean_mm"] < 100
     assert set(doc["oracle_solved"]["by_segment"]) <= {"walk", "balance"}
+    for part in ("oracle_solved", "true_pose_nominal_rig"):        # the per-marker means average to the mean
+        d = doc[part]
+        assert list(d["by_marker"]) == list(rig.marker_names)
+        assert np.mean(list(d["by_marker"].values())) == pytest.approx(d["mean_mm"], rel=1e-9)
+        assert len(d["per_frame_mm"]) == len(f)
 
 
 def test_pass_config_ignores_only_what_does_not_change_a_pass(tmp_path):
