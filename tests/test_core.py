@@ -163,6 +163,9 @@ def test_recording_floor_height_takes_auto_or_metres():
     assert _set(cfg, "recording.floor_height=auto") == "auto"
     assert _set(cfg, "recording.floor_height=0.0") == 0.0 and _set(cfg, "recording.floor_height=-.1") == -0.1
     assert _set(cfg, "recording.up_axis=-y") == "-y"
+    track = load_config(None, "track.toml")
+    assert _set(track, "surface.offset=auto") == "auto" and _set(track, "surface.offset=0.015") == 0.015
+    assert _set(track, "surface.offset=0") == 0.0 and type(_set(track, "surface.offset=0")) is float
 
 
 def test_merge_config_checks_types_and_names_the_file():

@@ -139,6 +139,36 @@ def test_iteration_summary_reads_each_iteration_and_the_ratio(runs, tmp_path):
         iteration_summary(tmp_path)
 
 
+def test_the_run_records_the_surface_it_tracked_with(runs, tiny, tmp_path):
+    """[surface] offset = "auto": the estimate from the first frame is in metrics.json with its candidates; a
+    given offset is taken as it is; a bad value is refused, naming the key, before anything is written."""
+    from torchtrack.core import InputError
+    from torchtrack.pipeline import open_input, subject_surface
+    from torchtrack.tracking.tracker import config_from_dict
+
+    (doc, run), _ = runs
+    root, track = tiny
+    surf = json.loads((run / "metrics.json").read_text())["surface"]
+    assert surf == doc["surface"]
+    if track["surface"]["offset"] == "auto":
+        assert surf["grid_m"] == track["surface"]["grid"] and len(surf["scores"]) == len(surf["grid_m"])
+        assert min(surf["grid_m"]) <= surf["offset_m"] <= max(surf["grid_m"])
+    ds, rig = open_input(root / "data")
+    try:
+        given = apply_overrides(track, ["surface.offset=0.012"])
+        assert subject_surface(ds, rig, given, config_from_dict(given)).offset == 0.012
+        auto = apply_overrides(track, ["surface.offset=auto", "surface.grid=[0.0, 0.01, 0.02]"])
+        fit = subject_surface(ds, rig, auto, config_from_dict(auto))
+        assert fit.grid == (0.0, 0.01, 0.02) and 0.0 <= fit.offset <= 0.02
+    finally:
+        ds.close()
+    for bad, key in ((["surface.offset=0.5"], "surface.offset"), (["surface.offset=thick"], "surface.offset"),
+                     (["surface.grid=[0.02, 0.01]"], "surface.grid"), (["surface.grid=[]"], "surface.grid")):
+        with pytest.raises(InputError, match=key.replace(".", r"\.")):
+            _run(root / "data", tmp_path / "bad", apply_overrides(track, bad), iterations=0)
+        assert not (tmp_path / "bad").exists()
+
+
 def test_hit_coverage_counts_label_frames_inside_hits():
     from torchtrack.report.table import format_coverage, hit_coverage
 
@@ -404,8 +434,10 @@ def test_oracle_floor_script(tiny, tmp_path):
     root, _ = tiny
     mod = _script("oracle_floor")
     out = tmp_path / "floor.json"
-    assert mod.main([str(root / "data"), "--out", str(out), "--every", "50", "--batch", "2"]) == 0
+    assert mod.main([str(root / "data"), "--out", str(out), "--every", "50", "--batch", "2",
+                     "--set", "surface.offset=0.01"]) == 0
     doc = json.loads(out.read_text())
+    assert doc["surface"]["offset_m"] == 0.01
     assert doc["frames"] == [1, 51, 101]
     rig, gt = Rig.load(), load_groundtruth(root / "data")
     names = list(gt.marker_names)

@@ -226,6 +226,24 @@ def test_with_proportions(rig64):
         rig64.with_proportions({"tail": 1.1})
 
 
+def test_with_surface_offset_grows_the_surface_along_its_normals(rig64):
+    grown = rig64.with_surface_offset(0.015)
+    m0, m1 = rig64.mesh, grown.mesh
+    assert torch.allclose(m1.vertices, m0.vertices + 0.015 * m0.normals)
+    assert torch.equal(m1.faces, m0.faces) and torch.equal(m1.normals, m0.normals)
+    pose = torch.zeros(34)
+    pose[2], pose[10] = 1.0, 0.4
+    assert torch.equal(grown.markers(pose), rig64.markers(pose))          # joints and markers unchanged
+    # it is kept by the other variants, and replaced (not added) by another offset
+    assert grown.with_proportions({"left_hip": 1.03}).surface_offset == 0.015
+    assert grown.with_groups({"chest": "skin"}).surface_offset == 0.015
+    assert torch.allclose(grown.with_surface_offset(-0.01).mesh.vertices, m0.vertices - 0.01 * m0.normals)
+    assert rig64.surface_offset == 0.0 and "surface_offset=0.015" in repr(grown)
+    for bad in (0.2, -0.1, float("nan"), True, "1cm"):
+        with pytest.raises(InputError, match="surface_offset"):
+            rig64.with_surface_offset(bad)
+
+
 def test_urdf_validation(tmp_path, rig):
     src = rig.urdf_path.read_text()
     table = json.loads(rig.table_path.read_text())

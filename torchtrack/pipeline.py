@@ -392,6 +392,40 @@ def open_input(path: str | Path, recording_cfg: Optional[dict] = None, log=print
     return load_dataset(path, param_names=rig.param_names), rig
 
 
+def subject_surface(dataset, rig, track_cfg: dict, configs: tuple):
+    """The subject's surface offset of configs/track.toml's ``[surface]``: its ``offset`` in metres, or with
+    ``offset = "auto"`` the one that best explains the first frame at its given pose among ``grid``
+    (``tracking.surface.estimate_surface_offset``). Returns a ``SurfaceOffsetFit`` (grid and scores empty for a
+    given offset); an InputError naming the key for a value out of range."""
+    from torchtrack.core import InputError
+    from torchtrack.tracking.surface import SurfaceOffsetFit, estimate_surface_offset
+
+    src = "configs/track.toml"
+    sec = dict(track_cfg.get("surface", {}))
+    unknown = sorted(set(sec) - {"offset", "grid"})
+    if unknown:
+        raise InputError(src, "surface", f"unknown keys {unknown}; expected some of ['grid', 'offset']")
+    offset = sec.get("offset", 0.0)
+    if offset != "auto":
+        if isinstance(offset, bool) or not isinstance(offset, (int, float)) or not -0.05 <= offset <= 0.1:
+            raise InputError(src, "surface.offset", f"expected \"auto\" or metres in [-0.05, 0.1], got {offset!r}")
+        return SurfaceOffsetFit(float(offset), (), ())
+    grid = sec.get("grid", [])
+    if (not isinstance(grid, list) or not grid
+            or any(isinstance(d, bool) or not isinstance(d, (int, float)) or not -0.05 <= d <= 0.1 for d in grid)
+            or any(b <= a for a, b in zip(grid, grid[1:]))):
+        raise InputError(src, "surface.grid", f"expected increasing metres in [-0.05, 0.1], got {grid!r}")
+    t0 = time.perf_counter()
+    images = torch.as_tensor(dataset.frames(0))[None]
+    fit = estimate_surface_offset(rig, dataset.cameras, images, dataset.init_pose[None], configs, grid)
+    print(f"surface: {1000 * fit.offset:.1f} mm over the rig's body, from the first frame "
+          f"({len(grid)} candidates, {time.perf_counter() - t0:.1f} s)")
+    if len(grid) > 1 and fit.offset in (grid[0], grid[-1]):
+        print(f"surface: warning: the best offset is at the end of surface.grid ({1000 * fit.offset:.1f} mm); the "
+              f"first frame does not pin it down (set surface.offset to metres, or widen the grid)")
+    return fit
+
+
 def save_pass(it_dir: Path, rig, res: PassResult, fps: float, world_from_internal: Optional[np.ndarray] = None
               ) -> None:
     """poses.npz (pose (T, P), param_names, fps, frames, prior_count (T,) priors active per frame and, with
@@ -555,6 +589,12 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     torch.set_num_threads(threads)
     out = Path(out)
     ds, rig = open_input(dataset_dir, recording_cfg)
+    try:
+        surface = subject_surface(ds, rig, track_cfg, configs)
+    except BaseException:
+        ds.close()
+        raise
+    rig = rig.with_surface_offset(surface.offset)
     if getattr(ds, "floor_height", None) is not None:       # the floor of a user's recording, not z = 0
         prior_cfg = copy.deepcopy(prior_cfg)
         prior_cfg["modalities"]["foot_on_ground"]["ground"] = float(ds.floor_height)
@@ -572,7 +612,8 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     matching = tracked_matching(retrieval_cfg)
     doc = {"dataset": str(Path(dataset_dir).resolve()), "iterations": [],
            "timing": {"threads": threads, "iterations": []},
-           "config": {"track": track_cfg, "retrieval": retrieval_cfg, "priors": prior_cfg}}
+           "config": {"track": track_cfg, "retrieval": retrieval_cfg, "priors": prior_cfg},
+           "surface": surface.to_dict()}
     keep_earlier, earlier_at_priors, earlier_margin, earlier_passes = _loop_options(prior_cfg)
     pose_model = pose_model_modality(prior_cfg, rig)
     if initial_upto:

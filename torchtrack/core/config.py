@@ -26,9 +26,9 @@ def load_config(path: str | Path | None, default_name: str) -> dict:
         raise InputError(str(path), None, f"not valid TOML: {e}") from None
 
 
-# Keys whose value is a string or a number although their default is a string (``recording.floor_height =
-# "auto"`` or metres): ``--set`` gives a number where the value reads as one, else the string.
-STRING_OR_NUMBER = frozenset({"recording.floor_height"})
+# Keys whose value is a string or a number, whatever their default (``recording.floor_height = "auto"`` or
+# metres): ``--set`` gives a number where the value reads as one, else the string.
+STRING_OR_NUMBER = frozenset({"recording.floor_height", "surface.offset"})
 
 _TRUE, _FALSE = {"true", "yes", "on", "1"}, {"false", "no", "off", "0"}
 _INT = re.compile(r"[+-]?[0-9]+")
@@ -148,11 +148,11 @@ def _from_text(text: str, default):
 
 def _value_for(key: str, default, convert):
     """``convert(default)``, or for the keys of ``STRING_OR_NUMBER`` a number where it reads as one."""
-    if key in STRING_OR_NUMBER and isinstance(default, str):
+    if key in STRING_OR_NUMBER:
         try:
             return convert(0.0)
         except _Mismatch:
-            pass
+            return convert("")
     return convert(default)
 
 

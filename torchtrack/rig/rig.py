@@ -140,8 +140,9 @@ class Rig:
 
     def __init__(self, urdf_text: str, table: dict, *, urdf_path: Path, table_path: Path,
                  dtype: torch.dtype = torch.float32, scales: dict[str, float] | None = None,
-                 body=None, nominal: tuple[str, dict] | None = None):
+                 body=None, nominal: tuple[str, dict] | None = None, surface_offset: float = 0.0):
         self.urdf_path, self.table_path = Path(urdf_path), Path(table_path)
+        self.surface_offset = float(surface_offset)     # metres along the vertex normals (``with_surface_offset``)
         self.dtype = dtype
         self._urdf_text, self._table = urdf_text, table
         # the rig as loaded, before ``with_body``: a body always applies to it, never on top of another body
@@ -444,6 +445,8 @@ class Rig:
         """The rest-pose surface (built on first use; tensors in ``self.dtype``)."""
         if self._mesh is None:
             m = build_mesh(self._shapes, self._link_index, list(self.group_names), self._scales)
+            if self.surface_offset:
+                m.vertices = m.vertices + self.surface_offset * m.normals
             m.vertices, m.normals = m.vertices.to(self.dtype), m.normals.to(self.dtype)
             self._mesh = m
         return self._mesh
@@ -491,7 +494,7 @@ class Rig:
         for name, s in scales.items():
             combined[name] = combined.get(name, 1.0) * s
         return Rig(ET.tostring(robot, encoding="unicode"), self._table, urdf_path=self.urdf_path,
-                   table_path=self.table_path, dtype=self.dtype, scales=combined)
+                   table_path=self.table_path, dtype=self.dtype, scales=combined, surface_offset=self.surface_offset)
 
     def with_groups(self, groups: dict[str, str]) -> "Rig":
         """A rig whose surface shapes on the named links carry other appearance groups (``groups``: link →
@@ -507,8 +510,20 @@ class Rig:
             shape["group"] = groups.get(shape["link"], shape["group"])
         tab["group_names"] = list(dict.fromkeys(s["group"] for s in tab["shapes"]))
         rig = Rig(self._urdf_text, tab, urdf_path=self.urdf_path, table_path=self.table_path, dtype=self.dtype,
-                  scales=self._scales, body=self.body, nominal=(self.nominal_urdf_text, self._nominal_table))
+                  scales=self._scales, body=self.body, nominal=(self.nominal_urdf_text, self._nominal_table),
+                  surface_offset=self.surface_offset)
         return rig
+
+    def with_surface_offset(self, offset: float) -> "Rig":
+        """This rig with its surface ``offset`` metres outside the rest surface along the vertex normals (each
+        surface shape grown, or shrunk where negative): a subject whose clothing lies some distance over the
+        rig's body (``tracking/surface.py`` estimates it from the first frame). Joints, points and markers are
+        unchanged; the offset replaces an earlier one."""
+        if isinstance(offset, bool) or not isinstance(offset, (int, float)) or not -0.05 <= float(offset) <= 0.1:
+            raise InputError(None, "surface_offset", f"expected metres in [-0.05, 0.1], got {offset!r}")
+        return Rig(self._urdf_text, self._table, urdf_path=self.urdf_path, table_path=self.table_path,
+                   dtype=self.dtype, scales=self._scales, body=self.body,
+                   nominal=(self.nominal_urdf_text, self._nominal_table), surface_offset=float(offset))
 
     def with_body(self, body) -> "Rig":
         """The rig of a subject's ``torchtrack.rig.body.Body`` (segment lengths and limb thickness), applied to
@@ -517,8 +532,9 @@ class Rig:
 
         return Rig(body_urdf(self.nominal_urdf_text, body), body_table(self._nominal_table, body),
                    urdf_path=self.urdf_path, table_path=self.table_path, dtype=self.dtype, body=body,
-                   nominal=(self.nominal_urdf_text, self._nominal_table))
+                   nominal=(self.nominal_urdf_text, self._nominal_table), surface_offset=self.surface_offset)
 
     def __repr__(self) -> str:
         return (f"Rig({self.urdf_path.name}, P={self.n_params}, L={len(self.link_names)}, "
-                f"points={len(self.point_names)}, scales={self._scales or None})")
+                f"points={len(self.point_names)}, scales={self._scales or None}"
+                + (f", surface_offset={self.surface_offset:g})" if self.surface_offset else ")"))
