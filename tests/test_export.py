@@ -340,6 +340,23 @@ def test_iteration_out_and_rig_choice(tmp_path, rigs):
     assert export_run(run2, "c3d").is_file()
 
 
+def test_the_run_rig_has_the_surface_the_run_tracked_with(tmp_path, rigs):
+    from torchtrack.export import run_rig
+
+    run, _ = make_run(tmp_path, rigs["body"], body=BODY, iterations=(0,))
+    doc = json.loads((run / "metrics.json").read_text())
+    rig, text = run_rig(run)
+    assert rig.surface_offset == 0.0 and "surface" not in text           # a run from before [surface]
+    (run / "metrics.json").write_text(json.dumps({**doc, "surface": {"offset_m": 0.018, "grid_m": [], "scores": []}}))
+    rig, text = run_rig(run)
+    assert rig.surface_offset == 0.018 and "surface 18.0 mm" in text and text.startswith("body ")
+    assert torch.equal(rig.markers(torch.zeros(rig.n_params)), rigs["body"].markers(torch.zeros(rig.n_params)))
+    (run / "metrics.json").write_text(json.dumps({**doc, "surface": {"offset_m": "thick"}}))
+    with pytest.raises(InputError) as e:
+        run_rig(run)
+    assert e.value.source == str(run / "metrics.json") and e.value.field == "surface.offset_m"
+
+
 def _command(argv):
     from torchtrack.commands import export as cmd
 

@@ -198,6 +198,20 @@ def test_sheet_tiles_are_the_drawn_frames(scene, command_output, tmp_path):
             assert np.array_equal(tile, want), (t, c)
 
 
+def test_the_overlay_draws_the_surface_the_run_tracked_with(scene, command_output, tmp_path):
+    """A run whose metrics.json records a surface offset is drawn with that surface, not the rig's own."""
+    run = save_run(tmp_path / "run", scene["ds_dir"], {1: scene["poses"]}, scene["rig"].param_names)
+    doc = json.loads((run / "metrics.json").read_text())
+    (run / "metrics.json").write_text(json.dumps({**doc, "surface": {"offset_m": 0.04}}))
+    assert cmd(run, "--no-progress") == 0
+    sheet = np.asarray(Image.open(run / "overlay" / "iter1" / "sheet.png").convert("RGB"))
+    grown = overlay_sheet(scene["ds"], scene["rig"].with_surface_offset(0.04), scene["poses"], range(T),
+                          tmp_path / "grown.png")
+    assert np.array_equal(np.asarray(Image.open(grown).convert("RGB")), sheet)
+    own = np.asarray(Image.open(command_output / "sheet.png").convert("RGB"))
+    assert not np.array_equal(own, sheet)
+
+
 def test_frames_iteration_out_and_a_moved_dataset(scene, tmp_path, capsys):
     moved = save_run(tmp_path / "run", tmp_path / "gone", {0: scene["shifted"], 1: scene["poses"]},
                      scene["rig"].param_names)

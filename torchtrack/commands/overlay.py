@@ -27,6 +27,7 @@ def run(args: argparse.Namespace) -> int:
     from torchtrack.commands.sheet import _last_iteration
     from torchtrack.commands.track import parse_frames
     from torchtrack.core import InputError, read_json_object
+    from torchtrack.export import run_surface_offset
     from torchtrack.pipeline import open_input
     from torchtrack.report.overlay import sheet_frames, write_overlay_videos
 
@@ -63,7 +64,9 @@ def run(args: argparse.Namespace) -> int:
     if pose.ndim != 2 or not len(pose):
         raise InputError(str(path), "pose", f"expected (T, P) poses, got shape {pose.shape}")
 
+    offset = run_surface_offset(doc, str(metrics))             # the surface the run tracked with
     ds, rig = open_input(data_dir, log=lambda *a: None)
+    rig = rig.with_surface_offset(offset)
     with ds:
         if names is not None and names != list(rig.param_names):
             raise InputError(str(path), "param_names", f"do not match the rig of {data_dir} (another body?)")

@@ -87,26 +87,43 @@ def run_iterations(run_dir: str | Path) -> list[int]:
                   if p.name[4:].isdigit() and (p / "poses.npz").is_file())
 
 
+def run_surface_offset(doc: dict, source: str) -> float:
+    """The surface offset (m) a run tracked with, from its metrics.json document ``doc`` (``"surface"``, written by
+    ``run_pipeline``; 0 for runs before it); an InputError naming ``source`` for a malformed one."""
+    surface = doc.get("surface")
+    if surface is None:
+        return 0.0
+    d = surface.get("offset_m") if isinstance(surface, dict) else None
+    if isinstance(d, bool) or not isinstance(d, (int, float)) or not -0.05 <= d <= 0.1:
+        raise InputError(source, "surface.offset_m", f"expected metres in [-0.05, 0.1], got {d!r}")
+    return float(d)
+
+
 def run_rig(run_dir: str | Path):
     """(rig, description) of a run: ``Rig.load(<data set>/body.json)`` when ``RUN/metrics.json`` names a data set
-    folder (``"dataset"``) that has one, else the bundled ``Rig.load()``; the description says which and why."""
+    folder (``"dataset"``) that has one, else the bundled ``Rig.load()``, with the surface the run tracked with
+    (``run_surface_offset``); the description says which and why."""
     from torchtrack.rig import Rig
 
     metrics = Path(run_dir) / "metrics.json"
     if not metrics.is_file():
         return Rig.load(), "bundled (the run has no metrics.json naming its data set)"
     doc = read_json_object(metrics, "a run's metrics (dataset, iterations)")
+    offset = run_surface_offset(doc, str(metrics))
     ds = doc.get("dataset")
     if ds is None:
-        return Rig.load(), "bundled (metrics.json names no data set)"
-    if not isinstance(ds, str) or not ds:
+        rig, text = Rig.load(), "bundled (metrics.json names no data set)"
+    elif not isinstance(ds, str) or not ds:
         raise InputError(str(metrics), "dataset", f"expected the data set's folder, got {ds!r}")
-    body = Path(ds) / "body.json"
-    if body.is_file():
-        return Rig.load(body), f"body {body}"
-    if not Path(ds).is_dir():
-        return Rig.load(), f"bundled (the run's data set {ds} is not there)"
-    return Rig.load(), f"bundled (the data set {ds} has no body.json)"
+    elif (Path(ds) / "body.json").is_file():
+        rig, text = Rig.load(Path(ds) / "body.json"), f"body {Path(ds) / 'body.json'}"
+    elif not Path(ds).is_dir():
+        rig, text = Rig.load(), f"bundled (the run's data set {ds} is not there)"
+    else:
+        rig, text = Rig.load(), f"bundled (the data set {ds} has no body.json)"
+    if offset:
+        rig, text = rig.with_surface_offset(offset), f"{text}, surface {1000 * offset:.1f} mm out"
+    return rig, text
 
 
 def load_run_poses(run_dir: str | Path, iteration: int | None = None, rig=None) -> RunPoses:
