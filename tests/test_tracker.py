@@ -194,9 +194,12 @@ def test_track_command_writes_outputs_and_keeps_them_on_error(scene, tmp_path, c
     ds = tmp_path / "ds"
     write_dataset(ds, rig, cams, poses, bg, renderer)
     run = tmp_path / "run"
+    # the scene is rendered with the rig's own surface; at 200×150 (under 1 px per cm) the first-frame estimate
+    # of [surface] runs about a pixel outward (tracking/surface.py), so the surface is given
     small = ["--set", "region.scales=[4, 2, 1]", "--set", "region.sigmas=[4.5, 1.5, 1.0]",
-             "--set", "colour.bg_band_px=12", "--set", "tracker.correspondence_iters=3"]
+             "--set", "colour.bg_band_px=12", "--set", "tracker.correspondence_iters=3", "--set", "surface.offset=0"]
     assert main(["track", str(ds), "--out", str(run), "--no-progress", *small]) == 0
+    assert json.loads((run / "metrics.json").read_text())["surface"]["offset_m"] == 0.0
     with np.load(run / "iter0" / "poses.npz") as z:
         assert z["pose"].shape == (3, rig.n_params) and list(z["param_names"]) == list(rig.param_names)
         assert float(z["fps"]) == 60.0
