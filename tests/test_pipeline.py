@@ -160,10 +160,13 @@ def test_the_run_records_the_surface_it_tracked_with(runs, tiny, tmp_path):
         auto = apply_overrides(track, ["surface.offset=auto", "surface.grid=[0.0, 0.01, 0.02]"])
         fit = subject_surface(ds, rig, auto, config_from_dict(auto))
         assert fit.grid == (0.0, 0.01, 0.02) and 0.0 <= fit.offset <= 0.02
+        raw = apply_overrides(auto, ["surface.blur=false"])              # on the images without the pre-filter
+        assert subject_surface(ds, rig, raw, config_from_dict(raw)).scores != fit.scores
     finally:
         ds.close()
     for bad, key in ((["surface.offset=0.5"], "surface.offset"), (["surface.offset=thick"], "surface.offset"),
-                     (["surface.grid=[0.02, 0.01]"], "surface.grid"), (["surface.grid=[]"], "surface.grid")):
+                     (["surface.grid=[0.02, 0.01]"], "surface.grid"), (["surface.grid=[]"], "surface.grid"),
+                     (["surface.blur=maybe"], "surface.blur")):
         with pytest.raises(InputError, match=key.replace(".", r"\.")):
             _run(root / "data", tmp_path / "bad", apply_overrides(track, bad), iterations=0)
         assert not (tmp_path / "bad").exists()

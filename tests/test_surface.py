@@ -44,6 +44,28 @@ def test_the_offset_of_the_rendered_subject_is_found(scene400, true_offset):
     assert fit.to_dict()["offset_m"] == fit.offset
 
 
+@pytest.mark.parametrize("true_offset", [0.0, 0.02])
+def test_without_the_colour_blur_the_offset_is_found_at_low_resolution(true_offset):
+    """At 200×150 (0.65 px per cm) the pre-filter's blur moves the estimate outward by about a pixel; on the raw
+    images ([surface] blur = false) it is found."""
+    import dataclasses
+
+    from torchtrack.render import Renderer
+
+    torch.set_num_threads(1)
+    cams, rig = make_cameras(200, 150), Rig.load()
+    pose = base_pose(rig)
+    with Renderer(200, 150) as renderer:
+        images = render_subject(rig.with_surface_offset(true_offset), cams, pose, make_backgrounds(cams), renderer)
+    tc, rc, cc = small_configs(4)
+    grid = [-0.01, 0.0, 0.01, 0.02, 0.03, 0.04]
+    raw = estimate_surface_offset(rig, cams, images[None], pose[None], (tc, rc, dataclasses.replace(cc, blur_sigma=0.0)),
+                                  grid)
+    assert raw.offset == pytest.approx(true_offset, abs=0.003)
+    blurred = estimate_surface_offset(rig, cams, images[None], pose[None], (tc, rc, cc), grid)
+    assert blurred.offset > raw.offset + 0.002                      # the bias the blur brings
+
+
 def test_the_grid_must_increase(scene400):
     rig, cams, renderer, bg, pose = scene400
     with pytest.raises(ValueError, match="increasing"):

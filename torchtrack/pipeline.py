@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import shutil
 import copy
+import dataclasses
 import itertools
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -395,16 +396,17 @@ def open_input(path: str | Path, recording_cfg: Optional[dict] = None, log=print
 def subject_surface(dataset, rig, track_cfg: dict, configs: tuple):
     """The subject's surface offset of configs/track.toml's ``[surface]``: its ``offset`` in metres, or with
     ``offset = "auto"`` the one that best explains the first frame at its given pose among ``grid``
-    (``tracking.surface.estimate_surface_offset``). Returns a ``SurfaceOffsetFit`` (grid and scores empty for a
+    (``tracking.surface.estimate_surface_offset``; with ``blur = false`` on colour models of the images without
+    ``[colour] blur_sigma``'s pre-filter). Returns a ``SurfaceOffsetFit`` (grid and scores empty for a
     given offset); an InputError naming the key for a value out of range."""
     from torchtrack.core import InputError
     from torchtrack.tracking.surface import SurfaceOffsetFit, estimate_surface_offset
 
     src = "configs/track.toml"
     sec = dict(track_cfg.get("surface", {}))
-    unknown = sorted(set(sec) - {"offset", "grid"})
+    unknown = sorted(set(sec) - {"offset", "grid", "blur"})
     if unknown:
-        raise InputError(src, "surface", f"unknown keys {unknown}; expected some of ['grid', 'offset']")
+        raise InputError(src, "surface", f"unknown keys {unknown}; expected some of ['blur', 'grid', 'offset']")
     offset = sec.get("offset", 0.0)
     if offset != "auto":
         if isinstance(offset, bool) or not isinstance(offset, (int, float)) or not -0.05 <= offset <= 0.1:
@@ -415,6 +417,12 @@ def subject_surface(dataset, rig, track_cfg: dict, configs: tuple):
             or any(isinstance(d, bool) or not isinstance(d, (int, float)) or not -0.05 <= d <= 0.1 for d in grid)
             or any(b <= a for a, b in zip(grid, grid[1:]))):
         raise InputError(src, "surface.grid", f"expected increasing metres in [-0.05, 0.1], got {grid!r}")
+    blur = sec.get("blur", True)
+    if not isinstance(blur, bool):
+        raise InputError(src, "surface.blur", f"expected true or false, got {blur!r}")
+    if not blur:                                   # the colour models of the estimate on the raw images
+        tcfg, rcfg, ccfg = configs
+        configs = (tcfg, rcfg, dataclasses.replace(ccfg, blur_sigma=0.0))
     t0 = time.perf_counter()
     images = torch.as_tensor(dataset.frames(0))[None]
     fit = estimate_surface_offset(rig, dataset.cameras, images, dataset.init_pose[None], configs, grid)
