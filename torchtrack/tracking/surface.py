@@ -17,7 +17,7 @@ neighbours (the best candidate itself at the ends of the grid).
 The colour models use the tracker's pre-filtered images (``[colour] blur_sigma``), whose blur spreads the
 silhouette's edge outward, so the estimate runs outward by up to about a pixel: on a test scene of 1.2 px per cm
 by 1–3 mm, at 0.65 px per cm by some 20 mm. Without the blur it was unbiased on both (tests/test_surface.py's
-scenes); that variant has not been measured on S4-synth.
+scenes; ``[surface] blur = false``); docs/results.md has its initial step on S4-synth.
 """
 
 from __future__ import annotations
