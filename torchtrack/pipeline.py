@@ -400,6 +400,7 @@ def subject_surface(dataset, rig, track_cfg: dict, configs: tuple):
     ``[colour] blur_sigma``'s pre-filter). Returns a ``SurfaceOffsetFit`` (grid and scores empty for a
     given offset); an InputError naming the key for a value out of range."""
     from torchtrack.core import InputError
+    from torchtrack.rig.rig import is_surface_offset
     from torchtrack.tracking.surface import SurfaceOffsetFit, estimate_surface_offset
 
     src = "configs/track.toml"
@@ -409,12 +410,12 @@ def subject_surface(dataset, rig, track_cfg: dict, configs: tuple):
         raise InputError(src, "surface", f"unknown keys {unknown}; expected some of ['blur', 'grid', 'offset']")
     offset = sec.get("offset", 0.0)
     if offset != "auto":
-        if isinstance(offset, bool) or not isinstance(offset, (int, float)) or not -0.05 <= offset <= 0.1:
+        if not is_surface_offset(offset):
             raise InputError(src, "surface.offset", f"expected \"auto\" or metres in [-0.05, 0.1], got {offset!r}")
         return SurfaceOffsetFit(float(offset), (), ())
     grid = sec.get("grid", [])
     if (not isinstance(grid, list) or not grid
-            or any(isinstance(d, bool) or not isinstance(d, (int, float)) or not -0.05 <= d <= 0.1 for d in grid)
+            or not all(is_surface_offset(d) for d in grid)
             or any(b <= a for a, b in zip(grid, grid[1:]))):
         raise InputError(src, "surface.grid", f"expected increasing metres in [-0.05, 0.1], got {grid!r}")
     blur = sec.get("blur", True)

@@ -90,11 +90,13 @@ def run_iterations(run_dir: str | Path) -> list[int]:
 def run_surface_offset(doc: dict, source: str) -> float:
     """The surface offset (m) a run tracked with, from its metrics.json document ``doc`` (``"surface"``, written by
     ``run_pipeline``; 0 for runs before it); an InputError naming ``source`` for a malformed one."""
+    from torchtrack.rig.rig import is_surface_offset
+
     surface = doc.get("surface")
     if surface is None:
         return 0.0
     d = surface.get("offset_m") if isinstance(surface, dict) else None
-    if isinstance(d, bool) or not isinstance(d, (int, float)) or not -0.05 <= d <= 0.1:
+    if not is_surface_offset(d):
         raise InputError(source, "surface.offset_m", f"expected metres in [-0.05, 0.1], got {d!r}")
     return float(d)
 

@@ -125,6 +125,12 @@ class _TreeKinematics:
         return A[:, :F_]
 
 
+
+def is_surface_offset(d) -> bool:
+    """Whether ``d`` is a surface offset ``Rig.with_surface_offset`` takes: a number of metres in [−0.05, 0.1]."""
+    return not isinstance(d, bool) and isinstance(d, (int, float)) and -0.05 <= float(d) <= 0.1
+
+
 class Rig:
     """Kinematic humanoid; see the module docstring for the pose vector.
 
@@ -519,8 +525,10 @@ class Rig:
         surface shape grown, or shrunk where negative): a subject whose clothing lies some distance over the
         rig's body (``tracking/surface.py`` estimates it from the first frame). Joints, points and markers are
         unchanged; the offset replaces an earlier one."""
-        if isinstance(offset, bool) or not isinstance(offset, (int, float)) or not -0.05 <= float(offset) <= 0.1:
+        if not is_surface_offset(offset):
             raise InputError(None, "surface_offset", f"expected metres in [-0.05, 0.1], got {offset!r}")
+        if float(offset) == self.surface_offset:
+            return self
         return Rig(self._urdf_text, self._table, urdf_path=self.urdf_path, table_path=self.table_path,
                    dtype=self.dtype, scales=self._scales, body=self.body,
                    nominal=(self.nominal_urdf_text, self._nominal_table), surface_offset=float(offset))
