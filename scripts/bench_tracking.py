@@ -18,11 +18,12 @@ total ms, its median and quartiles over the chunks, is the figure to trust for c
 and ``--env NAME=VALUE`` an environment variable of this checkout only (against ``--baseline HEAD``: a setting
 against the defaults).
 
-Each run is a fresh subprocess (its peak RSS is its own) that reads the frames as ``pipeline.track_pass`` does,
-one ahead in a thread (``Stepper``). Further runs: ``--batch B`` (B copies of the sequence in one batched
-solve, fewer frames), ``--recording DIR`` (a user's recording at its working scale with configs/recording.toml's
-tracker settings), and of this checkout only ``--scaling`` (the rendered rig scene of ``scene`` with 1, 2, 4, 8 views at 656×490 and 4 views at 0.5×, 1×,
-2× that size). ``--profile-frames`` frames of both versions run under cProfile for the top functions.
+Each run is a fresh subprocess (its peak RSS is its own plus that of its tracker's hypothesis processes) that reads
+the frames as ``pipeline.track_pass`` does, one ahead in a thread (``Stepper``). Further runs: ``--batch B`` (B
+copies of the sequence in one batched solve, fewer frames), ``--recording DIR`` (a user's recording at its working
+scale with configs/recording.toml's tracker settings), and of this checkout only ``--scaling`` (the rendered rig
+scene of ``scene`` with 1, 2, 4, 8 views at 656×490 and 4 views at 0.5×, 1×, 2× that size). ``--profile-frames``
+frames of both versions run under cProfile for the top functions.
 """
 
 from __future__ import annotations
@@ -161,6 +162,19 @@ class Stepper:
         return self.tracker.step(images) if nxt is None else self.tracker.step(images, next_images=nxt)
 
 
+def peak_rss_mb(tracker) -> float:
+    """Peak resident memory (MB) of this process plus that of the tracker's hypothesis processes (VmHWM; older
+    checkouts have none)."""
+    total = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    for proc in getattr(tracker, "_processes", []):
+        try:
+            status = Path(f"/proc/{proc.proc.pid}/status").read_text()
+        except OSError:
+            continue
+        total += next((int(x.split()[1]) / 1024 for x in status.splitlines() if x.startswith("VmHWM:")), 0.0)
+    return total
+
+
 def paired_worker(spec: dict) -> None:
     """Track on request: each line "a b" on stdin tracks frames a..b−1 (in order, from where the last request
     ended) and answers one JSON line with their ms; the driver alternates two such workers (``paired``)."""
@@ -173,7 +187,7 @@ def paired_worker(spec: dict) -> None:
         for t in range(a, b):
             pose, info = step(t)
             ms.append(info.ms)
-        print(json.dumps({"ms": ms, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        print(json.dumps({"ms": ms, "peak_rss_mb": peak_rss_mb(tracker),
                           "pose": pose.tolist()}), flush=True)
 
 
@@ -196,7 +210,7 @@ def run_worker(spec: dict) -> dict:
             stages.append(info.timing)
     out = {"B": B, "frames_timed": len(ms), "ms": ms, "lm_iterations_per_frame": statistics.mean(iters),
            "stage_ms_mean": {k: statistics.mean(s.get(k, 0.0) for s in stages) for k in stages[0]},
-           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+           "peak_rss_mb": peak_rss_mb(tracker),
            "images": f"{len(cams)} views {cams[0].width}x{cams[0].height}"}
     if prof is not None:
         import pstats

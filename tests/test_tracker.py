@@ -393,10 +393,11 @@ def test_the_kept_hypothesis_is_the_best_of_all_and_beats_the_tracked_pose(scene
         TrackerConfig(workers=0)
 
 
-def test_hypotheses_solved_side_by_side_equal_one_after_another(scene):
-    """workers = 2: the hypotheses are shared out to a thread with its own GL context; the result is the same,
-    with the temporal term and the pose prior in the frame's modalities, and with a modality that cannot be
-    shared (then all run in the calling thread)."""
+@pytest.mark.parametrize("parallel", ["thread", "process"])
+def test_hypotheses_solved_side_by_side_equal_one_after_another(scene, parallel):
+    """workers = 2: the hypotheses are shared out to a thread or a process with its own GL context; the result is
+    the same, with the temporal term and the pose prior in the frame's modalities, and with a modality that
+    cannot be shared (then all run in the calling thread)."""
     from torchtrack.motion.posemodel import PoseModelConfig, build_pose_model
     from torchtrack.tracking.hypotheses import PointTargetModality
     from torchtrack.tracking.modalities.posemodel import PoseModelModality
@@ -414,7 +415,7 @@ def test_hypotheses_solved_side_by_side_equal_one_after_another(scene):
         for workers in (1, 2):
             tracker = started_tracker(scene, 2)
             tracker.cfg.leg_hypotheses = ("uncrossed", "mirror_left", "mirror_right", "model_left")
-            tracker.cfg.workers = workers
+            tracker.cfg.workers, tracker.cfg.parallel = workers, parallel
             tracker.pose_model = gmm
             temporal = temporal_modality(names, 20.0)
             temporal.set_target(pose[None].double())
@@ -423,21 +424,52 @@ def test_hypotheses_solved_side_by_side_equal_one_after_another(scene):
                 mods.append(PointTargetModality(rig, link_idx, local, rig.markers(pose[None].double()), sigma=0.05))
             tracker.modalities = [tracker.region, *mods]
             results[extra, workers] = tracker.try_leg_hypotheses(lost[None])[0]
-            assert (tracker._workers is not None) == (workers == 2 and extra == "prior")
+            shared = workers == 2 and extra == "prior"
+            assert (tracker._workers is not None) == (shared and parallel == "thread")
+            assert len(tracker._processes) == (shared and parallel == "process")
+            tracker.close()
     for extra in ("prior", "point"):
         assert torch.equal(results[extra, 1], results[extra, 2]), extra
     assert not torch.equal(results["prior", 1], lost[None])
     # close() releases the workers' renderers and stops them; the tracker then starts new ones
     tracker = started_tracker(scene, 2)
     tracker.cfg.leg_hypotheses, tracker.cfg.workers = ("uncrossed", "mirror_left", "mirror_right"), 2
+    tracker.cfg.parallel = parallel
     first = tracker.try_leg_hypotheses(lost[None])[0]
-    shadow = tracker._workers.pool.submit(lambda: tracker._workers.local.tracker).result()
+    if parallel == "thread":
+        shadow = tracker._workers.pool.submit(lambda: tracker._workers.local.tracker).result()
+    else:
+        proc = tracker._processes[0].proc
     tracker.close()
-    assert tracker._workers is None
-    with pytest.raises(RuntimeError, match="released"):
-        shadow.region.renderer.render(rig.mesh_vertices(pose[None])[0], rig.mesh.faces, shadow.region.cams)
+    assert tracker._workers is None and tracker._processes == []
+    if parallel == "thread":
+        with pytest.raises(RuntimeError, match="released"):
+            shadow.region.renderer.render(rig.mesh_vertices(pose[None])[0], rig.mesh.faces, shadow.region.cams)
+    else:
+        assert proc.returncode == 0                               # the process has ended, of itself
     assert torch.equal(tracker.try_leg_hypotheses(lost[None])[0], first)
     tracker.close()
+
+
+def test_a_failing_hypothesis_process_raises_its_error(scene):
+    """An error in the worker process comes back as a RuntimeError with its traceback; a worker that died is
+    reported as such."""
+    rig, pose = scene[0], scene[4]
+    tracker = started_tracker(scene, 2)
+    tracker.cfg.leg_hypotheses, tracker.cfg.workers, tracker.cfg.parallel = ("mirror_left", "mirror_right"), 2, \
+        "process"
+    tracker.try_leg_hypotheses(pose[None])
+    worker = tracker._processes[0]
+    worker.submit(tracker, [pose[None, :5]])                     # a pose of the wrong width
+    with pytest.raises(RuntimeError, match="worker process failed"):
+        worker.results()
+    worker.proc.kill()
+    worker.proc.wait()
+    with pytest.raises(RuntimeError, match="worker process exited"):
+        tracker.try_leg_hypotheses(pose[None])
+    tracker.close()
+    with pytest.raises(ValueError, match="tracker.parallel"):
+        TrackerConfig(parallel="fork")
 
 
 def test_leg_hypotheses_are_validated():

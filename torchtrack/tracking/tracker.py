@@ -38,10 +38,12 @@ from torchtrack.tracking.modalities.posemodel import PoseModelModality
 from torchtrack.tracking.modalities.region import RegionConfig, RegionModality
 from torchtrack.tracking.modalities.temporal import GaussianPoseModality, temporal_modality
 from torchtrack.tracking.modality import Modality
+from torchtrack.tracking.parallel import HypothesisProcess
 from torchtrack.tracking.solver import evaluate_modalities, levenberg_marquardt, robust_cost
 
 
 LEG_HYPOTHESES = ("uncrossed", "mirror_left", "mirror_right", "model_left", "model_right")
+PARALLEL = ("process", "thread")
 
 
 @dataclass
@@ -69,9 +71,12 @@ class TrackerConfig:
             as it uncrosses them (docs/results.md, "Leg hypotheses that win by a margin").
         uncrossed_margin: the same for the "uncrossed" hypothesis, in place of ``hypothesis_margin``: crossed and
             uncrossed legs have nearly the same silhouettes, so that switch's energy gain is small either way.
-        workers: threads that solve the leg hypotheses side by side, each with its own GL context (1 = one after
-            another in the calling thread). Used where every modality of the frame can be shared
-            (``_HypothesisWorkers.can_share``); the result does not depend on it.
+        workers: solvers of the leg hypotheses side by side, the calling thread one of them, each other one with
+            its own GL context (1 = one after another in the calling thread). Used where every modality of the
+            frame can be shared (``_HypothesisWorkers.can_share``); the result does not depend on it.
+        parallel: what the other solvers are: "process" (each a Python process of its own,
+            ``parallel.HypothesisProcess``) or "thread" (threads of this process, ``_HypothesisWorkers``, which
+            share its interpreter).
     """
 
     correspondence_iters: int = 4
@@ -88,6 +93,7 @@ class TrackerConfig:
     hypothesis_margin: float = 0.0
     uncrossed_margin: float = 0.0
     workers: int = 1
+    parallel: str = "process"
 
     def __post_init__(self):
         bad = [h for h in self.leg_hypotheses if h not in LEG_HYPOTHESES]
@@ -98,6 +104,8 @@ class TrackerConfig:
                 raise ValueError(f"tracker.{key}: expected a fraction ≥ 0, got {getattr(self, key)}")
         if int(self.workers) < 1:
             raise ValueError(f"tracker.workers: expected at least 1, got {self.workers}")
+        if self.parallel not in PARALLEL:
+            raise ValueError(f"tracker.parallel: expected one of {PARALLEL}, got {self.parallel!r}")
 
 
 @dataclass
@@ -206,7 +214,8 @@ class Tracker:
         self.frame = 0                      # frames tracked since ``start``
         self.switches = 0.0                 # problems (summed over frames) that took a leg hypothesis
         self.pose_model = None              # motion.posemodel.PoseGMM for the "model_*" leg hypotheses
-        self._workers: Optional[_HypothesisWorkers] = None
+        self._workers: Optional[_HypothesisWorkers] = None      # parallel = "thread"
+        self._processes: list[HypothesisProcess] = []            # parallel = "process"
         self._tail: Optional[ThreadPoolExecutor] = None          # overlaps a frame's tail (``step``)
         self._ahead: Optional[tuple] = None                       # (next images, prediction, future of its cells)
 
@@ -268,9 +277,7 @@ class Tracker:
         score = self.region.image_score(pose)
         starts = [self.leg_hypothesis(kind, pose) for kind in kinds]
         if self.cfg.workers > 1 and len(starts) > 1 and _HypothesisWorkers.can_share(self):
-            if self._workers is None:
-                self._workers = _HypothesisWorkers(self, self.cfg.workers - 1)
-            solved = self._workers.map(self, starts)
+            solved = self._side_by_side(starts)
         else:
             solved = [self.solve_and_score(p) for p in starts]
         alts, scores = (torch.stack(x) for x in zip(*solved))                      # (N, B, P), (N, B)
@@ -282,6 +289,27 @@ class Tracker:
         better = excess[top, b] > 0
         best = torch.where(better[:, None], alts[top, b], pose)
         return HypothesisChoice(best, kinds, score, scores, torch.where(better, top, -1))
+
+    def _side_by_side(self, starts: list) -> list:
+        """``solve_and_score`` of every start, in order, on ``workers`` solvers: start i on solver i mod workers,
+        the last of them the calling thread."""
+        if self.cfg.parallel == "thread":
+            if self._workers is None:
+                self._workers = _HypothesisWorkers(self, self.cfg.workers - 1)
+            return self._workers.map(self, starts)
+        self._start_processes()
+        procs = self._processes[:self.cfg.workers - 1]
+        n = len(procs)
+        for k, proc in enumerate(procs):
+            proc.submit(self, starts[k::n + 1])
+        mine = [self.solve_and_score(p) for p in starts[n::n + 1]]
+        shares = [proc.results() for proc in procs] + [mine]
+        return [shares[i % (n + 1)][i // (n + 1)] for i in range(len(starts))]
+
+    def _start_processes(self) -> None:
+        """Start the ``workers`` − 1 hypothesis processes (``parallel = "process"``) if they are not running."""
+        while len(self._processes) < self.cfg.workers - 1:
+            self._processes.append(HypothesisProcess(self))
 
     def solve_and_score(self, start: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``solve`` from ``start`` (B, P); returns the pose and its ``RegionModality.image_score`` (B,)."""
@@ -341,13 +369,16 @@ class Tracker:
         are then quantised in a second thread while this frame's agreement and colour update run, and the next
         ``step`` uses them where it gets the same tensor; the poses are the same as without it."""
         t0 = time.perf_counter()
+        every = self.cfg.leg_hypothesis_every
+        if (every > 0 and self.cfg.leg_hypotheses and self.cfg.workers > 1 and self.cfg.parallel == "process"
+                and _HypothesisWorkers.can_share(self)):
+            self._start_processes()          # they start up (a few seconds) while the first frames are tracked
         self._set_images(images)
         pose = self.predict()
         if self.temporal is not None:
             self.temporal.set_target(pose)
         pose, info = self.solve(pose)
         self.frame += 1
-        every = self.cfg.leg_hypothesis_every
         th = time.perf_counter()
         if every > 0 and self.frame % every == 0 and self.cfg.leg_hypotheses:
             info.hypotheses = self.choose_leg_hypothesis(pose)
@@ -382,14 +413,17 @@ class Tracker:
         return pose, info
 
     def close(self) -> None:
-        """Stop the tracker's threads (the tail's and the hypothesis workers'); it can still track after, starting
-        them again."""
+        """Stop the tracker's threads (the tail's and the hypothesis workers') and its hypothesis processes; it can
+        still track after, starting them again."""
         if self._tail is not None:
             self._tail.shutdown(wait=True)
             self._tail, self._ahead = None, None
         if self._workers is not None:
             self._workers.close()
             self._workers = None
+        for proc in self._processes:
+            proc.close()
+        self._processes = []
 
     def _thread(self) -> ThreadPoolExecutor:
         """The one thread that overlaps a frame's tail (``step``)."""

@@ -1,0 +1,176 @@
+"""Leg hypotheses solved in a second Python process (``[tracker] parallel = "process"``).
+
+Most of a hypothesis's solve is Python between small torch kernels, and threads share one interpreter: on
+S4-synth with hypotheses on every frame, a second thread made the hypotheses 1.23× faster and the process used
+1.36 cores. A process has an interpreter of its own. ``HypothesisProcess`` starts
+a worker process (``main``), which builds a shadow ``Tracker`` of the same rig, cameras and
+configs (with its own renderer) and then, per job, takes the frame's state — the images, their colour cells, the
+colour histograms, the frame's modalities and the solver settings — and start poses, and answers each start's
+``Tracker.solve_and_score``. It runs with the caller's number of torch threads on the same inputs, so its
+results are the ones the calling process would get (``tests/test_tracker.py``).
+
+The two talk over a socket pair (``multiprocessing.connection.Connection``, pickled messages); the worker stops
+at a "close" message or when the caller's end closes (also when the caller exits).
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import pickle
+import socket
+import subprocess
+import sys
+import traceback
+from multiprocessing.connection import Connection
+from pathlib import Path
+
+import torch
+
+REGION = "<the tracker's region modality>"      # stands for the region modality in a job's modality list
+_WORKER = "import sys; from torchtrack.tracking.parallel import main; sys.exit(main(sys.argv[1:]))"
+
+
+def _send(conn: Connection, msg) -> None:
+    """Send ``msg`` pickled whole (tensors by value: ``Connection.send``'s pickler would pass torch's storages
+    through shared memory, which needs a multiprocessing authkey this worker does not have)."""
+    conn.send_bytes(pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def _recv(conn: Connection):
+    return pickle.loads(conn.recv_bytes())
+
+
+def frame_state(tracker) -> dict:
+    """What a shadow tracker needs of ``tracker`` (a ``Tracker``) to solve hypotheses on its current frame, as
+    picklable values: the region modality is replaced by ``REGION`` (a pose prior's ``image`` too); the shadow
+    puts its own in."""
+    src = tracker.region
+    mods = []
+    for m in tracker.modalities:
+        if m is src:
+            m = REGION
+        elif getattr(m, "image", None) is src:                 # the pose prior's information source
+            m = copy.copy(m)
+            m.image = REGION
+        mods.append(m)
+    return {"images": src.images, "cells": src.cells, "hist": src.colour.hist, "modalities": mods,
+            "cfg": tracker.cfg, "tikhonov": tracker.tikhonov, "free_mask": tracker.free_mask,
+            "lower": tracker.lower, "upper": tracker.upper}
+
+
+def load_state(shadow, state: dict):
+    """Put ``frame_state``'s ``state`` into the shadow ``Tracker``; returns it."""
+    dst = shadow.region
+    dst.images, dst.cells, dst._renders, dst._contour = state["images"], state["cells"], [], None
+    dst.colour.hist = state["hist"]
+    mods = []
+    for m in state["modalities"]:
+        if isinstance(m, str) and m == REGION:
+            m = dst
+        elif isinstance(getattr(m, "image", None), str) and m.image == REGION:
+            m.image = dst
+        mods.append(m)
+    shadow.modalities = mods
+    shadow.cfg, shadow.tikhonov, shadow.free_mask = state["cfg"], state["tikhonov"], state["free_mask"]
+    shadow.lower, shadow.upper = state["lower"], state["upper"]
+    return shadow
+
+
+class HypothesisProcess:
+    """A worker process that solves some of a frame's leg hypotheses while the calling process solves the rest.
+
+    Args:
+        tracker: the calling ``Tracker``; the worker builds a shadow of its rig, cameras and configs.
+
+    ``submit(tracker, starts)`` sends the frame's state and the start poses (each (B, P)) and returns at once;
+    ``results()`` waits for their (pose (B, P), score (B,)) in order. One job at a time.
+    """
+
+    def __init__(self, tracker):
+        ours, theirs = socket.socketpair()
+        root = str(Path(__file__).resolve().parents[2])          # the folder that holds the torchtrack package
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+        try:
+            self.proc = subprocess.Popen([sys.executable, "-c", _WORKER, str(theirs.fileno())],
+                                         pass_fds=(theirs.fileno(),), env=env, stdin=subprocess.DEVNULL)
+        finally:
+            theirs.close()
+        self.conn = Connection(ours.detach())
+        r = tracker.region
+        _send(self.conn, ("init", (tracker.rig, r.cams, tracker.cfg, r.cfg, r.colour.cfg), torch.get_num_threads()))
+        self.pending = False
+
+    def submit(self, tracker, starts: list) -> None:
+        if self.pending:
+            raise RuntimeError("HypothesisProcess.submit: the last job's results were not collected")
+        try:
+            _send(self.conn, ("solve", frame_state(tracker), list(starts)))
+        except OSError:
+            self._exited()
+        self.pending = True
+
+    def results(self) -> list:
+        self.pending = False
+        try:
+            kind, value = _recv(self.conn)
+        except (EOFError, OSError):
+            self._exited()
+        if kind == "error":
+            raise RuntimeError(f"the hypothesis worker process failed:\n{value}")
+        return value
+
+    def _exited(self):
+        code = self.proc.wait(timeout=10)
+        raise RuntimeError(f"the hypothesis worker process exited (code {code}); its error is above") from None
+
+    def close(self) -> None:
+        """Stop the worker (it releases its renderer) and wait for it."""
+        try:
+            if self.pending:
+                self.results()
+            _send(self.conn, ("close",))
+        except (OSError, EOFError, RuntimeError):
+            pass
+        self.conn.close()
+        try:
+            self.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def main(argv: list) -> int:
+    """The worker process, ``python -c _WORKER FD`` with FD the inherited socket's descriptor."""
+    conn = Connection(int(argv[0]))
+    try:
+        _, args, threads = _recv(conn)
+    except EOFError:
+        return 0
+    torch.set_num_threads(int(threads))
+    from torchtrack.tracking.tracker import Tracker
+
+    shadow = Tracker(*args)
+    try:
+        while True:
+            try:
+                msg = _recv(conn)
+            except EOFError:
+                break
+            if msg[0] == "close":
+                break
+            _, state, starts = msg
+            try:
+                load_state(shadow, state)
+                out = [shadow.solve_and_score(p) for p in starts]
+            except Exception:  # the caller raises it with this traceback
+                _send(conn, ("error", traceback.format_exc()))
+            else:
+                _send(conn, ("ok", out))
+    finally:
+        shadow.region.renderer.release()
+        conn.close()
+    return 0
+
+
