@@ -16,7 +16,8 @@ sequence (the machine's drift is slow against a chunk, so it falls on both alike
 total ms, its median and quartiles over the chunks, is the figure to trust for changes of 5–20 %. With
 ``--paired`` the batch and the recording below are paired too. ``--set KEY=VALUE`` changes a tracker setting
 and ``--env NAME=VALUE`` an environment variable of this checkout only (against ``--baseline HEAD``: a setting
-against the defaults).
+against the defaults); ``--baseline-set KEY=VALUE`` changes one of the baseline (both: two settings compared on
+the same code).
 
 Each run is a fresh subprocess (its peak RSS is its own plus that of its tracker's hypothesis processes) that reads
 the frames as ``pipeline.track_pass`` does, one ahead in a thread (``Stepper``). Further runs: ``--batch B`` (B
@@ -236,12 +237,14 @@ def summary(res: dict) -> dict:
 
 
 OVERRIDES: list = []      # --set KEY=VALUE: settings of this checkout's tracker only (``for_tree``)
+BASELINE_OVERRIDES: list = []   # --baseline-set KEY=VALUE: settings of the baseline's tracker only
 ENV: dict = {}            # --env NAME=VALUE: environment of this checkout's processes only (``tree_env``)
 
 
 def for_tree(name: str, spec: dict) -> dict:
-    """The run spec of tree ``name``: this checkout ("current") with the ``--set`` overrides, the baseline without."""
-    return dict(spec, set=list(OVERRIDES) if name == "current" else [])
+    """The run spec of tree ``name``: this checkout ("current") with the ``--set`` overrides, the baseline with the
+    ``--baseline-set`` ones."""
+    return dict(spec, set=list(OVERRIDES if name == "current" else BASELINE_OVERRIDES))
 
 
 def tree_env(tree: Path) -> dict:
@@ -393,6 +396,8 @@ def main() -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a tracker setting of this checkout only (track.toml / recording.toml [track] keys, e.g. "
                          "tracker.correspondence_iters=3); the baseline keeps its defaults. Repeatable")
+    ap.add_argument("--baseline-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a tracker setting of the baseline only (keys it knows). Repeatable")
     ap.add_argument("--env", action="append", default=[], metavar="NAME=VALUE",
                     help="an environment variable of this checkout's processes only (e.g. LP_NUM_THREADS=1, "
                          "Mesa's rasteriser threads). Repeatable")
@@ -406,6 +411,7 @@ def main() -> int:
         paired_worker(json.loads(args._paired_worker))
         return 0
     OVERRIDES[:] = args.set
+    BASELINE_OVERRIDES[:] = args.baseline_set
     for item in args.env:
         name, sep, value = item.partition("=")
         if not sep or not name:
@@ -421,7 +427,8 @@ def main() -> int:
         trees["baseline"] = base
     report = {"machine": {"cpu_count": os.cpu_count(), "python": platform.python_version(),
                           "load_avg_1min_start": os.getloadavg()[0], "reference_ms_start": reference_ms()},
-              "threads": args.threads, "baseline": args.baseline, "set": args.set, "env": ENV, "runs": {}}
+              "threads": args.threads, "baseline": args.baseline, "set": args.set,
+              "baseline_set": args.baseline_set, "env": ENV, "runs": {}}
     try:
         if args.data:
             spec = {"kind": "dataset", "path": str(Path(args.data).resolve()), "frames": args.frames, "B": 1,

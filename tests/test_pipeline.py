@@ -593,6 +593,20 @@ def test_bench_tracking_paired_workers_take_turns_on_the_same_frames():
         assert out[name]["frames_timed"] == 6 and out[name]["mean_ms_per_frame"] > 0
     assert out["last_pose_max_abs_diff"] == 0.0
     assert out["speedup"]["total"] > 0
+    # --set goes to this checkout's tracker, --baseline-set to the baseline's
+    bench.OVERRIDES[:], bench.BASELINE_OVERRIDES[:] = ["tracker.workers=1"], ["tracker.parallel=thread"]
+    try:
+        assert bench.for_tree("current", spec)["set"] == ["tracker.workers=1"]
+        assert bench.for_tree("baseline", spec)["set"] == ["tracker.parallel=thread"]
+    finally:
+        bench.OVERRIDES[:], bench.BASELINE_OVERRIDES[:] = [], []
+    # the peak memory counts the tracker's hypothesis processes (here: this process, standing in for one)
+    import os
+    from types import SimpleNamespace
+
+    worker = SimpleNamespace(proc=SimpleNamespace(pid=os.getpid()))
+    alone = bench.peak_rss_mb(object())
+    assert bench.peak_rss_mb(SimpleNamespace(_processes=[worker])) > 1.5 * alone
 
 
 def test_prior_markers_script_splits_the_frames_by_pose_prior(tmp_path):
