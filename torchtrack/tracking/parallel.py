@@ -1,13 +1,13 @@
 """Leg hypotheses solved in a second Python process (``[tracker] parallel = "process"``).
 
-Most of a hypothesis's solve is Python between small torch kernels, and threads share one interpreter: on
-S4-synth with hypotheses on every frame, a second thread made the hypotheses 1.23× faster and the process used
-1.36 cores. A process has an interpreter of its own. ``HypothesisProcess`` starts
-a worker process (``main``), which builds a shadow ``Tracker`` of the same rig, cameras and
-configs (with its own renderer) and then, per job, takes the frame's state — the images, their colour cells, the
-colour histograms, the frame's modalities and the solver settings — and start poses, and answers each start's
-``Tracker.solve_and_score``. It runs with the caller's number of torch threads on the same inputs, so its
-results are the ones the calling process would get (``tests/test_tracker.py``).
+Most of a hypothesis's solve is Python between small torch kernels, and threads share one interpreter, so
+hypothesis threads (``tracker._HypothesisWorkers``) wait for each other much of the time; a process has an
+interpreter of its own (docs/results.md, "Speed of the initial step"). ``HypothesisProcess`` starts a worker
+process (``main``), which builds a shadow ``Tracker`` of the same rig, cameras and configs (with its own renderer)
+and then, per job, takes the frame's state — the images, their colour cells, the colour histograms, the frame's
+modalities and the solver settings — and start poses, and answers each start's ``Tracker.solve_and_score``. It
+runs with the caller's number of torch threads on the same inputs, so its results are the ones the calling
+process would get (``tests/test_tracker.py``).
 
 The two talk over a socket pair (``multiprocessing.connection.Connection``, pickled messages); the worker stops
 at a "close" message or when the caller's end closes (also when the caller exits).

@@ -488,7 +488,8 @@ class _HypothesisWorkers:
     context is current in one thread only), created on its first job. A job copies in the frame's state — the
     images, their colour cells, the colour histograms (all read-only while hypotheses are solved) and the
     frame's other modalities, with the tracker's solver settings — and runs ``Tracker.solve_and_score``. The
-    torch kernels release the GIL, so two threads use two cores for much of the time. Jobs are spread over the
+    torch kernels release the GIL, but much of a solve is Python between them, so the threads wait for each other
+    much of the time (``parallel.HypothesisProcess`` does not). Jobs are spread over the
     threads and the calling thread in turn, and their results come back in the hypotheses' order, so the choice
     is the same as one after another.
     """
