@@ -125,7 +125,6 @@ class _TreeKinematics:
         return A[:, :F_]
 
 
-
 def is_surface_offset(d) -> bool:
     """Whether ``d`` is a surface offset ``Rig.with_surface_offset`` takes: a number of metres in [−0.05, 0.1]."""
     return not isinstance(d, bool) and isinstance(d, (int, float)) and -0.05 <= float(d) <= 0.1

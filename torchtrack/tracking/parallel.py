@@ -27,6 +27,8 @@ from pathlib import Path
 
 import torch
 
+from torchtrack.tracking.modalities.posemodel import PoseModelModality
+
 REGION = "<the tracker's region modality>"      # stands for the region modality in a job's modality list
 _WORKER = "import sys; from torchtrack.tracking.parallel import main; sys.exit(main(sys.argv[1:]))"
 
@@ -44,15 +46,15 @@ def _recv(conn: Connection):
 def frame_state(tracker) -> dict:
     """What a shadow tracker needs of ``tracker`` (a ``Tracker``) to solve hypotheses on its current frame, as
     picklable values: the region modality is replaced by ``REGION`` (a pose prior's ``image`` too); the shadow
-    puts its own in."""
+    puts its own in (``load_state``). A pose prior is copied: its per-solve state is the shadow's own."""
     src = tracker.region
     mods = []
     for m in tracker.modalities:
         if m is src:
             m = REGION
-        elif getattr(m, "image", None) is src:                 # the pose prior's information source
+        elif isinstance(m, PoseModelModality):
             m = copy.copy(m)
-            m.image = REGION
+            m.image = REGION if m.image is src else m.image
         mods.append(m)
     return {"images": src.images, "cells": src.cells, "hist": src.colour.hist, "modalities": mods,
             "cfg": tracker.cfg, "tikhonov": tracker.tikhonov, "free_mask": tracker.free_mask,

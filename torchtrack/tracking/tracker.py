@@ -23,7 +23,6 @@ The tracker never sees ground truth; the first frame's pose is given (HumanEva's
 
 from __future__ import annotations
 
-import copy
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -38,7 +37,7 @@ from torchtrack.tracking.modalities.posemodel import PoseModelModality
 from torchtrack.tracking.modalities.region import RegionConfig, RegionModality
 from torchtrack.tracking.modalities.temporal import GaussianPoseModality, temporal_modality
 from torchtrack.tracking.modality import Modality
-from torchtrack.tracking.parallel import HypothesisProcess
+from torchtrack.tracking.parallel import HypothesisProcess, frame_state, load_state
 from torchtrack.tracking.solver import evaluate_modalities, levenberg_marquardt, robust_cost
 
 
@@ -513,23 +512,7 @@ class _HypothesisWorkers:
         shadow = getattr(self.local, "tracker", None)
         if shadow is None:
             shadow = self.local.tracker = Tracker(*self.args)
-        src, dst = tracker.region, shadow.region
-        dst.images, dst.cells, dst._renders, dst._contour = src.images, src.cells, [], None
-        dst.colour.hist = src.colour.hist
-        mods = []
-        for m in tracker.modalities:
-            if m is src:
-                mods.append(dst)
-            elif isinstance(m, PoseModelModality):                # its per-solve state is its own
-                m = copy.copy(m)
-                m.image = dst if m.image is src else m.image
-                mods.append(m)
-            else:
-                mods.append(m)
-        shadow.modalities = mods
-        shadow.cfg, shadow.tikhonov, shadow.free_mask = tracker.cfg, tracker.tikhonov, tracker.free_mask
-        shadow.lower, shadow.upper = tracker.lower, tracker.upper
-        return shadow
+        return load_state(shadow, frame_state(tracker))
 
     def close(self) -> None:
         """Release every thread's renderer (in the thread whose GL context it is) and stop the threads."""
