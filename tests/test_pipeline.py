@@ -27,7 +27,7 @@ def tiny(tmp_path_factory):
     s = W / 656
     track = apply_overrides(load_config(None, "track.toml"), [
         "tracker.correspondence_iters=2", "region.scales=[4, 2]", f"region.sigmas=[{15 * s}, {5 * s}]",
-        "region.roi_margin=40", "colour.bg_band_px=12"])
+        "region.roi_margin=40", "colour.bg_band_px=12", "surface.offset=auto"])
     return root, track
 
 
@@ -140,8 +140,9 @@ def test_iteration_summary_reads_each_iteration_and_the_ratio(runs, tmp_path):
 
 
 def test_the_run_records_the_surface_it_tracked_with(runs, tiny, tmp_path):
-    """[surface] offset = "auto": the estimate from the first frame is in metrics.json with its candidates; a
-    given offset is taken as it is; a bad value is refused, naming the key, before anything is written."""
+    """[surface] offset = "auto" (the fixture's; the default is the rig's own, 0): the estimate from the first frame
+    is in metrics.json with its candidates; a given offset is taken as it is; a bad value is refused, naming the
+    key, before anything is written."""
     from torchtrack.core import InputError
     from torchtrack.pipeline import open_input, subject_surface
     from torchtrack.tracking.tracker import config_from_dict
@@ -150,9 +151,8 @@ def test_the_run_records_the_surface_it_tracked_with(runs, tiny, tmp_path):
     root, track = tiny
     surf = json.loads((run / "metrics.json").read_text())["surface"]
     assert surf == doc["surface"]
-    if track["surface"]["offset"] == "auto":
-        assert surf["grid_m"] == track["surface"]["grid"] and len(surf["scores"]) == len(surf["grid_m"])
-        assert min(surf["grid_m"]) <= surf["offset_m"] <= max(surf["grid_m"])
+    assert surf["grid_m"] == track["surface"]["grid"] and len(surf["scores"]) == len(surf["grid_m"])
+    assert min(surf["grid_m"]) <= surf["offset_m"] <= max(surf["grid_m"])
     ds, rig = open_input(root / "data")
     try:
         given = apply_overrides(track, ["surface.offset=0.012"])
