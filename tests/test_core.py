@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from torchtrack.core import InputError, apply_overrides, atomic_dir, atomic_write_json, check_finite, check_shape
+from torchtrack.core import (InputError, apply_overrides, atomic_dir, atomic_write_json, check_finite, check_shape,
+                             known_keys)
 
 
 def test_check_shape_accepts_and_rejects():
@@ -17,6 +18,23 @@ def test_check_shape_accepts_and_rejects():
 def test_check_finite():
     with pytest.raises(InputError, match="pose: contains NaN"):
         check_finite(torch.tensor([0.0, float("nan")]), "pose")
+
+
+def test_known_keys_names_the_file_and_table_of_an_unknown_key():
+    sec = {"offset": 0.0, "grid": [0.0]}
+    out = known_keys(sec, ("offset", "grid", "blur"), "configs/track.toml", "surface")
+    assert out == sec and out is not sec                                # a copy: the caller may fill defaults in
+    with pytest.raises(InputError) as e:
+        known_keys({**sec, "ofset": 0.01}, ("offset", "grid", "blur"), "configs/track.toml", "surface")
+    assert (e.value.source, e.value.field) == ("configs/track.toml", "surface")
+    assert "['ofset']" in str(e.value) and "['blur', 'grid', 'offset']" in str(e.value)
+    # the tracker's and the allocation's tables go through it too
+    from torchtrack.priors import merged_config
+    from torchtrack.tracking.tracker import config_from_dict
+    with pytest.raises(InputError, match=r"\[region\]: unknown keys \['line_per_link'\]"):
+        config_from_dict({"region": {"line_per_link": 3}})
+    with pytest.raises(InputError, match=r"\[allocation\]: unknown keys"):
+        merged_config({"allocation": {"nope": 1}})
 
 
 def test_atomic_dir_removes_partial_output(tmp_path):

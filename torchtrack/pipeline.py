@@ -399,15 +399,12 @@ def subject_surface(dataset, rig, track_cfg: dict, configs: tuple):
     (``tracking.surface.estimate_surface_offset``; with ``blur = false`` on colour models of the images without
     ``[colour] blur_sigma``'s pre-filter). Returns a ``SurfaceOffsetFit`` (grid and scores empty for a
     given offset); an InputError naming the key for a value out of range."""
-    from torchtrack.core import InputError
+    from torchtrack.core import InputError, known_keys
     from torchtrack.rig.rig import is_surface_offset
     from torchtrack.tracking.surface import SurfaceOffsetFit, estimate_surface_offset
 
     src = "configs/track.toml"
-    sec = dict(track_cfg.get("surface", {}))
-    unknown = sorted(set(sec) - {"offset", "grid", "blur"})
-    if unknown:
-        raise InputError(src, "surface", f"unknown keys {unknown}; expected some of ['blur', 'grid', 'offset']")
+    sec = known_keys(track_cfg.get("surface", {}), ("offset", "grid", "blur"), src, "surface")
     offset = sec.get("offset", 0.0)
     if offset != "auto":
         if not is_surface_offset(offset):
@@ -733,13 +730,10 @@ def _loop_options(prior_cfg: dict) -> tuple[bool, bool, Optional[float], int]:
     """(keep_better_earlier, earlier_at_prior_frames, image_margin or None, earlier_passes) of
     configs/priors.toml's ``[loop]`` (a missing key is off, a negative margin too, earlier_passes defaults to 1;
     an unknown key is an error)."""
-    from torchtrack.core import InputError
+    from torchtrack.core import InputError, known_keys
 
     keys = ("keep_better_earlier", "earlier_at_prior_frames", "image_margin", "earlier_passes")
-    loop = dict(prior_cfg.get("loop", {}))
-    unknown = sorted(set(loop) - set(keys))
-    if unknown:
-        raise InputError("configs/priors.toml", "loop", f"unknown keys {unknown}; expected some of {sorted(keys)}")
+    loop = known_keys(prior_cfg.get("loop", {}), keys, "configs/priors.toml", "loop")
     m = loop.get("image_margin", -1.0)
     if isinstance(m, bool) or not isinstance(m, (int, float)) or m != m:
         raise InputError("configs/priors.toml", "loop.image_margin", f"expected a number, got {m!r}")

@@ -47,7 +47,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from torchtrack.core import InputError, atomic_write_bytes, read_json_object
+from torchtrack.core import InputError, atomic_write_bytes, known_keys, read_json_object
 from torchtrack.retrieval.classify import Classification, Hit
 from torchtrack.retrieval.priors import transfer_priors
 
@@ -253,11 +253,7 @@ def merged_config(cfg: Optional[dict]) -> dict:
     """configs/priors.toml's [allocation] and [confidence] over the defaults (unknown keys are an error)."""
     out = {sec: dict(vals) for sec, vals in DEFAULT_CONFIG.items()}
     for sec in out:
-        given = dict((cfg or {}).get(sec, {}))
-        unknown = sorted(set(given) - set(out[sec]))
-        if unknown:
-            raise ValueError(f"[{sec}]: unknown keys {unknown}; expected some of {sorted(out[sec])}")
-        out[sec].update(given)
+        out[sec].update(known_keys((cfg or {}).get(sec, {}), out[sec], None, f"[{sec}]"))
     if out["allocation"]["pose_reference"] not in POSE_REFERENCES:
         raise ValueError(f"[allocation] pose_reference: expected one of {POSE_REFERENCES}, "
                          f"got {out['allocation']['pose_reference']!r}")

@@ -1,6 +1,6 @@
 """Small shared pieces: input validation, atomic file output, configuration, runs of flags."""
 
-from torchtrack.core.checks import InputError, check_shape, check_finite
+from torchtrack.core.checks import InputError, check_shape, check_finite, known_keys
 from torchtrack.core.io import read_json_object, atomic_dir, atomic_write_bytes, atomic_write_json, atomic_save_npz
 from torchtrack.core.config import load_config, apply_overrides, merge_config
 from torchtrack.core.runs import true_runs

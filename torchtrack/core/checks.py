@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -15,6 +15,17 @@ class InputError(ValueError):
         self.source, self.field, self.problem = source, field, problem
         where = ": ".join(str(s) for s in (source, field) if s)
         super().__init__(f"{where}: {problem}" if where else problem)
+
+
+def known_keys(section: Mapping, allowed: Iterable[str], source: str | None, field: str) -> dict:
+    """``section`` (a config file's table) as a dict, after checking that it has no key outside ``allowed``; an
+    unknown key raises InputError naming ``source`` (the file) and ``field`` (the table)."""
+    allowed = sorted(allowed)
+    out = dict(section)
+    unknown = sorted(set(out) - set(allowed))
+    if unknown:
+        raise InputError(source, field, f"unknown keys {unknown}; expected some of {allowed}")
+    return out
 
 
 def check_shape(x, shape: Sequence[int | None], field: str, source: str | None = None):

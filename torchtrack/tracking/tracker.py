@@ -31,6 +31,7 @@ from typing import Callable, Optional, Sequence
 
 import torch
 
+from torchtrack.core.checks import known_keys
 from torchtrack.tracking.colour import ColourConfig
 from torchtrack.tracking.hypotheses import mirrored_leg, model_leg, uncrossed_legs
 from torchtrack.tracking.modalities.posemodel import PoseModelModality
@@ -165,12 +166,7 @@ class HypothesisChoice:
 def config_from_dict(cfg: dict) -> tuple[TrackerConfig, RegionConfig, ColourConfig]:
     """Build the three configs from a parsed configs/track.toml (sections tracker, region, colour)."""
     def pick(cls, sec):
-        d = dict(cfg.get(sec, {}))
-        names = set(cls.__dataclass_fields__)
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"[{sec}]: unknown keys {unknown}; expected some of {sorted(names)}")
-        return cls(**d)
+        return cls(**known_keys(cfg.get(sec, {}), cls.__dataclass_fields__, None, f"[{sec}]"))
 
     return pick(TrackerConfig, "tracker"), pick(RegionConfig, "region"), pick(ColourConfig, "colour")
 
