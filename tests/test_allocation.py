@@ -273,7 +273,7 @@ def test_bad_inputs(jog, db):
         allocate_priors(cls, db, 50.0, pose)
     with pytest.raises(ValueError, match="poses"):
         allocate_priors(cls, db, FPS, pose[:-1])
-    with pytest.raises(ValueError, match="unknown keys"):
+    with pytest.raises(ValueError, match=r"confidence\.tau: unknown key"):
         allocate_priors(cls, db, FPS, pose, {"confidence": {"tau": 1}})
     with pytest.raises(ValueError, match="kinds"):
         allocate_priors(cls, db, FPS, pose, {"allocation": {"kinds": ["knee"]}})

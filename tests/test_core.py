@@ -26,15 +26,25 @@ def test_known_keys_names_the_file_and_table_of_an_unknown_key():
     assert out == sec and out is not sec                                # a copy: the caller may fill defaults in
     with pytest.raises(InputError) as e:
         known_keys({**sec, "ofset": 0.01}, ("offset", "grid", "blur"), "configs/track.toml", "surface")
-    assert (e.value.source, e.value.field) == ("configs/track.toml", "surface")
+    assert (e.value.source, e.value.field) == ("configs/track.toml", "surface.ofset")
     assert "['ofset']" in str(e.value) and "['blur', 'grid', 'offset']" in str(e.value)
-    # the tracker's and the allocation's tables go through it too
+    with pytest.raises(InputError) as e:
+        known_keys({"b": 1, "a": 2}, ("c",), "x.toml", "t")
+    assert e.value.field == "t.a" and "unknown keys ['a', 'b']" in str(e.value)
+    # the tracker's, the allocation's, the pose model's and init's tables go through it too, naming file and key
+    from torchtrack.initialise import _fit_config
+    from torchtrack.pipeline import pose_model_modality
     from torchtrack.priors import merged_config
+    from torchtrack.rig import Rig
     from torchtrack.tracking.tracker import config_from_dict
-    with pytest.raises(InputError, match=r"\[region\]: unknown keys \['line_per_link'\]"):
-        config_from_dict({"region": {"line_per_link": 3}})
-    with pytest.raises(InputError, match=r"\[allocation\]: unknown keys"):
+    with pytest.raises(InputError, match=r"^my\.toml: region\.line_per_link: unknown key \['line_per_link'\]"):
+        config_from_dict({"region": {"line_per_link": 3}}, "my.toml")
+    with pytest.raises(InputError, match=r"^configs/priors\.toml: allocation\.nope: unknown key"):
         merged_config({"allocation": {"nope": 1}})
+    with pytest.raises(InputError, match=r"^configs/priors\.toml: pose_model\.wieght: unknown key"):
+        pose_model_modality({"pose_model": {"enabled": True, "wieght": 3}}, Rig.load())
+    with pytest.raises(InputError, match=r"^configs/recording\.toml: init\.stpes: unknown key"):
+        _fit_config({"stpes": 3})
 
 
 def test_atomic_dir_removes_partial_output(tmp_path):

@@ -48,8 +48,9 @@ def runs(tiny, tmp_path_factory):
     return (_run(root / "data", out / "a", track), out / "a"), (_run(blind, out / "b", track), out / "b")
 
 
-def test_iteration_outputs(runs):
+def test_iteration_outputs(runs, tiny):
     (doc, run), _ = runs
+    track = tiny[1]
     for k in (0, 1):
         pz = np.load(run / f"iter{k}" / "poses.npz")
         assert pz["pose"].shape == (150, 34) and np.isfinite(pz["pose"]).all()
@@ -75,6 +76,13 @@ def test_iteration_outputs(runs):
         assert 0 <= c["min"] <= c["mean"] <= 1 and len(c["per_frame"]) == 150
     final = json.loads((run / "final" / "classification.json").read_text())   # of iteration 1's poses
     assert final["n_frames"] == 150 and final["hits"] == metrics["final_hits"]
+    # the export's smoothing of the last iteration, scored like an iteration (configs/track.toml's [export])
+    sm = metrics["smoothed"]
+    assert sm["iteration"] == 1 and sm["sigma_s"] == track["export"]["smooth_s"] > 0
+    assert len(sm["per_frame_mm"]) == 150 and sm["max_mm"] >= sm["mean_mm"] > 0
+    assert sm["jitter_mm"]["smoothed"] < sm["jitter_mm"]["tracked"]
+    blind = json.loads((runs[1][1] / "metrics.json").read_text())["smoothed"]         # no ground truth: jitter only
+    assert "mean_mm" not in blind and blind["jitter_mm"]["smoothed"] < blind["jitter_mm"]["tracked"]
 
 
 def test_priors_do_not_depend_on_ground_truth(runs):

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from torchtrack.core import InputError, atomic_write_json
+from torchtrack.core import InputError, atomic_write_json, known_keys
 
 
 def refine_thickness(source, rig, pose: torch.Tensor, cfg: dict, track_cfg: dict, log=print):
@@ -155,11 +155,7 @@ def _fit_config(ic: dict):
 
     if not isinstance(ic, dict):
         raise InputError(CONFIG, "init", f"expected a table, got {ic!r}")
-    known = {f.name for f in dataclasses.fields(BodyFitConfig)}
-    for key in ic:
-        if key not in known:
-            raise InputError(CONFIG, f"init.{key}", f"unknown key; expected some of {sorted(known)}")
-    values = dict(ic)
+    values = known_keys(ic, {f.name for f in dataclasses.fields(BodyFitConfig)}, CONFIG, "init")
     ranges = {"min_conf": (0.0, 1.0, "a number in [0, 1]"), "spine_sigma": (0.0, math.inf, "a number >= 0 (0 = off)")}
     for f in dataclasses.fields(BodyFitConfig):
         if f.name not in values or not isinstance(f.default, float):

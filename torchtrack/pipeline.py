@@ -93,17 +93,14 @@ def pose_model_modality(prior_cfg: dict, rig):
     """The class-agnostic pose prior of ``[pose_model]`` in configs/priors.toml: (``make(image) ->
     PoseModelModality``, the function of the image modality it defers to; ``gate`` and ``gate_frames``: it acts
     after that many frames in a row of confidence below the gate, the lost-track rule), or None where it is off."""
-    from torchtrack.core import InputError
+    from torchtrack.core import InputError, known_keys
     from torchtrack.motion.posemodel import PoseModelConfig, build_pose_model, pose_model_config
     from torchtrack.tracking.modalities.posemodel import PoseModelModality
 
     sec = dict(prior_cfg.get("pose_model", {}))
     known = {"enabled", "weight", "loss", "loss_scale", "information_scale", "gate", "gate_frames",
              *PoseModelConfig.__dataclass_fields__}
-    unknown = sorted(set(sec) - known)
-    if unknown:
-        raise InputError("configs/priors.toml", f"pose_model.{unknown[0]}",
-                         f"unknown key; expected some of {sorted(known)}")
+    known_keys(sec, known, "configs/priors.toml", "pose_model")
     if not sec.get("enabled", False):
         return None
     gmm = build_pose_model(pose_model_config(sec))
@@ -574,6 +571,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
     """
     from torchtrack.core import InputError, atomic_write_json
     from torchtrack.data import GROUNDTRUTH_FILE, load_groundtruth
+    from torchtrack.export import export_smoothing
     from torchtrack.report.metrics import error_by_segment, summarize
     from torchtrack.report.tb import TrackingBoard
     from torchtrack.retrieval.database import load_database
@@ -585,9 +583,12 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
         raise InputError("--initial-upto", str(initial_upto),
                          f"needs --initial and 0 <= N <= --iterations ({iterations})")
     try:
-        configs = config_from_dict(track_cfg)
+        configs = config_from_dict(track_cfg, "configs/track.toml")
+    except InputError:
+        raise
     except (ValueError, TypeError) as e:
         raise InputError("configs/track.toml", None, str(e)) from None
+    smooth_s = export_smoothing(track_cfg)
     try:
         conf_cfg = ConfidenceConfig(**track_cfg.get("confidence", {}))
     except TypeError as e:
@@ -710,9 +711,35 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
             doc["final_hits"] = [h.to_dict() for h in cls.hits]
             doc["timing"]["total_s"] = time.perf_counter() - t_all
             atomic_write_json(out / "metrics.json", doc)
+        if smooth_s > 0:
+            sm = doc["smoothed"] = smoothing_summary(rig, previous.pose, ds.fps, smooth_s, iterations, gt_markers,
+                                                     labels, first, stop)
+            atomic_write_json(out / "metrics.json", doc)
+            scored = (f"; mean {sm['mean_mm']:.1f} mm, std {sm['std_mm']:.1f} mm, max {sm['max_mm']:.1f} mm"
+                      if "mean_mm" in sm else "")
+            print(f"iteration {iterations} smoothed (sigma {1000 * smooth_s:.0f} ms, as exported): marker jitter "
+                  f"{sm['jitter_mm']['tracked']:.1f} -> {sm['jitter_mm']['smoothed']:.1f} mm per frame^2{scored}")
     finally:
         ds.close()
     return doc
+
+
+def smoothing_summary(rig, pose: torch.Tensor, fps: float, smooth_s: float, iteration: int,
+                      gt_markers: Optional[torch.Tensor], labels: Optional[list], first: int, stop: int) -> dict:
+    """metrics.json's ``"smoothed"``: what the export's smoothing (``[export] smooth_s``,
+    ``motion.smoothing.smooth_poses``) does to the last iteration's poses (T, P): the markers' jitter
+    (``jitter_mm``) before and after, and with ground truth the error as for an iteration (frames first..stop-1)."""
+    from torchtrack.motion.smoothing import jitter_mm, smooth_poses
+    from torchtrack.report.metrics import error_by_segment, summarize
+
+    smooth = smooth_poses(pose, fps, smooth_s, rig.lower, rig.upper)
+    raw_m, smooth_m = rig.markers(pose.float()).double(), rig.markers(smooth.float()).double()
+    row = {"iteration": iteration, "sigma_s": smooth_s, "frames": [first, stop],
+           "jitter_mm": {"tracked": jitter_mm(raw_m[first:stop]), "smoothed": jitter_mm(smooth_m[first:stop])}}
+    if gt_markers is not None:
+        err = per_frame_error_mm(smooth_m, gt_markers)[first:stop]
+        row.update(summarize(err), by_segment=error_by_segment(err, labels[first:stop]))
+    return row
 
 
 def _warn_lost(k: int, conf: dict, first: int, stop: int) -> None:

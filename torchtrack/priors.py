@@ -249,11 +249,12 @@ def hit_confidences(classification: Classification, angles: np.ndarray, cfg: dic
 # ----------------------------------------------------------------------------------------------------------
 # Allocation
 
-def merged_config(cfg: Optional[dict]) -> dict:
-    """configs/priors.toml's [allocation] and [confidence] over the defaults (unknown keys are an error)."""
+def merged_config(cfg: Optional[dict], source: Optional[str] = "configs/priors.toml") -> dict:
+    """configs/priors.toml's [allocation] and [confidence] over the defaults (an unknown key is an InputError
+    naming ``source``)."""
     out = {sec: dict(vals) for sec, vals in DEFAULT_CONFIG.items()}
     for sec in out:
-        out[sec].update(known_keys((cfg or {}).get(sec, {}), out[sec], None, f"[{sec}]"))
+        out[sec].update(known_keys((cfg or {}).get(sec, {}), out[sec], source, sec))
     if out["allocation"]["pose_reference"] not in POSE_REFERENCES:
         raise ValueError(f"[allocation] pose_reference: expected one of {POSE_REFERENCES}, "
                          f"got {out['allocation']['pose_reference']!r}")

@@ -267,8 +267,10 @@ def run(args: argparse.Namespace) -> int:
         shutil.rmtree(aside, ignore_errors=True)
         print(f"replaced the earlier run in {args.out} (--overwrite)")
     if not args.no_export:
-        from torchtrack.export import FORMATS, export_run
+        from torchtrack.export import FORMATS, export_run, export_smoothing
 
-        written = [export_run(args.out, fmt) for fmt in FORMATS]
-        print("exported the last iteration: " + ", ".join(str(p) for p in written))
+        smooth_s = export_smoothing(track_cfg, args.config or "configs/track.toml")
+        written = [export_run(args.out, fmt, smooth_s=smooth_s) for fmt in FORMATS]
+        how = f"smoothed over time, sigma {1000 * smooth_s:.0f} ms ([export] smooth_s)" if smooth_s else "as tracked"
+        print(f"exported the last iteration ({how}): " + ", ".join(str(p) for p in written))
     return 0

@@ -17,14 +17,16 @@ class InputError(ValueError):
         super().__init__(f"{where}: {problem}" if where else problem)
 
 
-def known_keys(section: Mapping, allowed: Iterable[str], source: str | None, field: str) -> dict:
+def known_keys(section: Mapping, allowed: Iterable[str], source: str | None, table: str) -> dict:
     """``section`` (a config file's table) as a dict, after checking that it has no key outside ``allowed``; an
-    unknown key raises InputError naming ``source`` (the file) and ``field`` (the table)."""
+    unknown key raises InputError naming ``source`` (the file) and the key as ``table.key`` (the first unknown one;
+    the message lists them all and the keys allowed)."""
     allowed = sorted(allowed)
     out = dict(section)
     unknown = sorted(set(out) - set(allowed))
     if unknown:
-        raise InputError(source, field, f"unknown keys {unknown}; expected some of {allowed}")
+        raise InputError(source, f"{table}.{unknown[0]}", f"unknown key{'s' if len(unknown) > 1 else ''} {unknown}; "
+                                                          f"expected some of {allowed}")
     return out
 
 

@@ -4,7 +4,9 @@ CSV (spreadsheets, pandas).
 ``export_run(RUN, fmt)`` reads ``RUN/iter<k>/poses.npz`` (the last iteration by default), poses the run's rig
 (the data set's ``body.json`` where the run's metrics.json names a data set folder that has one, else the
 bundled rig), maps everything into the calibration's frame with the run's ``world_from_internal`` and then into
-the format's axis convention, and writes ``RUN/export/<run name>_iter<k>.<ext>`` atomically.
+the format's axis convention, and writes ``RUN/export/<run name>_iter<k>.<ext>`` atomically. With ``smooth_s``
+> 0 the poses are first smoothed over time (``motion/smoothing.py``: a zero-phase Gaussian of that many seconds,
+rotations as quaternions); ``track`` exports with configs/track.toml's ``[export] smooth_s``.
 
 ===========  =====================  =======  ==============================================================
 format       what                   units    axes
@@ -260,8 +262,42 @@ def render(fmt: str, rig, data: RunPoses, filename: str) -> bytes:
                     data.frames).encode()
 
 
+def export_smoothing(track_cfg: dict, source: str = "configs/track.toml") -> float:
+    """``[export] smooth_s`` of a parsed configs/track.toml (seconds, ≥ 0; 0 where the table is absent); an
+    InputError naming ``source`` and the key for an unknown key or a bad value."""
+    from torchtrack.core import known_keys
+
+    sec = known_keys(track_cfg.get("export", {}), ("smooth_s",), source, "export")
+    return check_smoothing(sec.get("smooth_s", 0.0), source, "export.smooth_s")
+
+
+def check_smoothing(value, source: str | None, field: str) -> float:
+    """``value`` as seconds of smoothing (a finite number ≥ 0), else an InputError naming ``source`` and ``field``."""
+    ok = not isinstance(value, bool) and isinstance(value, (int, float)) and np.isfinite(value) and value >= 0
+    if not ok:
+        raise InputError(source, field, f"expected seconds >= 0 (0 = no smoothing), got {value!r}")
+    return float(value)
+
+
+def smoothed(data: RunPoses, rig, smooth_s: float) -> RunPoses:
+    """``data`` with its poses smoothed over time by a Gaussian of ``smooth_s`` seconds
+    (``motion.smoothing.smooth_poses``, within ``rig``'s joint limits); ``data`` itself for 0."""
+    from dataclasses import replace
+
+    from torchtrack.motion.smoothing import smooth_poses
+    from torchtrack.rig import PARAM_NAMES
+
+    smooth_s = check_smoothing(smooth_s, None, "smooth_s")
+    if smooth_s == 0:
+        return data
+    if tuple(data.param_names) != tuple(PARAM_NAMES):
+        raise InputError(str(data.path), "param_names", "smoothing needs the bundled rig's pose parameters "
+                                                        "(motion/rotations.py); export with smoothing 0")
+    return replace(data, pose=smooth_poses(data.pose, data.fps, smooth_s, rig.lower, rig.upper))
+
+
 def export_run(run_dir: str | Path, fmt: str, iteration: int | None = None, rig=None,
-               out: str | Path | None = None) -> Path:
+               out: str | Path | None = None, smooth_s: float = 0.0) -> Path:
     """Export one iteration of a tracking run.
 
     Args:
@@ -270,17 +306,21 @@ def export_run(run_dir: str | Path, fmt: str, iteration: int | None = None, rig=
         iteration: k (default: the last one with poses.npz).
         rig: the run's ``Rig`` (default ``run_rig(run_dir)``); checked against the iteration's markers.npz.
         out: the file to write, or a folder for the default name (default ``default_export_path``).
+        smooth_s: Gaussian σ over time (seconds) of the exported poses (``smoothed``; 0 = as tracked;
+            ``track`` passes configs/track.toml's ``[export] smooth_s``).
     Returns:
         the path written (atomically: a temporary file renamed).
     Raises:
         InputError naming the file and field for every bad input (``load_run_poses``, ``check_markers``,
-        unknown format).
+        unknown format, a negative ``smooth_s``).
     """
     fmt = check_format(fmt)
+    smooth_s = check_smoothing(smooth_s, None, "smooth_s")
     if rig is None:
         rig, _ = run_rig(run_dir)
     data = load_run_poses(run_dir, iteration, rig)
     check_markers(data, rig)
+    data = smoothed(data, rig, smooth_s)
     path = default_export_path(run_dir, fmt, data.iteration)
     if out is not None:
         path = Path(out) / path.name if Path(out).is_dir() else Path(out)
@@ -289,4 +329,4 @@ def export_run(run_dir: str | Path, fmt: str, iteration: int | None = None, rig=
 
 __all__ = ["FORMATS", "FORMAT_NOTES", "FORMAT_UP", "EXTRA_POINTS", "Y_UP_FROM_Z_UP", "RunPoses", "check_format",
            "run_iterations", "run_rig", "load_run_poses", "check_markers", "output_from_internal", "export_points",
-           "default_export_path", "render", "export_run"]
+           "default_export_path", "render", "export_run", "export_smoothing", "check_smoothing", "smoothed"]

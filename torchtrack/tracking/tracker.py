@@ -163,10 +163,11 @@ class HypothesisChoice:
         return (self.scores.max(0).values - self.score) / self.score.abs().clamp_min(1e-12)
 
 
-def config_from_dict(cfg: dict) -> tuple[TrackerConfig, RegionConfig, ColourConfig]:
-    """Build the three configs from a parsed configs/track.toml (sections tracker, region, colour)."""
+def config_from_dict(cfg: dict, source: Optional[str] = None) -> tuple[TrackerConfig, RegionConfig, ColourConfig]:
+    """Build the three configs from a parsed configs/track.toml (sections tracker, region, colour); ``source``:
+    the file named by an unknown key's error."""
     def pick(cls, sec):
-        return cls(**known_keys(cfg.get(sec, {}), cls.__dataclass_fields__, None, f"[{sec}]"))
+        return cls(**known_keys(cfg.get(sec, {}), cls.__dataclass_fields__, source, sec))
 
     return pick(TrackerConfig, "tracker"), pick(RegionConfig, "region"), pick(ColourConfig, "colour")
 
