@@ -466,16 +466,20 @@ def test_oracle_floor_script(tiny, tmp_path):
 
 
 def test_pass_config_ignores_only_what_does_not_change_a_pass(tmp_path):
-    """check_same_pass_config: [confidence] of track.toml (reporting only) and [allocation] / [confidence] of
-    priors.toml (compared through the priors they allocate) may differ; a tracker or loop key may not."""
+    """check_same_pass_config: [confidence] and [export] of track.toml (reporting, exported files) and [allocation] /
+    [confidence] of priors.toml (compared through the priors they allocate) may differ; a tracker or loop key may
+    not."""
     from torchtrack.pipeline import check_same_pass_config
     track, priors = load_config(None, "track.toml"), load_config(None, "priors.toml")
     path = tmp_path / "metrics.json"
     path.write_text(json.dumps({"config": {"track": track, "priors": priors}, "timing": {"threads": 1}}))
     check_same_pass_config(path, track, priors, 3, threads=1)
-    check_same_pass_config(path, apply_overrides(track, ["confidence.threshold=0.5"]),
+    check_same_pass_config(path, apply_overrides(track, ["confidence.threshold=0.5", "export.smooth_s=0.0"]),
                            apply_overrides(priors, ["allocation.trim_frames=2", "confidence.tau_margin=true"]),
                            3, threads=1)
+    no_export = {k: v for k, v in track.items() if k != "export"}          # a run from before [export]
+    path.write_text(json.dumps({"config": {"track": no_export, "priors": priors}, "timing": {"threads": 1}}))
+    check_same_pass_config(path, track, priors, 3, threads=1)
     for on in ("tracker.leg_hypothesis_every=3", "tracker.temporal_sigma_deg=5.0"):
         with pytest.raises(ValueError, match="config.track"):
             check_same_pass_config(path, apply_overrides(track, [on]), priors, 3, threads=1)

@@ -487,9 +487,10 @@ def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iterati
     """Raise an InputError unless the run whose metrics.json is ``path`` tracked its iterations 1..``iteration``
     with this tracker configuration, these priors/loop settings (``[loop] earlier_passes`` may differ where it
     offers the same passes up to that iteration: min(iteration, N) equal) and as many torch threads (another
-    count changes the order of floating-point sums, which a re-track amplifies). ``[confidence]`` of
-    configs/track.toml (reporting only) and ``[allocation]`` / ``[confidence]`` of configs/priors.toml may differ:
-    the latter act only through the priors, which ``check_same_priors`` compares."""
+    count changes the order of floating-point sums, which a re-track amplifies). ``[confidence]`` and
+    ``[export]`` of configs/track.toml (reporting and the exported files only) and ``[allocation]`` /
+    ``[confidence]`` of configs/priors.toml may differ: the latter act only through the priors, which
+    ``check_same_priors`` compares."""
     import json
 
     from torchtrack.core import InputError
@@ -506,8 +507,8 @@ def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iterati
     def passes(c):
         return min(iteration, int(c.get("loop", {}).get("earlier_passes", 1)))
 
-    def tracked(c):             # configs/track.toml without [confidence]
-        return {k: v for k, v in c.items() if k != "confidence"}
+    def tracked(c):             # configs/track.toml without [confidence] and [export] (not the passes)
+        return {k: v for k, v in c.items() if k not in ("confidence", "export")}
 
     def rest(c):                # configs/priors.toml without [allocation], [confidence] and earlier_passes
         c = copy.deepcopy({k: v for k, v in c.items() if k not in ("allocation", "confidence")})
