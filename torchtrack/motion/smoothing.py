@@ -45,8 +45,8 @@ def smooth_series(x: torch.Tensor, sigma_frames: float) -> torch.Tensor:
     right = 2 * x[-1:] - x.index_select(0, T - 1 - k.flip(0))
     xp = torch.cat([left, x, right])                                   # (T + 2R, ...)
     out = torch.zeros_like(x)
-    for k in range(w.numel()):                                         # 2R + 1 shifted adds (R ~ 4σ·fps)
-        out += w[k] * xp[k:k + T]
+    for j in range(w.numel()):                                         # 2R + 1 shifted adds (R ~ 4σ·fps)
+        out += w[j] * xp[j:j + T]
     return out
 
 
