@@ -381,6 +381,20 @@ def test_command(tmp_path, rigs, capsys, monkeypatch):
     # --body overrides the data set's body: the bundled rig does not fit this run's markers
     assert cli.main(["export", str(run), "--format", "csv", "--body", "bundled"]) == 2
     assert "markers.npz" in capsys.readouterr().err
+    # the smoothing: the run's own [export] smooth_s (as `track` exported it), else the default; --smooth-s wins
+    assert cli.main(["export", str(run), "--format", "csv", "--out", str(tmp_path / "d.csv")]) == 0
+    assert "smoothed over time, sigma 15 ms" in capsys.readouterr().out
+    doc = json.loads((run / "metrics.json").read_text())
+    (run / "metrics.json").write_text(json.dumps({**doc, "config": {"track": {"export": {"smooth_s": 0.0}}}}))
+    assert cli.main(["export", str(run), "--format", "csv", "--out", str(tmp_path / "r.csv")]) == 0
+    assert "as tracked" in capsys.readouterr().out
+    assert cli.main(["export", str(run), "--format", "csv", "--smooth-s", "0.03",
+                     "--out", str(tmp_path / "s.csv")]) == 0
+    assert "sigma 30 ms" in capsys.readouterr().out
+    (run / "metrics.json").write_text(json.dumps({**doc, "config": {"track": {"export": {"smooth_s": -1}}}}))
+    assert cli.main(["export", str(run), "--format", "csv"]) == 2
+    err = capsys.readouterr().err
+    assert "metrics.json (config.track)" in err and "export.smooth_s" in err
 
 
 def _rewrite(path, **changes):
