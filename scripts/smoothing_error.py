@@ -26,8 +26,6 @@ from torchtrack.core import atomic_write_json
 from torchtrack.data import GROUNDTRUTH_FILE, load_groundtruth
 from torchtrack.export import load_run_poses, run_iterations, run_rig
 from torchtrack.pipeline import smoothing_summary
-from torchtrack.report.metrics import error_by_segment, per_frame_error_mm, summarize
-from torchtrack.motion.smoothing import jitter_mm
 
 SEGMENTS = ("walk", "walk2jog", "jog", "balance")
 
@@ -52,16 +50,8 @@ def score(run: Path, iteration: int, sigmas: list[float]) -> list[dict]:
     """One row per σ for ``run``'s ``iteration``."""
     rig, data, gt_markers, labels, first, stop = load(run, iteration)
     rows = []
-    for s in sigmas:
-        if s > 0:
-            r = smoothing_summary(rig, data.pose, data.fps, s, iteration, gt_markers, labels, first, stop)
-        else:
-            m = rig.markers(data.pose.float()).double()
-            r = {"iteration": iteration, "sigma_s": 0.0, "frames": [first, stop],
-                 "jitter_mm": {"tracked": jitter_mm(m[first:stop]), "smoothed": jitter_mm(m[first:stop])}}
-            if gt_markers is not None:
-                err = per_frame_error_mm(m, gt_markers)[first:stop]
-                r.update(summarize(err), by_segment=error_by_segment(err, labels[first:stop]))
+    for s in sigmas:                       # σ = 0: smooth_poses returns the poses as tracked
+        r = smoothing_summary(rig, data.pose, data.fps, s, iteration, gt_markers, labels, first, stop)
         r.pop("per_frame_mm", None)
         rows.append({"run": str(run), **r})
     return rows

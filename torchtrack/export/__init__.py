@@ -280,14 +280,13 @@ def check_smoothing(value, source: str | None, field: str) -> float:
 
 
 def smoothed(data: RunPoses, rig, smooth_s: float) -> RunPoses:
-    """``data`` with its poses smoothed over time by a Gaussian of ``smooth_s`` seconds
-    (``motion.smoothing.smooth_poses``, within ``rig``'s joint limits); ``data`` itself for 0."""
+    """``data`` with its poses smoothed over time by a Gaussian of ``smooth_s`` seconds (checked by
+    ``check_smoothing``; ``motion.smoothing.smooth_poses``, within ``rig``'s joint limits); ``data`` itself for 0."""
     from dataclasses import replace
 
     from torchtrack.motion.smoothing import smooth_poses
     from torchtrack.rig import PARAM_NAMES
 
-    smooth_s = check_smoothing(smooth_s, None, "smooth_s")
     if smooth_s == 0:
         return data
     if tuple(data.param_names) != tuple(PARAM_NAMES):
