@@ -451,6 +451,58 @@ def test_hypotheses_solved_side_by_side_equal_one_after_another(scene, parallel)
     tracker.close()
 
 
+def test_hypotheses_from_the_prediction_are_spread_and_solved_while_the_frame_is_tracked(scene):
+    """``hypothesis_start = "prediction"``: hypothesis j on the frames t ≡ j (mod every), started from the frame's
+    prediction. Solved in the hypothesis process while the frame is tracked (its frame state handed over before
+    the first render) or after it in this process, the poses, choices and scores are the same; a leg lost
+    in the prediction is found again by its mirror hypothesis."""
+    rig, cams, renderer, bg, pose, _ = scene
+    names = list(rig.param_names)
+    frames = []
+    for t in range(6):
+        p = pose.clone()
+        p[0] += 0.02 * t
+        p[names.index("left_knee")] -= 0.04 * t
+        frames.append(render_subject(rig, cams, p, bg, renderer)[None])
+    kinds = ("uncrossed", "mirror_left", "mirror_right")
+    runs, due = {}, {}
+    for workers, parallel in ((1, "process"), (2, "process"), (2, "thread")):
+        tc, rc, cc = small_configs(2)
+        tc.leg_hypothesis_every, tc.leg_hypotheses, tc.hypothesis_start = 2, kinds, "prediction"
+        tc.workers, tc.parallel = workers, parallel
+        tracker = Tracker(rig, cams, tc, rc, cc, renderer=renderer)
+        tracker.start(pose[None], frames[0])
+        out = []
+        for t in range(1, 6):
+            if t == 3:     # the left leg lost in the history: the prediction of frame 3 has it far out
+                lost = tracker.history[-1].clone()
+                lost[0, names.index("left_hip_x")] += 0.9
+                lost[0, names.index("left_knee")] -= 0.8
+                tracker.history = [lost, lost]
+            est, info = tracker.step(frames[t])
+            hyp = info.hypotheses
+            due[t] = hyp.which
+            out.append((est, hyp.kinds, hyp.kept, hyp.scores, hyp.score))
+        assert len(tracker._processes) == (workers == 2 and parallel == "process")
+        tracker.close()
+        runs[workers, parallel] = out
+    # every 2: hypotheses 0 and 2 on even frames, 1 on odd ones
+    assert due == {1: (1,), 2: (0, 2), 3: (1,), 4: (0, 2), 5: (1,)}
+    for key in ((2, "process"), (2, "thread")):
+        for a, b in zip(runs[1, "process"], runs[key]):
+            for x, y in zip(a, b):
+                assert x == y if isinstance(x, tuple) else torch.equal(x, y), key
+    est3, kinds3, kept3 = runs[1, "process"][2][:3]
+    assert kinds3 == ("mirror_left",) and int(kept3[0]) == 0
+    assert abs(float(est3[0, names.index("left_hip_x")] - pose[names.index("left_hip_x")])) < 0.3
+    with pytest.raises(ValueError, match="hypothesis_start"):
+        TrackerConfig(hypothesis_start="later")
+    tracker = Tracker(rig, cams, TrackerConfig(leg_hypothesis_every=5, leg_hypotheses=kinds), renderer=renderer)
+    assert [tracker.hypotheses_due(t) for t in range(1, 6)] == [(), (), (), (), (0, 1, 2)]
+    with pytest.raises(ValueError, match="positions"):
+        tracker.choose_leg_hypothesis(pose[None], (3,))
+
+
 def test_a_failing_hypothesis_process_raises_its_error(scene):
     """An error in the worker process comes back as a RuntimeError with its traceback; a worker that died is
     reported as such."""

@@ -45,7 +45,7 @@ class TrackingBoard:
         hyp = info.hypotheses
         if hyp is not None:
             w.add_scalar("hypotheses/gain", float(hyp.gain[problem]), t)
-            w.add_scalar("hypotheses/kept", float(hyp.kept[problem]), t)
+            w.add_scalar("hypotheses/kept", float(hyp.kept_kind[problem]), t)   # position in leg_hypotheses
 
     def wants_image(self, t: int) -> bool:
         """Whether frame ``t`` gets an overlay image."""

@@ -46,7 +46,7 @@ def _recv(conn: Connection):
 def frame_state(tracker) -> dict:
     """What a shadow tracker needs of ``tracker`` (a ``Tracker``) to solve hypotheses on its current frame, as
     picklable values: the region modality is replaced by ``REGION`` (a pose prior's ``image`` too); the shadow
-    puts its own in (``load_state``). A pose prior is copied: its per-solve state is the shadow's own."""
+    puts its own in (``load_state``); the images are left out where their colour cells are made. A pose prior is copied: its per-solve state is the shadow's own."""
     src = tracker.region
     mods = []
     for m in tracker.modalities:
@@ -56,7 +56,9 @@ def frame_state(tracker) -> dict:
             m = copy.copy(m)
             m.image = REGION if m.image is src else m.image
         mods.append(m)
-    return {"images": src.images, "cells": src.cells, "hist": src.colour.hist, "modalities": mods,
+    # the images only where they are not quantised yet (the solves read the cells; a third of the bytes)
+    return {"images": src.images if src.cells is None else None, "cells": src.cells, "hist": src.colour.hist,
+            "modalities": mods,
             "cfg": tracker.cfg, "tikhonov": tracker.tikhonov, "free_mask": tracker.free_mask,
             "lower": tracker.lower, "upper": tracker.upper}
 

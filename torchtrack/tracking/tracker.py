@@ -44,6 +44,7 @@ from torchtrack.tracking.solver import evaluate_modalities, levenberg_marquardt,
 
 LEG_HYPOTHESES = ("uncrossed", "mirror_left", "mirror_right", "model_left", "model_right")
 PARALLEL = ("process", "thread")
+HYPOTHESIS_START = ("tracked", "prediction")
 
 
 @dataclass
@@ -77,6 +78,12 @@ class TrackerConfig:
         parallel: what the other solvers are: "process" (each a Python process of its own,
             ``parallel.HypothesisProcess``) or "thread" (threads of this process, ``_HypothesisWorkers``, which
             share its interpreter).
+        hypothesis_start: where the leg hypotheses start. "tracked": every ``leg_hypothesis_every`` frames all of
+            them, from the frame's tracked pose, after it is tracked. "prediction": each of them once per
+            ``leg_hypothesis_every`` frames, spread over the frames (hypothesis j on the frames t with
+            t ≡ j mod ``leg_hypothesis_every``: one per frame for five hypotheses every 5), from the frame's
+            prediction, the tracked pose's own start; with ``parallel = "process"`` the hypothesis processes solve
+            them while this process tracks the frame (else they are solved after it: the same result).
     """
 
     correspondence_iters: int = 4
@@ -94,6 +101,7 @@ class TrackerConfig:
     uncrossed_margin: float = 0.0
     workers: int = 1
     parallel: str = "process"
+    hypothesis_start: str = "tracked"
 
     def __post_init__(self):
         bad = [h for h in self.leg_hypotheses if h not in LEG_HYPOTHESES]
@@ -106,6 +114,9 @@ class TrackerConfig:
             raise ValueError(f"tracker.workers: expected at least 1, got {self.workers}")
         if self.parallel not in PARALLEL:
             raise ValueError(f"tracker.parallel: expected one of {PARALLEL}, got {self.parallel!r}")
+        if self.hypothesis_start not in HYPOTHESIS_START:
+            raise ValueError(f"tracker.hypothesis_start: expected one of {HYPOTHESIS_START}, "
+                             f"got {self.hypothesis_start!r}")
 
 
 @dataclass
@@ -141,9 +152,10 @@ class HypothesisChoice:
     """What ``Tracker.choose_leg_hypothesis`` did, per problem.
 
     Attributes:
-        pose: (B, P) the pose kept.  kinds: the N hypotheses tried (``TrackerConfig.leg_hypotheses``).
+        pose: (B, P) the pose kept.  kinds: the N hypotheses tried (of ``TrackerConfig.leg_hypotheses``).
         score: (B,) the tracked pose's ``RegionModality.image_score``; scores: (N, B) each refined hypothesis's.
-        kept: (B,) long, the index of the hypothesis kept, −1 where the tracked pose was.
+        kept: (B,) long, the index into ``kinds`` of the hypothesis kept, −1 where the tracked pose was.
+        which: (N,) the positions of ``kinds`` in ``TrackerConfig.leg_hypotheses`` (default 0..N−1: all of them).
     """
 
     pose: torch.Tensor
@@ -151,6 +163,13 @@ class HypothesisChoice:
     score: torch.Tensor
     scores: torch.Tensor
     kept: torch.Tensor
+    which: Optional[tuple] = None
+
+    @property
+    def kept_kind(self) -> torch.Tensor:
+        """(B,) long, the position in ``TrackerConfig.leg_hypotheses`` of the hypothesis kept (−1: none)."""
+        which = torch.tensor(self.which if self.which is not None else range(len(self.kinds)), dtype=torch.long)
+        return torch.where(self.kept >= 0, which[self.kept.clamp_min(0)], -1)
 
     @property
     def switched(self) -> float:
@@ -259,23 +278,50 @@ class Tracker:
         choice = self.choose_leg_hypothesis(pose)
         return choice.pose, choice.switched
 
-    def choose_leg_hypothesis(self, pose: torch.Tensor) -> HypothesisChoice:
-        """Track the configured leg hypotheses of ``pose`` (B, P) on the current images and keep, per problem, the
-        one whose ``RegionModality.image_score`` beats ``pose``'s by the most beyond its margin
-        (``hypothesis_margin``, or ``uncrossed_margin`` for "uncrossed", times |``pose``'s score|; the first of
-        equals), where it does.
+    def hypotheses_due(self, frame: int) -> tuple:
+        """The positions in ``leg_hypotheses`` of the hypotheses tried on frame ``frame`` (1 = the first frame
+        after ``start``): all of them every ``leg_hypothesis_every`` frames, or with ``hypothesis_start =
+        "prediction"`` hypothesis j on the frames t ≡ j (mod ``leg_hypothesis_every``)."""
+        every, n = self.cfg.leg_hypothesis_every, len(self.cfg.leg_hypotheses)
+        if every <= 0 or n == 0:
+            return ()
+        if self.cfg.hypothesis_start == "tracked":
+            return tuple(range(n)) if frame % every == 0 else ()
+        return tuple(j for j in range(n) if j % every == frame % every)
+
+    def choose_leg_hypothesis(self, pose: torch.Tensor, which: Optional[Sequence[int]] = None) -> HypothesisChoice:
+        """Track the configured leg hypotheses of ``pose`` (B, P) (those at positions ``which`` of
+        ``leg_hypotheses``, default all) on the current images and keep, per problem, the one whose
+        ``RegionModality.image_score`` beats ``pose``'s by the most beyond its margin (``hypothesis_margin``, or
+        ``uncrossed_margin`` for "uncrossed", times |``pose``'s score|; the first of equals), where it does.
 
         With ``workers`` > 1 the hypotheses are solved side by side (``_HypothesisWorkers``); the result is the
         same. Needs at least one hypothesis in ``leg_hypotheses``."""
-        kinds = tuple(self.cfg.leg_hypotheses)
-        if not kinds:
+        which = self._which(which)
+        starts = [self.leg_hypothesis(self.cfg.leg_hypotheses[j], pose) for j in which]
+        return self._choose(pose, which, self._solve_starts(starts))
+
+    def _which(self, which: Optional[Sequence[int]]) -> tuple:
+        n = len(self.cfg.leg_hypotheses)
+        if n == 0:
             raise ValueError("choose_leg_hypothesis: tracker.leg_hypotheses is empty")
-        score = self.region.image_score(pose)
-        starts = [self.leg_hypothesis(kind, pose) for kind in kinds]
+        which = tuple(range(n)) if which is None else tuple(int(j) for j in which)
+        if not which or not all(0 <= j < n for j in which):
+            raise ValueError(f"choose_leg_hypothesis: positions {which} are not of the {n} leg_hypotheses")
+        return which
+
+    def _solve_starts(self, starts: list) -> list:
+        """``solve_and_score`` of every start pose, in order (side by side where ``workers`` > 1 and the frame's
+        modalities can be shared)."""
         if self.cfg.workers > 1 and len(starts) > 1 and _HypothesisWorkers.can_share(self):
-            solved = self._side_by_side(starts)
-        else:
-            solved = [self.solve_and_score(p) for p in starts]
+            return self._side_by_side(starts)
+        return [self.solve_and_score(p) for p in starts]
+
+    def _choose(self, pose: torch.Tensor, which: tuple, solved: list) -> HypothesisChoice:
+        """The ``HypothesisChoice`` between the tracked ``pose`` (B, P) and the refined hypotheses ``solved``
+        ((pose, score) of each of the positions ``which``)."""
+        kinds = tuple(self.cfg.leg_hypotheses[j] for j in which)
+        score = self.region.image_score(pose)
         alts, scores = (torch.stack(x) for x in zip(*solved))                      # (N, B, P), (N, B)
         margin = torch.tensor([self.cfg.uncrossed_margin if k == "uncrossed" else self.cfg.hypothesis_margin
                                for k in kinds], dtype=scores.dtype)
@@ -284,7 +330,33 @@ class Tracker:
         b = torch.arange(pose.shape[0])
         better = excess[top, b] > 0
         best = torch.where(better[:, None], alts[top, b], pose)
-        return HypothesisChoice(best, kinds, score, scores, torch.where(better, top, -1))
+        return HypothesisChoice(best, kinds, score, scores, torch.where(better, top, -1), which)
+
+    def begin_leg_hypotheses(self, which: Sequence[int], start: torch.Tensor) -> tuple:
+        """Start the hypotheses at positions ``which`` of ``leg_hypotheses`` from ``start`` (B, P), the frame's
+        prediction (``hypothesis_start = "prediction"``): with ``parallel = "process"`` the hypothesis processes
+        take them now and solve them while this process tracks the frame from the same ``start``. Returns the job
+        for ``end_leg_hypotheses``."""
+        which = self._which(which)
+        starts = [self.leg_hypothesis(self.cfg.leg_hypotheses[j], start) for j in which]
+        if not (self.cfg.workers > 1 and self.cfg.parallel == "process" and _HypothesisWorkers.can_share(self)):
+            return which, starts, []
+        self._start_processes()
+        self.region.prepare_cells(start)        # the cells the frame's first render (at ``start``) would make
+        procs = self._processes[:min(self.cfg.workers - 1, len(starts))]
+        for k, proc in enumerate(procs):
+            proc.submit(self, starts[k::len(procs)])
+        return which, starts, procs
+
+    def end_leg_hypotheses(self, job: tuple, pose: torch.Tensor) -> HypothesisChoice:
+        """``begin_leg_hypotheses``' hypotheses refined (or their results collected) and the choice between them
+        and the tracked ``pose`` (B, P), as ``choose_leg_hypothesis`` makes it."""
+        which, starts, procs = job
+        if not procs:
+            return self._choose(pose, which, self._solve_starts(starts))
+        shares = [proc.results() for proc in procs]
+        n = len(procs)
+        return self._choose(pose, which, [shares[i % n][i // n] for i in range(len(starts))])
 
     def _side_by_side(self, starts: list) -> list:
         """``solve_and_score`` of every start, in order, on ``workers`` solvers: start i on solver i mod workers,
@@ -373,14 +445,19 @@ class Tracker:
         pose = self.predict()
         if self.temporal is not None:
             self.temporal.set_target(pose)
+        due = self.hypotheses_due(self.frame + 1)
+        tb = time.perf_counter()
+        early = self.begin_leg_hypotheses(due, pose) if due and self.cfg.hypothesis_start == "prediction" else None
+        t_begin = time.perf_counter() - tb
         pose, info = self.solve(pose)
         self.frame += 1
         th = time.perf_counter()
-        if every > 0 and self.frame % every == 0 and self.cfg.leg_hypotheses:
-            info.hypotheses = self.choose_leg_hypothesis(pose)
+        if due:
+            info.hypotheses = self.choose_leg_hypothesis(pose, due) if early is None \
+                else self.end_leg_hypotheses(early, pose)
             pose = info.hypotheses.pose
             self.switches += info.hypotheses.switched
-        info.timing["hypothesis_ms"] = 1000 * (time.perf_counter() - th)
+        info.timing["hypothesis_ms"] = 1000 * (time.perf_counter() - th + t_begin)
         if candidates is not None:
             tc = time.perf_counter()
             stack = candidates if candidates.dim() == 3 else candidates[None]

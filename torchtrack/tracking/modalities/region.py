@@ -356,6 +356,11 @@ class RegionModality(Modality):
         h = int((y_hi - y_lo).clamp_min(0).max()) + 1
         return x_lo.clamp(max=W - w), y_lo.clamp(max=H - h), w, h
 
+    def prepare_cells(self, pose: torch.Tensor) -> None:
+        """Quantise the current images as the frame's first render at ``pose`` (B, P) would, unless that is done
+        (so that the frame's state can be handed to a hypothesis process before the first render)."""
+        self._ensure_cells(self.rig.mesh_vertices(pose.detach().float()))
+
     def _ensure_cells(self, verts: torch.Tensor) -> None:
         """Quantise the current images around the projected mesh at ``verts`` (B, V, 3) (the frame's first render)
         unless that is done (``_cells``)."""
@@ -490,7 +495,7 @@ class RegionModality(Modality):
     def update_correspondences(self, pose: torch.Tensor) -> None:
         """Render at ``pose`` (B, P), pick contour lines, estimate the contour displacements (module docstring,
         steps 1–6) and store them as ``self.corr``."""
-        if self.images is None or self.colour.hist is None:
+        if (self.images is None and self.cells is None) or self.colour.hist is None:
             raise RuntimeError(f"{self.name}: set_images and update_colours before update_correspondences")
         cfg = self.cfg
         B = pose.shape[0]
