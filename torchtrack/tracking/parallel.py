@@ -96,6 +96,9 @@ class HypothesisProcess:
         root = str(Path(__file__).resolve().parents[2])          # the folder that holds the torchtrack package
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+        # Mesa's CPU rasteriser draws in the worker's own thread: with this process busy too, its helper threads
+        # only compete for the cores (docs/results.md, "Leg hypotheses from the prediction"; a user's value stays)
+        env.setdefault("LP_NUM_THREADS", "0")
         try:
             self.proc = subprocess.Popen([sys.executable, "-c", _WORKER, str(theirs.fileno())],
                                          pass_fds=(theirs.fileno(),), env=env, stdin=subprocess.DEVNULL)
