@@ -34,6 +34,19 @@ def started_tracker(scene, iters, **kwargs):
     return tracker
 
 
+def moving_frames(scene, n, step_m, joint, step_rad):
+    """Images (1, C, H, W, 3) of ``n`` frames of the scene's subject moving ``step_m`` along x and bending
+    ``joint`` by ``step_rad`` per frame."""
+    rig, cams, renderer, bg, pose, _ = scene
+    frames = []
+    for t in range(n):
+        p = pose.clone()
+        p[0] += step_m * t
+        p[list(rig.param_names).index(joint)] += step_rad * t
+        frames.append(render_subject(rig, cams, p, bg, renderer)[None])
+    return frames
+
+
 def marker_error_mm(rig, a, b):
     return 1000 * (rig.markers(a) - rig.markers(b)).norm(dim=-1).mean(-1)
 
@@ -129,13 +142,7 @@ def test_next_images_prepared_in_a_thread_change_nothing(scene):
     prediction, are those the next step would make itself, so poses and agreements are the same as without;
     cells prepared for other images than the step gets are not used."""
     rig, cams, renderer, bg, pose, _ = scene
-    names = list(rig.param_names)
-    frames = []
-    for t in range(5):
-        p = pose.clone()
-        p[0] += 0.03 * t
-        p[names.index("right_knee")] -= 0.05 * t
-        frames.append(render_subject(rig, cams, p, bg, renderer)[None])
+    frames = moving_frames(scene, 5, 0.03, "right_knee", -0.05)
     runs = {}
     for mode in ("plain", "ahead", "wrong"):
         tc, rc, cc = small_configs(2)
@@ -458,12 +465,7 @@ def test_hypotheses_from_the_prediction_are_spread_and_solved_while_the_frame_is
     in the prediction is found again by its mirror hypothesis."""
     rig, cams, renderer, bg, pose, _ = scene
     names = list(rig.param_names)
-    frames = []
-    for t in range(6):
-        p = pose.clone()
-        p[0] += 0.02 * t
-        p[names.index("left_knee")] -= 0.04 * t
-        frames.append(render_subject(rig, cams, p, bg, renderer)[None])
+    frames = moving_frames(scene, 6, 0.02, "left_knee", -0.04)
     kinds = ("uncrossed", "mirror_left", "mirror_right")
     runs, due = {}, {}
     for workers, parallel in ((1, "process"), (2, "process"), (2, "thread")):
