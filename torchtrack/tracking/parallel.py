@@ -4,8 +4,9 @@ Most of a hypothesis's solve is Python between small torch kernels, and threads 
 hypothesis threads (``tracker._HypothesisWorkers``) wait for each other much of the time; a process has an
 interpreter of its own (docs/results.md, "Speed of the initial step"). ``HypothesisProcess`` starts a worker
 process (``main``), which builds a shadow ``Tracker`` of the same rig, cameras and configs (with its own renderer)
-and then, per job, takes the frame's state — the images, their colour cells, the colour histograms, the frame's
-modalities and the solver settings — and start poses, and answers each start's ``Tracker.solve_and_score``. It
+and then, per job, takes the frame's state — the colour cells of the images (the images themselves only where
+they are not quantised yet), the colour histograms, the frame's modalities and the solver settings — and start
+poses, and answers each start's ``Tracker.solve_and_score``. It
 runs with the caller's number of torch threads on the same inputs, so its results are the ones the calling
 process would get (``tests/test_tracker.py``).
 

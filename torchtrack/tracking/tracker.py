@@ -13,7 +13,8 @@ Per frame t, for B independent problems at once:
    prediction of step 1 with σ degrees per joint angle: the dynamic model of a Kalman-style tracker, which
    holds a limb whose contours carry no information instead of letting it slide onto background edges.
    Every ``leg_hypothesis_every`` frames the leg hypotheses (``hypotheses.py``) are tracked too and the one that
-   explains the images best is kept.
+   explains the images best is kept (``hypothesis_start = "prediction"``: spread over the frames, each started
+   from the prediction and solved in the hypothesis process while this process tracks the frame).
 3. The colour models are updated from the tracked pose (temporal learning rate; ``colour.py``). Given the next
    frame's images, a second thread computes the silhouette agreement meanwhile and then quantises the next
    frame around its prediction (``step``'s ``next_images``).
