@@ -6,9 +6,8 @@ interpreter of its own (docs/results.md, "Speed of the initial step"). ``Hypothe
 process (``main``), which builds a shadow ``Tracker`` of the same rig, cameras and configs (with its own renderer)
 and then, per job, takes the frame's state — the colour cells of the images (the images themselves only where
 they are not quantised yet), the colour histograms, the frame's modalities and the solver settings — and start
-poses, and answers each start's ``Tracker.solve_and_score``. It
-runs with the caller's number of torch threads on the same inputs, so its results are the ones the calling
-process would get (``tests/test_tracker.py``).
+poses, and answers each start's ``Tracker.solve_and_score``. It runs with the caller's number of torch threads
+on the same inputs, so its results are the ones the calling process would get (``tests/test_tracker.py``).
 
 The two talk over a socket pair (``multiprocessing.connection.Connection``, pickled messages); the worker stops
 at a "close" message or when the caller's end closes (also when the caller exits).
@@ -47,7 +46,8 @@ def _recv(conn: Connection):
 def frame_state(tracker) -> dict:
     """What a shadow tracker needs of ``tracker`` (a ``Tracker``) to solve hypotheses on its current frame, as
     picklable values: the region modality is replaced by ``REGION`` (a pose prior's ``image`` too); the shadow
-    puts its own in (``load_state``); the images are left out where their colour cells are made. A pose prior is copied: its per-solve state is the shadow's own."""
+    puts its own in (``load_state``). The images are left out where their colour cells are made (the solves read
+    the cells; a third of the bytes). A pose prior is copied: its per-solve state is the shadow's own."""
     src = tracker.region
     mods = []
     for m in tracker.modalities:
@@ -57,10 +57,8 @@ def frame_state(tracker) -> dict:
             m = copy.copy(m)
             m.image = REGION if m.image is src else m.image
         mods.append(m)
-    # the images only where they are not quantised yet (the solves read the cells; a third of the bytes)
     return {"images": src.images if src.cells is None else None, "cells": src.cells, "hist": src.colour.hist,
-            "modalities": mods,
-            "cfg": tracker.cfg, "tikhonov": tracker.tikhonov, "free_mask": tracker.free_mask,
+            "modalities": mods, "cfg": tracker.cfg, "tikhonov": tracker.tikhonov, "free_mask": tracker.free_mask,
             "lower": tracker.lower, "upper": tracker.upper}
 
 

@@ -340,7 +340,7 @@ class Tracker:
         for ``end_leg_hypotheses``."""
         which = self._which(which)
         starts = [self.leg_hypothesis(self.cfg.leg_hypotheses[j], start) for j in which]
-        if not (self.cfg.workers > 1 and self.cfg.parallel == "process" and _HypothesisWorkers.can_share(self)):
+        if not self._in_processes():
             return which, starts, []
         self._start_processes()
         self.region.prepare_cells(start)        # the cells the frame's first render (at ``start``) would make
@@ -374,6 +374,11 @@ class Tracker:
         mine = [self.solve_and_score(p) for p in starts[n::n + 1]]
         shares = [proc.results() for proc in procs] + [mine]
         return [shares[i % (n + 1)][i // (n + 1)] for i in range(len(starts))]
+
+    def _in_processes(self) -> bool:
+        """Whether hypotheses go to hypothesis processes: ``workers`` > 1, ``parallel = "process"`` and a frame whose
+        modalities can be shared."""
+        return self.cfg.workers > 1 and self.cfg.parallel == "process" and _HypothesisWorkers.can_share(self)
 
     def _start_processes(self) -> None:
         """Start the ``workers`` − 1 hypothesis processes (``parallel = "process"``) if they are not running."""
@@ -438,9 +443,7 @@ class Tracker:
         are then quantised in a second thread while this frame's agreement and colour update run, and the next
         ``step`` uses them where it gets the same tensor; the poses are the same as without it."""
         t0 = time.perf_counter()
-        every = self.cfg.leg_hypothesis_every
-        if (every > 0 and self.cfg.leg_hypotheses and self.cfg.workers > 1 and self.cfg.parallel == "process"
-                and _HypothesisWorkers.can_share(self)):
+        if self.cfg.leg_hypothesis_every > 0 and self.cfg.leg_hypotheses and self._in_processes():
             self._start_processes()          # they start up (a few seconds) while the first frames are tracked
         self._set_images(images)
         pose = self.predict()
