@@ -68,6 +68,38 @@ def test_colour_model_posterior_and_learning_rate():
     torch.testing.assert_close(model.hist[0, 0, 1], 0.5 * h0[0, 0, 1] + 0.5 * h_new[0, 0, 1])
 
 
+def test_foreground_models_keep_a_share_of_the_first_frame():
+    """``first_frame_fg`` = β: the foreground rows used are (1 − β) h_t + β h_0, where h_t follows the recursion of
+    the model without β; the background rows are untouched, and β = 0 is the model without it."""
+    base = dict(bins=8, blur_sigma=0.0, smooth_sigma=0.0, bg_band_px=3, learn_fg=0.25, learn_bg=0.5)
+    img = torch.zeros(1, 1, 20, 20, 3, dtype=torch.uint8)
+    img[..., 0] = 200
+    img[0, 0, 5:15, 5:15] = torch.tensor([20, 200, 20], dtype=torch.uint8)
+    labels = torch.full((1, 1, 20, 20), -1)
+    labels[0, 0, 5:15, 5:15] = 0
+    frames = [quantise_images(img, ColourConfig(**base))]
+    for colour in ([20, 20, 200], [200, 20, 200]):            # the square changes colour twice
+        img2 = img.clone()
+        img2[0, 0, 5:15, 5:15] = torch.tensor(colour, dtype=torch.uint8)
+        frames.append(quantise_images(img2, ColourConfig(**base)))
+    plain, kept = ColourModel(1, ColourConfig(**base)), ColourModel(1, ColourConfig(**base, first_frame_fg=0.3))
+    for t, cells in enumerate(frames):
+        plain.update(cells, labels, reset=t == 0)
+        kept.update(cells, labels, reset=t == 0)
+        if t == 0:
+            h0 = plain.hist.clone()
+            torch.testing.assert_close(kept.hist, h0)
+    torch.testing.assert_close(kept.hist[0, 0, 0], 0.7 * plain.hist[0, 0, 0] + 0.3 * h0[0, 0, 0])
+    torch.testing.assert_close(kept.hist[0, 0, 1], plain.hist[0, 0, 1])
+    assert kept.hist[0, 0, 0].sum().item() == pytest.approx(1.0)
+    zero = ColourModel(1, ColourConfig(**base, first_frame_fg=0.0))
+    for t, cells in enumerate(frames):
+        zero.update(cells, labels, reset=t == 0)
+    assert torch.equal(zero.hist, plain.hist)
+    with pytest.raises(ValueError, match="first_frame_fg"):
+        ColourConfig(first_frame_fg=1.5)
+
+
 @pytest.mark.parametrize("sigma", [0.5, 1.0])
 def test_histogram_smoothing_is_a_separable_gaussian_with_replicate_border(sigma):
     import torch.nn.functional as F
@@ -152,6 +184,26 @@ def test_lines_find_the_contour_at_the_true_pose_and_point_to_a_shift(scene):
     strong = expected.abs() > 1.0
     agree = (torch.sign(mu[strong]) == torch.sign(expected[strong])).float().mean()
     assert agree > 0.75, f"only {agree:.2f} of the lines move towards the true contour"
+
+
+def test_the_coarse_mesh_finds_the_contour_of_the_fine_one(scene):
+    """``mesh = "coarse"`` renders and fits the rig's shapes in fewer triangles: on images of the fine mesh its
+    lines still find the contour where the model is at the true pose."""
+    rig, cams, renderer, bg, pose, img = scene
+    mod = RegionModality(rig, cams, small_region_config(scales=(1,), sigmas=(0.5,), mesh="coarse"),
+                         ColourConfig(bg_band_px=12, blur_sigma=0.0), renderer=renderer)
+    assert mod.mesh is rig.surface_mesh("coarse") and mod.faces.shape[0] < rig.mesh.faces.shape[0] / 2
+    mod.set_images(img[None])
+    mod.update_colours(pose[None], reset=True)
+    mod.update_correspondences(pose[None])
+    c = mod.corr
+    v = c.valid[0]
+    assert v.sum() > 600
+    assert c.mu[0][v].abs().median() <= 0.5
+    tri, _, _, _, verts = mod.render(pose[None])
+    assert int(tri.max()) < mod.faces.shape[0] and verts.shape[1] == mod.mesh.vertices.shape[0]
+    with pytest.raises(ValueError, match="region.mesh"):
+        small_region_config(mesh="medium")
 
 
 def test_an_iteration_without_render_moves_the_extracted_contour_with_the_pose(scene):

@@ -207,6 +207,27 @@ def test_mesh(rig):
     assert rig.mesh_normals(pose).shape == (2, 3, V, 3)
 
 
+def test_the_coarse_surface_is_the_same_shapes_in_fewer_triangles(rig64):
+    fine, coarse = rig64.mesh, rig64.surface_mesh("coarse")
+    assert rig64.surface_mesh("fine") is fine and rig64.surface_mesh("coarse") is coarse      # built once
+    assert coarse.faces.shape[0] < 0.5 * fine.faces.shape[0]
+    assert int(coarse.faces.max()) < coarse.vertices.shape[0]
+    assert coarse.group_names == fine.group_names
+    assert set(coarse.vertex_link.unique().tolist()) == set(fine.vertex_link.unique().tolist())
+    assert torch.allclose(coarse.normals.norm(dim=-1), torch.ones(coarse.vertices.shape[0], dtype=torch.float64))
+    for link in fine.vertex_link.unique().tolist():
+        vf, vc = fine.vertices[fine.vertex_link == link], coarse.vertices[coarse.vertex_link == link]
+        # the same shapes: each link's extent agrees to within the polygons' sag (3.4 % of a ~5 cm capsule radius),
+        # and the coarse vertices lie on the shapes, no farther from the link's centre than the fine ones reach
+        assert (vc.amin(0) - vf.amin(0)).abs().max() < 0.004 and (vc.amax(0) - vf.amax(0)).abs().max() < 0.004
+        centre = vf.mean(0)
+        assert (vc - centre).norm(dim=1).max() <= (vf - centre).norm(dim=1).max() + 1e-9
+    grown = rig64.with_surface_offset(0.01).surface_mesh("coarse")
+    assert torch.allclose(grown.vertices, coarse.vertices + 0.01 * coarse.normals)
+    with pytest.raises(ValueError, match="mesh detail"):
+        rig64.surface_mesh("medium")
+
+
 def test_with_proportions(rig64):
     big = rig64.with_proportions({"left_hip": 1.03, "left_knee": 1.03})
     z = torch.zeros(34)

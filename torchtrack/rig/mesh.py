@@ -12,10 +12,26 @@ import numpy as np
 import torch
 import trimesh
 
-# Resolution of the primitives: about 3.5k vertices for the bundled rig.
-_SPHERE_SUBDIV = 2      # icosphere: 162 vertices
-_BIG_SPHERE_SUBDIV = 3  # torso and head: 642 vertices
-_CAPSULE_COUNT = (16, 12)
+
+@dataclass(frozen=True)
+class MeshDetail:
+    """Resolution of the primitives of a rig's surface.
+
+    Attributes:
+        sphere_subdiv: icosphere subdivisions of spheres under 8 cm radius (2: 162 vertices, 320 triangles).
+        big_sphere_subdiv: ... of larger spheres and of ellipsoids (torso, head; 3: 642 vertices, 1280 triangles).
+        capsule_count: trimesh's capsule ``count``, (segments around, segments along).
+    """
+
+    sphere_subdiv: int
+    big_sphere_subdiv: int
+    capsule_count: tuple[int, int]
+
+
+# "fine": the bundled rig's 8832 triangles, what S4-synth renders. "coarse": 3648 triangles, for the tracker's
+# renders at under two thirds of the cost; a capsule's cross-section is a 12-gon instead of a 16-gon, within
+# 3.4 % of its radius of the circle (1.9 % for the 16-gon), a fraction of a pixel at S4-synth's scale.
+MESH_DETAILS = {"fine": MeshDetail(2, 3, (16, 12)), "coarse": MeshDetail(2, 2, (12, 8))}
 
 
 @dataclass
@@ -57,25 +73,25 @@ def _segment_transform(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return T
 
 
-def shape_to_trimesh(shape: dict) -> trimesh.Trimesh:
-    """One shape record of ``humanoid.rig.json`` -> a closed trimesh in its link's frame.
+def shape_to_trimesh(shape: dict, detail: MeshDetail = MESH_DETAILS["fine"]) -> trimesh.Trimesh:
+    """One shape record of ``humanoid.rig.json`` -> a closed trimesh in its link's frame, at ``detail``.
 
     Kinds: ``sphere`` (center, radius), ``ellipsoid`` (center, radii), ``capsule`` (a, b, radius, optional
     per-axis ``scale`` applied about the capsule centre in the link frame), ``box`` (center, size).
     """
     kind = shape["type"]
     if kind == "sphere":
-        subdiv = _BIG_SPHERE_SUBDIV if shape["radius"] >= 0.08 else _SPHERE_SUBDIV
+        subdiv = detail.big_sphere_subdiv if shape["radius"] >= 0.08 else detail.sphere_subdiv
         m = trimesh.creation.icosphere(subdivisions=subdiv, radius=shape["radius"])
         m.apply_translation(shape["center"])
     elif kind == "ellipsoid":
-        m = trimesh.creation.icosphere(subdivisions=_BIG_SPHERE_SUBDIV, radius=1.0)
+        m = trimesh.creation.icosphere(subdivisions=detail.big_sphere_subdiv, radius=1.0)
         m.apply_scale(shape["radii"])
         m.apply_translation(shape["center"])
     elif kind == "capsule":
         a, b = np.asarray(shape["a"], float), np.asarray(shape["b"], float)
         m = trimesh.creation.capsule(height=float(np.linalg.norm(b - a)), radius=shape["radius"],
-                                     count=list(_CAPSULE_COUNT))
+                                     count=list(detail.capsule_count))
         m.apply_transform(_segment_transform(a, b))
         if "scale" in shape:
             c = (a + b) / 2
@@ -94,12 +110,15 @@ def shape_to_trimesh(shape: dict) -> trimesh.Trimesh:
 
 
 def build_mesh(shapes: list[dict], link_index: dict[str, int], group_names: list[str],
-               link_scale: dict[str, float] | None = None) -> RigMesh:
-    """Concatenate the shapes into one mesh; ``link_scale`` scales a link's shapes about its origin."""
+               link_scale: dict[str, float] | None = None, detail: str = "fine") -> RigMesh:
+    """Concatenate the shapes into one mesh at ``detail`` (a key of ``MESH_DETAILS``); ``link_scale`` scales a
+    link's shapes about its origin."""
+    if detail not in MESH_DETAILS:
+        raise ValueError(f"mesh detail must be one of {sorted(MESH_DETAILS)}, got {detail!r}")
     verts, norms, faces, vlink, vgroup = [], [], [], [], []
     offset = 0
     for shape in shapes:
-        m = shape_to_trimesh(shape)
+        m = shape_to_trimesh(shape, MESH_DETAILS[detail])
         s = (link_scale or {}).get(shape["link"], 1.0)
         v = np.asarray(m.vertices) * s
         n = np.asarray(m.vertex_normals)

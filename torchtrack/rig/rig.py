@@ -205,7 +205,7 @@ class Rig:
         self._fk = _TreeKinematics(chain)
 
         self._read_table(table)
-        self._mesh: RigMesh | None = None
+        self._meshes: dict[str, RigMesh] = {}         # detail -> surface (``surface_mesh``)
 
     # ------------------------------------------------------------------------------------------------------
     @classmethod
@@ -448,13 +448,18 @@ class Rig:
     @property
     def mesh(self) -> RigMesh:
         """The rest-pose surface (built on first use; tensors in ``self.dtype``)."""
-        if self._mesh is None:
-            m = build_mesh(self._shapes, self._link_index, list(self.group_names), self._scales)
+        return self.surface_mesh("fine")
+
+    def surface_mesh(self, detail: str = "fine") -> RigMesh:
+        """The rest-pose surface at a resolution of ``rig.mesh.MESH_DETAILS`` ("fine" is ``mesh``; "coarse" the
+        same shapes with fewer triangles), built on first use and kept."""
+        if detail not in self._meshes:
+            m = build_mesh(self._shapes, self._link_index, list(self.group_names), self._scales, detail)
             if self.surface_offset:
                 m.vertices = m.vertices + self.surface_offset * m.normals
             m.vertices, m.normals = m.vertices.to(self.dtype), m.normals.to(self.dtype)
-            self._mesh = m
-        return self._mesh
+            self._meshes[detail] = m
+        return self._meshes[detail]
 
     @property
     def vertex_normals(self) -> torch.Tensor:

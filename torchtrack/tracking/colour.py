@@ -29,6 +29,14 @@ local estimate is regularised towards the band-wide one with a pseudo-count n₀
 
 and then updated over time with the background learning rate like every other row.
 
+The first frame's appearance (``first_frame_fg`` = β > 0): the foreground models the tracker uses keep a share
+β of the first frame's histograms (split at the given initial pose),
+
+    h_k = (1 − β) h_{k,t} + β h_{k,0},
+
+while h_{k,t} follows the recursion above. A subject's clothing does not change over a recording, and a
+foreground model that has followed a track sliding onto the background cannot become the background entirely.
+
 Images are low-pass filtered before quantisation (``blur_sigma``, kornia); this matters for the noise variant
 (i.i.d. σ = 40 noise makes single-pixel colours nearly uninformative at 16 bins per channel).
 
@@ -60,6 +68,8 @@ class ColourConfig:
         prior: uniform mass mixed into each normalised histogram (keeps unseen colours from p = 0).
         local_bg: per-link local background rows (module docstring; used when the model has links).
         local_prior_px: pseudo-count n₀ of the band-wide background in each local estimate (pixels).
+        first_frame_fg: share β of the first frame's histograms in each foreground model (module docstring;
+            0 = none).
     """
 
     space: str = "rgb"
@@ -72,8 +82,11 @@ class ColourConfig:
     prior: float = 1e-3
     local_bg: bool = True
     local_prior_px: float = 400.0
+    first_frame_fg: float = 0.0
 
     def __post_init__(self):
+        if not 0.0 <= float(self.first_frame_fg) <= 1.0:
+            raise ValueError(f"colour.first_frame_fg must lie in [0, 1], got {self.first_frame_fg}")
         if self.space not in COLOUR_SPACES:
             raise ValueError(f"colour.space must be one of {COLOUR_SPACES}, got {self.space!r}")
         if not 2 <= int(self.bins) <= 64:
@@ -215,6 +228,8 @@ class ColourModel:
         self.n_groups = int(n_groups)
         self.n_links = int(n_links) if self.cfg.local_bg else 0
         self.hist: torch.Tensor | None = None
+        self._running: torch.Tensor | None = None     # h_t of the recursion, where it differs from ``hist``
+        self._first: torch.Tensor | None = None       # the first frame's foreground rows (``first_frame_fg``)
 
     def bg_row(self, link: torch.Tensor) -> torch.Tensor:
         """Background row for lines of compact link ``link`` (any shape, long): local if the model has them."""
@@ -268,13 +283,22 @@ class ColourModel:
         """h ← (1 − α) h + α ĥ per model (α = 1 where ``reset`` or no model yet; models with no pixels in this
         split keep their previous histogram). ``links`` as in ``estimate``."""
         h_new, n = self.estimate(cells, labels, links)
+        G, beta = self.n_groups, float(self.cfg.first_frame_fg)
         if self.hist is None or reset:
-            self.hist = h_new
+            running = h_new
+            self._first = h_new[:, :, :G].clone() if beta > 0 else None
+        else:
+            alpha = torch.full(n.shape, self.cfg.learn_fg)
+            alpha[..., G:] = self.cfg.learn_bg
+            alpha = torch.where(n > 0, alpha, torch.zeros_like(alpha))[..., None]
+            previous = self.hist if self._running is None else self._running
+            running = (1 - alpha) * previous + alpha * h_new
+        if self._first is None:
+            self.hist, self._running = running, None
             return
-        alpha = torch.full(n.shape, self.cfg.learn_fg)
-        alpha[..., self.n_groups:] = self.cfg.learn_bg
-        alpha = torch.where(n > 0, alpha, torch.zeros_like(alpha))[..., None]
-        self.hist = (1 - alpha) * self.hist + alpha * h_new
+        self._running = running
+        self.hist = running.clone()
+        self.hist[:, :, :G] = (1 - beta) * running[:, :, :G] + beta * self._first
 
     def posterior(self, cells: torch.Tensor, cam: torch.Tensor, fg_model: torch.Tensor, bg_model: torch.Tensor
                   ) -> torch.Tensor:
@@ -298,7 +322,10 @@ class ColourModel:
         return hf / (hf + hb)
 
     def state_dict(self) -> dict:
-        return {"hist": None if self.hist is None else self.hist.clone()}
+        keep = lambda x: None if x is None else x.clone()  # noqa: E731
+        return {"hist": keep(self.hist), "running": keep(self._running), "first": keep(self._first)}
 
     def load_state_dict(self, state: dict) -> None:
-        self.hist = None if state["hist"] is None else state["hist"].clone()
+        keep = lambda x: None if x is None else x.clone()  # noqa: E731
+        self.hist = keep(state["hist"])
+        self._running, self._first = keep(state.get("running")), keep(state.get("first"))

@@ -58,6 +58,7 @@ import torch.nn.functional as F
 
 from torchtrack.camera import CameraSet
 from torchtrack.render import Renderer, surface_points
+from torchtrack.rig.mesh import MESH_DETAILS
 from torchtrack.tracking.colour import ColourConfig, ColourModel, quantise_images
 from torchtrack.tracking.modality import Modality, Residuals
 
@@ -90,6 +91,8 @@ class RegionConfig:
         rerender: per correspondence iteration, whether it renders and extracts the contour anew (empty: every
             one does; iterations past its end do too). One that does not moves the last extracted contour points
             and their normals with the pose instead (``update_correspondences``); iteration 0 always renders.
+        mesh: the resolution of the rig's surface that is rendered and fitted (``rig.mesh.MESH_DETAILS``:
+            "fine", the rig's ``mesh``, or "coarse", the same shapes in fewer triangles).
     """
 
     lines_per_link: int = 24
@@ -109,8 +112,11 @@ class RegionConfig:
     loss: str = "huber"
     loss_scale: float = 2.0
     rerender: Sequence[bool] = ()
+    mesh: str = "fine"
 
     def __post_init__(self):
+        if self.mesh not in MESH_DETAILS:
+            raise ValueError(f"region.mesh must be one of {sorted(MESH_DETAILS)}, got {self.mesh!r}")
         if self.inner_contours not in INNER_CONTOURS:
             raise ValueError(f"region.inner_contours must be one of {INNER_CONTOURS}, got {self.inner_contours!r}")
         if self.residual not in RESIDUALS:
@@ -259,7 +265,7 @@ class RegionModality(Modality):
     """Region-based contour residuals for B problems seen by C calibrated views (module docstring).
 
     Args:
-        rig: ``torchtrack.rig.Rig`` (mesh, mesh_vertices, jacobian).
+        rig: ``torchtrack.rig.Rig`` (surface_mesh, bound_points, jacobian).
         cameras: the C cameras (one image size).
         cfg: ``RegionConfig``; colour: ``ColourConfig``.
         renderer: a ``Renderer`` of the cameras' image size (created if None).
@@ -279,7 +285,7 @@ class RegionModality(Modality):
         self.cams = CameraSet.of(cameras)
         self.W, self.H = self.cams.image_size
         self.renderer = renderer if renderer is not None else Renderer(self.W, self.H)
-        mesh = rig.mesh
+        self.mesh = mesh = rig.surface_mesh(cfg.mesh)                           # what is rendered and fitted
         self.faces = mesh.faces
         # body links (those carrying surface), compact index l ∈ [0, L) <-> rig link index
         self.body_links = torch.unique(mesh.vertex_link)                            # (L,) rig link indices
@@ -322,6 +328,10 @@ class RegionModality(Modality):
         self._renders: list = []              # the last few (pose, margin, render) of this frame (``render``)
         self._contour: Optional[tuple] = None  # (ContourLines, second points) of this frame (``rerender``)
 
+    def mesh_vertices(self, pose: torch.Tensor) -> torch.Tensor:
+        """The vertices of the rendered surface (``self.mesh``) at ``pose`` (B, P): (B, V, 3) world."""
+        return self.rig.bound_points(pose, self.mesh.vertex_link, self.mesh.vertices)
+
     # ------------------------------------------------------------------ per frame
     def set_images(self, images: torch.Tensor, cells: Optional[torch.Tensor] = None) -> None:
         """Images of the current frame, (B, C, H, W, 3) uint8, quantised to colour cells around the silhouettes at
@@ -359,7 +369,7 @@ class RegionModality(Modality):
     def prepare_cells(self, pose: torch.Tensor) -> None:
         """Quantise the current images as the frame's first render at ``pose`` (B, P) would, unless that is done
         (so that the frame's state can be handed to a hypothesis process before the first render)."""
-        self._ensure_cells(self.rig.mesh_vertices(pose.detach().float()))
+        self._ensure_cells(self.mesh_vertices(pose.detach().float()))
 
     def _ensure_cells(self, verts: torch.Tensor) -> None:
         """Quantise the current images around the projected mesh at ``verts`` (B, V, 3) (the frame's first render)
@@ -385,7 +395,7 @@ class RegionModality(Modality):
     def quantised_cells(self, images: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
         """The colour cells (B, C, H, W) that ``set_images(images)`` and a first render at ``pose`` (B, P) would
         make; no GL and no state, so a thread can prepare the next frame's (``set_images(images, cells)``)."""
-        return self._cells(images, self.rig.mesh_vertices(pose.detach().float()))
+        return self._cells(images, self.mesh_vertices(pose.detach().float()))
 
     def render(self, pose: torch.Tensor, margin: int = 0):
         """Render every problem into windows around its projected mesh (``_windows`` with ``margin`` pixels),
@@ -399,7 +409,7 @@ class RegionModality(Modality):
         for p, m, out in self._renders:
             if m == margin and p.shape == pose.shape and torch.equal(p, pose):
                 return out
-        verts = self.rig.mesh_vertices(pose)                                        # (B, V, 3)
+        verts = self.mesh_vertices(pose)                                            # (B, V, 3)
         self._ensure_cells(verts)
         C = len(self.cams)
         x0, y0, w, h = self._windows(verts, margin)
@@ -605,7 +615,7 @@ class RegionModality(Modality):
         X0 = torch.zeros(flat.shape[0], 3)
         local = torch.zeros(flat.shape[0], 3)
         tri_sel = torch.take(tri, flat)
-        mesh_v = self.rig.mesh.vertices.float()
+        mesh_v = self.mesh.vertices.float()
         for b in range(B):
             sel = (b_idx == b).nonzero().squeeze(1)
             if sel.numel() == 0:
