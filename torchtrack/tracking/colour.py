@@ -281,7 +281,8 @@ class ColourModel:
     def update(self, cells: torch.Tensor, labels: torch.Tensor, reset: bool = False,
                links: torch.Tensor | None = None) -> None:
         """h ← (1 − α) h + α ĥ per model (α = 1 where ``reset`` or no model yet; models with no pixels in this
-        split keep their previous histogram). ``links`` as in ``estimate``."""
+        split keep their previous histogram); with ``first_frame_fg`` = β, ``hist``'s foreground rows are then
+        (1 − β) h + β h_0 (module docstring). ``links`` as in ``estimate``."""
         h_new, n = self.estimate(cells, labels, links)
         G, beta = self.n_groups, float(self.cfg.first_frame_fg)
         if self.hist is None or reset:
