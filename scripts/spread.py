@@ -15,8 +15,8 @@ system or the HumanEva protocol resolves, so the samples are the same experiment
 at a time; sample i's perturbation depends only on (--seed, i), so ``--start S`` (samples S..K-1) adds samples to
 an earlier set, e.g. ``--start 1`` when sample 0 is a run one already has. OUT/spread.json holds every sample's
 mean / σ / max mm per iteration and its ratio of the last iteration's mean to the initial step's, and over the
-samples the mean, standard deviation, minimum and maximum of each iteration's mean error and of the ratio; it is
-rewritten after each finished sample. OUT/spread.png plots each sample's mean error per iteration.
+samples the mean, standard deviation, minimum and maximum of each iteration's mean and max error and of the
+ratio; it is rewritten after each finished sample. OUT/spread.png plots each sample's mean error per iteration.
 """
 
 from __future__ import annotations
@@ -55,7 +55,8 @@ def perturbed_copy(data: Path, dest: Path, rng: np.random.Generator, jitter_rad:
 
 
 def statistics(samples: dict) -> dict:
-    """Mean / sd / min / max over the finished samples of each iteration's mean error and of the ratio."""
+    """Mean / sd / min / max over the finished samples of each iteration's mean and max error (where the samples
+    hold it) and of the ratio."""
     done = [s for s in samples.values() if "iterations" in s]
     if not done:
         return {}
@@ -66,7 +67,11 @@ def statistics(samples: dict) -> dict:
         return {"n": int(v.size), "mean": float(v.mean()), "sd": float(v.std(ddof=1)) if v.size > 1 else None,
                 "min": float(v.min()), "max": float(v.max())}
 
-    out = {f"iteration_{k}_mean_mm": stats([s["iterations"][k]["mean_mm"] for s in done]) for k in range(n_it)}
+    out = {}
+    for k in range(n_it):
+        for what in ("mean_mm", "max_mm"):
+            if all(what in s["iterations"][k] for s in done):
+                out[f"iteration_{k}_{what}"] = stats([s["iterations"][k][what] for s in done])
     ratios = [s["ratio_last_to_initial"] for s in done if "ratio_last_to_initial" in s]
     if ratios:
         out["ratio_last_to_initial"] = stats(ratios)

@@ -514,13 +514,17 @@ def test_spread_script_pieces(tiny, tmp_path):
     trans = np.array([n.startswith("root_t") for n in names])
     assert d[trans].max() <= 1e-4 + 1e-6 and d[~trans].max() <= np.radians(0.01) + 1e-6
     assert (d > 0).sum() >= len(names) // 2
-    samples = {"0": {"iterations": [{"mean_mm": 40.0}, {"mean_mm": 24.0}], "ratio_last_to_initial": 0.6},
-               "1": {"iterations": [{"mean_mm": 50.0}, {"mean_mm": 35.0}], "ratio_last_to_initial": 0.7},
+    samples = {"0": {"iterations": [{"mean_mm": 40.0, "max_mm": 90.0}, {"mean_mm": 24.0}],
+                     "ratio_last_to_initial": 0.6},
+               "1": {"iterations": [{"mean_mm": 50.0, "max_mm": 150.0}, {"mean_mm": 35.0}],
+                     "ratio_last_to_initial": 0.7},
                "2": {"error": "track failed"}}
     st = mod.statistics(samples)
     assert st["iteration_0_mean_mm"]["mean"] == 45.0 and st["iteration_0_mean_mm"]["n"] == 2
     assert st["ratio_last_to_initial"]["min"] == 0.6 and st["ratio_last_to_initial"]["max"] == 0.7
     assert st["iteration_1_mean_mm"]["sd"] == pytest.approx(np.std([24.0, 35.0], ddof=1))
+    assert (st["iteration_0_max_mm"]["min"], st["iteration_0_max_mm"]["max"]) == (90.0, 150.0)
+    assert "iteration_1_max_mm" not in st                                     # not in every sample
     assert mod.main([str(tmp_path), "--out", str(tmp_path / "o")]) == 2
     samples["0"]["iterations"] = [{"iteration": k, **it} for k, it in enumerate(samples["0"]["iterations"])]
     samples["1"]["iterations"] = [{"iteration": k, **it} for k, it in enumerate(samples["1"]["iterations"])]
