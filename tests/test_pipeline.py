@@ -248,6 +248,9 @@ def test_keep_better_earlier_keeps_the_earlier_pose_only_where_no_prior_acts(tin
     from torchtrack.tracking.tracker import config_from_dict
 
     root, track = tiny
+    # colour models from the current split alone: with the first frame's share (colour.first_frame_fg) the tracked
+    # pose of this small scene outscores the true motion on every prior frame, and there is nothing to keep there
+    track = apply_overrides(track, ["colour.first_frame_fg=0"])
     rig = Rig.load()
     ds = load_dataset(root / "data", param_names=rig.param_names)
     gt = load_groundtruth(root / "data")
