@@ -403,8 +403,8 @@ def test_the_kept_hypothesis_is_the_best_of_all_and_beats_the_tracked_pose(scene
 @pytest.mark.parametrize("parallel", ["thread", "process"])
 def test_hypotheses_solved_side_by_side_equal_one_after_another(scene, parallel):
     """workers = 2: the hypotheses are shared out to a thread or a process with its own GL context; the result is
-    the same, with the temporal term and the pose prior in the frame's modalities, and with a modality that
-    cannot be shared (then all run in the calling thread)."""
+    the same, with the temporal term and the pose prior in the frame's modalities, and with a prior of the kind
+    the loop adds (each solver works on copies of the modalities)."""
     from torchtrack.motion.posemodel import PoseModelConfig, build_pose_model
     from torchtrack.tracking.hypotheses import PointTargetModality
     from torchtrack.tracking.modalities.posemodel import PoseModelModality
@@ -431,7 +431,7 @@ def test_hypotheses_solved_side_by_side_equal_one_after_another(scene, parallel)
                 mods.append(PointTargetModality(rig, link_idx, local, rig.markers(pose[None].double()), sigma=0.05))
             tracker.modalities = [tracker.region, *mods]
             results[extra, workers] = tracker.try_leg_hypotheses(lost[None])[0]
-            shared = workers == 2 and extra == "prior"
+            shared = workers == 2
             assert (tracker._workers is not None) == (shared and parallel == "thread")
             assert len(tracker._processes) == (shared and parallel == "process")
             tracker.close()
@@ -503,6 +503,47 @@ def test_hypotheses_from_the_prediction_are_spread_and_solved_while_the_frame_is
     assert [tracker.hypotheses_due(t) for t in range(1, 6)] == [(), (), (), (), (0, 1, 2)]
     with pytest.raises(ValueError, match="positions"):
         tracker.choose_leg_hypothesis(pose[None], (3,))
+
+
+def test_hypotheses_leave_the_frame_s_priors_as_its_own_solve_left_them(scene):
+    """The loop's priors keep state between their correspondence updates (a foot prior's ground points, the mask
+    by which it defers to the images). Hypotheses are solved on copies of them, in this process, a thread or a
+    hypothesis process alike, so that ``keep_better`` weighs a candidate at the frame's own correspondences:
+    the poses, the candidates taken and the priors' state after each frame are the same on every path, and
+    after a frame the priors hold what they held without any hypothesis."""
+    from torchtrack.tracking.modalities.priors import DeferringPrior, FootOnGroundModality
+
+    rig, cams, renderer, _, pose, _ = scene
+    names = list(rig.param_names)
+    joints = torch.tensor([i for i, n in enumerate(names) if not n.startswith("root_")])
+    frames = moving_frames(scene, 4, 0.02, "left_knee", -0.04)
+    off = pose.clone()
+    off[names.index("right_hip_x")] += 0.3
+    runs = {}
+    for workers, parallel, every in ((1, "process", 1), (2, "process", 1), (2, "thread", 1), (1, "process", 0)):
+        tc, rc, cc = small_configs(2)
+        tc.leg_hypothesis_every, tc.leg_hypotheses, tc.hypothesis_start = every, ("mirror_left",), "prediction"
+        tc.workers, tc.parallel = workers, parallel
+        tracker = Tracker(rig, cams, tc, rc, cc, renderer=renderer)
+        tracker.start(pose[None], frames[0])
+        out = []
+        for t in range(1, 4):
+            foot = DeferringPrior(FootOnGroundModality(rig, "left", sigma=0.05, contact_band=0.02), tracker.region,
+                                  1.0, joints)
+            tracker.modalities = [tracker.region, foot]
+            est, info = tracker.step(frames[t], candidates=off[None])
+            out.append((est, info.timing["candidate_taken"], foot.anchor.clone(), foot.mask.clone(),
+                        foot.prior.projection.clone(), foot.prior.contact.clone()))
+        assert len(tracker._processes) == (workers == 2 and parallel == "process" and every > 0)
+        tracker.close()
+        runs[workers, parallel, every] = out
+    for key in ((2, "process", 1), (2, "thread", 1)):
+        for a, b in zip(runs[1, "process", 1], runs[key]):
+            for x, y in zip(a, b):
+                assert x == y if isinstance(x, float) else torch.equal(x, y), key
+    # frame 1 starts from the same history with and without the hypothesis: the priors' state is the same
+    for x, y in zip(runs[1, "process", 1][0][2:], runs[1, "process", 0][0][2:]):
+        assert torch.equal(x, y)
 
 
 def test_a_failing_hypothesis_process_raises_its_error(scene):

@@ -9,13 +9,18 @@ they are not quantised yet), the colour histograms, the frame's modalities and t
 poses, and answers each start's ``Tracker.solve_and_score``. It runs with the caller's number of torch threads
 on the same inputs, so its results are the ones the calling process would get (``tests/test_tracker.py``).
 
+The frame's modalities (priors, the temporal term, the pose model) travel as copies, pickled with the tracker's
+region modality and rig as references (``dump_modalities``): the receiver puts its own in. The tracker solves
+hypotheses it keeps in this process on such copies too (``copy_modalities``), so that a hypothesis never
+changes the state (the correspondences) the frame's own solve left in its modalities.
+
 The two talk over a socket pair (``multiprocessing.connection.Connection``, pickled messages); the worker stops
 at a "close" message or when the caller's end closes (also when the caller exits).
 """
 
 from __future__ import annotations
 
-import copy
+import io
 import os
 import pickle
 import socket
@@ -27,9 +32,7 @@ from pathlib import Path
 
 import torch
 
-from torchtrack.tracking.modalities.posemodel import PoseModelModality
-
-REGION = "<the tracker's region modality>"      # stands for the region modality in a job's modality list
+REGION, RIG = "region", "rig"      # the persistent ids of the tracker's region modality and rig in a modality list
 _WORKER = "import sys; from torchtrack.tracking.parallel import main; sys.exit(main(sys.argv[1:]))"
 
 
@@ -43,23 +46,55 @@ def _recv(conn: Connection):
     return pickle.loads(conn.recv_bytes())
 
 
+class _ModalityPickler(pickle.Pickler):
+    """Pickles a modality list with the objects of ``shared`` (id -> persistent id) as references."""
+
+    def __init__(self, file, shared: dict):
+        super().__init__(file, protocol=pickle.HIGHEST_PROTOCOL)
+        self.shared = shared
+
+    def persistent_id(self, obj):
+        return self.shared.get(id(obj))
+
+
+class _ModalityUnpickler(pickle.Unpickler):
+    def __init__(self, file, shared: dict):
+        super().__init__(file)
+        self.shared = shared
+
+    def persistent_load(self, pid):
+        return self.shared[pid]
+
+
+def dump_modalities(tracker, modalities: list) -> bytes:
+    """``modalities`` pickled, with ``tracker``'s region modality and rig (wherever a modality refers to them, e.g.
+    a prior that defers to the images, or a nested prior) left as references for ``load_modalities``."""
+    buf = io.BytesIO()
+    _ModalityPickler(buf, {id(tracker.region): REGION, id(tracker.rig): RIG}).dump(list(modalities))
+    return buf.getvalue()
+
+
+def load_modalities(tracker, data: bytes) -> list:
+    """``dump_modalities``' list, with ``tracker``'s own region modality and rig put in for the references."""
+    return _ModalityUnpickler(io.BytesIO(data), {REGION: tracker.region, RIG: tracker.rig}).load()
+
+
+def copy_modalities(tracker) -> list:
+    """Copies of ``tracker.modalities`` that share its region modality and rig: what a hypothesis process gets of
+    them, for solving hypotheses in this process without changing the frame's own."""
+    return load_modalities(tracker, dump_modalities(tracker, tracker.modalities))
+
+
 def frame_state(tracker) -> dict:
     """What a shadow tracker needs of ``tracker`` (a ``Tracker``) to solve hypotheses on its current frame, as
-    picklable values: the region modality is replaced by ``REGION`` (a pose prior's ``image`` too); the shadow
-    puts its own in (``load_state``). The images are left out where their colour cells are made (the solves read
-    the cells; a third of the bytes). A pose prior is copied: its per-solve state is the shadow's own."""
+    picklable values: the modalities as ``dump_modalities`` bytes (the shadow puts its own region modality and
+    rig in, ``load_state``). The images are left out where their colour cells are made (the solves read the
+    cells; a third of the bytes)."""
     src = tracker.region
-    mods = []
-    for m in tracker.modalities:
-        if m is src:
-            m = REGION
-        elif isinstance(m, PoseModelModality):
-            m = copy.copy(m)
-            m.image = REGION if m.image is src else m.image
-        mods.append(m)
     return {"images": src.images if src.cells is None else None, "cells": src.cells, "hist": src.colour.hist,
-            "modalities": mods, "cfg": tracker.cfg, "tikhonov": tracker.tikhonov, "free_mask": tracker.free_mask,
-            "lower": tracker.lower, "upper": tracker.upper}
+            "modalities": dump_modalities(tracker, tracker.modalities), "cfg": tracker.cfg,
+            "tikhonov": tracker.tikhonov, "free_mask": tracker.free_mask, "lower": tracker.lower,
+            "upper": tracker.upper}
 
 
 def load_state(shadow, state: dict):
@@ -67,14 +102,7 @@ def load_state(shadow, state: dict):
     dst = shadow.region
     dst.images, dst.cells, dst._renders, dst._contour = state["images"], state["cells"], [], None
     dst.colour.hist = state["hist"]
-    mods = []
-    for m in state["modalities"]:
-        if isinstance(m, str) and m == REGION:
-            m = dst
-        elif isinstance(getattr(m, "image", None), str) and m.image == REGION:
-            m.image = dst
-        mods.append(m)
-    shadow.modalities = mods
+    shadow.modalities = load_modalities(shadow, state["modalities"])
     shadow.cfg, shadow.tikhonov, shadow.free_mask = state["cfg"], state["tikhonov"], state["free_mask"]
     shadow.lower, shadow.upper = state["lower"], state["upper"]
     return shadow

@@ -35,11 +35,10 @@ import torch
 from torchtrack.core.checks import known_keys
 from torchtrack.tracking.colour import ColourConfig
 from torchtrack.tracking.hypotheses import mirrored_leg, model_leg, uncrossed_legs
-from torchtrack.tracking.modalities.posemodel import PoseModelModality
 from torchtrack.tracking.modalities.region import RegionConfig, RegionModality
-from torchtrack.tracking.modalities.temporal import GaussianPoseModality, temporal_modality
+from torchtrack.tracking.modalities.temporal import temporal_modality
 from torchtrack.tracking.modality import Modality
-from torchtrack.tracking.parallel import HypothesisProcess, frame_state, load_state
+from torchtrack.tracking.parallel import HypothesisProcess, copy_modalities, frame_state, load_state
 from torchtrack.tracking.solver import evaluate_modalities, levenberg_marquardt, robust_cost
 
 
@@ -74,8 +73,9 @@ class TrackerConfig:
         uncrossed_margin: the same for the "uncrossed" hypothesis, in place of ``hypothesis_margin``: crossed and
             uncrossed legs have nearly the same silhouettes, so that switch's energy gain is small either way.
         workers: solvers of the leg hypotheses side by side, the calling thread one of them, each other one with
-            its own GL context (1 = one after another in the calling thread). Used where every modality of the
-            frame can be shared (``_HypothesisWorkers.can_share``); the result does not depend on it.
+            its own GL context (1 = one after another in the calling thread). Used where no LM callback is set
+            (``_HypothesisWorkers.can_share``); the result does not depend on it: every solver of a hypothesis
+            works on copies of the frame's modalities (``parallel.copy_modalities``).
         parallel: what the other solvers are: "process" (each a Python process of its own,
             ``parallel.HypothesisProcess``) or "thread" (threads of this process, ``_HypothesisWorkers``, which
             share its interpreter).
@@ -311,12 +311,24 @@ class Tracker:
             raise ValueError(f"choose_leg_hypothesis: positions {which} are not of the {n} leg_hypotheses")
         return which
 
-    def _solve_starts(self, starts: list) -> list:
-        """``solve_and_score`` of every start pose, in order (side by side where ``workers`` > 1 and the frame's
-        modalities can be shared)."""
+    def _solve_starts(self, starts: list, modalities: Optional[list] = None) -> list:
+        """``solve_and_score`` of every start pose, in order: side by side where ``workers`` > 1 (and no LM callback
+        is set), else in this thread on ``modalities`` (``_solve_here``)."""
         if self.cfg.workers > 1 and len(starts) > 1 and _HypothesisWorkers.can_share(self):
             return self._side_by_side(starts)
-        return [self.solve_and_score(p) for p in starts]
+        return self._solve_here(starts, modalities)
+
+    def _solve_here(self, starts: list, modalities: Optional[list] = None) -> list:
+        """``solve_and_score`` of every start pose in this thread, on copies of the frame's modalities
+        (``modalities``, or ``parallel.copy_modalities`` made now), so that the hypotheses leave the frame's own
+        modalities in the state its solve left them, as when a hypothesis process or thread solves them (the
+        loop's ``keep_better`` then weighs the priors at the frame's own correspondences)."""
+        own = self.modalities
+        self.modalities = copy_modalities(self) if modalities is None else modalities
+        try:
+            return [self.solve_and_score(p) for p in starts]
+        finally:
+            self.modalities = own
 
     def _choose(self, pose: torch.Tensor, which: tuple, solved: list) -> HypothesisChoice:
         """The ``HypothesisChoice`` between the tracked ``pose`` (B, P) and the refined hypotheses ``solved``
@@ -341,20 +353,20 @@ class Tracker:
         which = self._which(which)
         starts = [self.leg_hypothesis(self.cfg.leg_hypotheses[j], start) for j in which]
         if not self._in_processes():
-            return which, starts, []
+            return which, starts, [], copy_modalities(self)   # the frame's modalities as a process would get them
         self._start_processes()
         self.region.prepare_cells(start)        # the cells the frame's first render (at ``start``) would make
         procs = self._processes[:min(self.cfg.workers - 1, len(starts))]
         for k, proc in enumerate(procs):
             proc.submit(self, starts[k::len(procs)])
-        return which, starts, procs
+        return which, starts, procs, None
 
     def end_leg_hypotheses(self, job: tuple, pose: torch.Tensor) -> HypothesisChoice:
         """``begin_leg_hypotheses``' hypotheses refined (or their results collected) and the choice between them
         and the tracked ``pose`` (B, P), as ``choose_leg_hypothesis`` makes it."""
-        which, starts, procs = job
+        which, starts, procs, modalities = job
         if not procs:
-            return self._choose(pose, which, self._solve_starts(starts))
+            return self._choose(pose, which, self._solve_starts(starts, modalities))
         shares = [proc.results() for proc in procs]
         n = len(procs)
         return self._choose(pose, which, [shares[i % n][i // n] for i in range(len(starts))])
@@ -371,13 +383,13 @@ class Tracker:
         n = len(procs)
         for k, proc in enumerate(procs):
             proc.submit(self, starts[k::n + 1])
-        mine = [self.solve_and_score(p) for p in starts[n::n + 1]]
+        mine = self._solve_here(starts[n::n + 1])
         shares = [proc.results() for proc in procs] + [mine]
         return [shares[i % (n + 1)][i // (n + 1)] for i in range(len(starts))]
 
     def _in_processes(self) -> bool:
-        """Whether hypotheses go to hypothesis processes: ``workers`` > 1, ``parallel = "process"`` and a frame whose
-        modalities can be shared."""
+        """Whether hypotheses go to hypothesis processes: ``workers`` > 1, ``parallel = "process"`` and no LM
+        callback."""
         return self.cfg.workers > 1 and self.cfg.parallel == "process" and _HypothesisWorkers.can_share(self)
 
     def _start_processes(self) -> None:
@@ -580,11 +592,10 @@ class _HypothesisWorkers:
 
     @staticmethod
     def can_share(tracker: Tracker) -> bool:
-        """True where each modality besides the region can be used by another thread: those without state that a
-        solve changes (the temporal term), and the pose prior, which a worker copies onto its own region; and no
-        LM callback is set (it would be called from two threads)."""
-        return tracker.callback is None and all(
-            m is tracker.region or isinstance(m, (GaussianPoseModality, PoseModelModality)) for m in tracker.modalities)
+        """True where no LM callback is set (it would be called from two threads); the modalities always can be:
+        each worker solves on copies of them (``parallel.frame_state``), and the calling thread too
+        (``Tracker._solve_here``)."""
+        return tracker.callback is None
 
     def _shadow(self, tracker: Tracker) -> Tracker:
         shadow = getattr(self.local, "tracker", None)
@@ -614,5 +625,5 @@ class _HypothesisWorkers:
         """``tracker.solve_and_score(p)`` for every start pose p, in order; every (n + 1)-th in this thread."""
         step = self.n + 1
         futures = {i: self.pool.submit(self._job, tracker, p) for i, p in enumerate(starts) if i % step}
-        mine = {i: tracker.solve_and_score(p) for i, p in enumerate(starts) if i % step == 0}
+        mine = dict(zip(range(0, len(starts), step), tracker._solve_here(starts[::step])))
         return [mine[i] if i in mine else futures[i].result() for i in range(len(starts))]
