@@ -597,11 +597,11 @@ class _HypothesisWorkers:
         (``Tracker._solve_here``)."""
         return tracker.callback is None
 
-    def _shadow(self, tracker: Tracker) -> Tracker:
+    def _shadow(self, state: dict) -> Tracker:
         shadow = getattr(self.local, "tracker", None)
         if shadow is None:
             shadow = self.local.tracker = Tracker(*self.args)
-        return load_state(shadow, frame_state(tracker))
+        return load_state(shadow, state)
 
     def close(self) -> None:
         """Release every thread's renderer (in the thread whose GL context it is) and stop the threads."""
@@ -618,12 +618,15 @@ class _HypothesisWorkers:
             job.result()
         self.pool.shutdown(wait=True)
 
-    def _job(self, tracker: Tracker, start: torch.Tensor):
-        return self._shadow(tracker).solve_and_score(start)
+    def _job(self, state: dict, start: torch.Tensor):
+        return self._shadow(state).solve_and_score(start)
 
     def map(self, tracker: Tracker, starts: list) -> list:
-        """``tracker.solve_and_score(p)`` for every start pose p, in order; every (n + 1)-th in this thread."""
+        """``tracker.solve_and_score(p)`` for every start pose p, in order; every (n + 1)-th in this thread. The
+        frame's state is taken once, before this thread starts on its own share (which swaps ``tracker.modalities``
+        for copies while it runs)."""
         step = self.n + 1
-        futures = {i: self.pool.submit(self._job, tracker, p) for i, p in enumerate(starts) if i % step}
+        state = frame_state(tracker)
+        futures = {i: self.pool.submit(self._job, state, p) for i, p in enumerate(starts) if i % step}
         mine = dict(zip(range(0, len(starts), step), tracker._solve_here(starts[::step])))
         return [mine[i] if i in mine else futures[i].result() for i in range(len(starts))]
