@@ -66,11 +66,11 @@ class _ModalityUnpickler(pickle.Unpickler):
         return self.shared[pid]
 
 
-def dump_modalities(tracker, modalities: list) -> bytes:
-    """``modalities`` pickled, with ``tracker``'s region modality and rig (wherever a modality refers to them, e.g.
-    a prior that defers to the images, or a nested prior) left as references for ``load_modalities``."""
+def dump_modalities(tracker) -> bytes:
+    """``tracker.modalities`` pickled, with its region modality and rig (wherever a modality refers to them, e.g. a
+    prior that defers to the images, or a nested prior) left as references for ``load_modalities``."""
     buf = io.BytesIO()
-    _ModalityPickler(buf, {id(tracker.region): REGION, id(tracker.rig): RIG}).dump(list(modalities))
+    _ModalityPickler(buf, {id(tracker.region): REGION, id(tracker.rig): RIG}).dump(list(tracker.modalities))
     return buf.getvalue()
 
 
@@ -82,7 +82,7 @@ def load_modalities(tracker, data: bytes) -> list:
 def copy_modalities(tracker) -> list:
     """Copies of ``tracker.modalities`` that share its region modality and rig: what a hypothesis process gets of
     them, for solving hypotheses in this process without changing the frame's own."""
-    return load_modalities(tracker, dump_modalities(tracker, tracker.modalities))
+    return load_modalities(tracker, dump_modalities(tracker))
 
 
 def frame_state(tracker) -> dict:
@@ -92,7 +92,7 @@ def frame_state(tracker) -> dict:
     cells; a third of the bytes)."""
     src = tracker.region
     return {"images": src.images if src.cells is None else None, "cells": src.cells, "hist": src.colour.hist,
-            "modalities": dump_modalities(tracker, tracker.modalities), "cfg": tracker.cfg,
+            "modalities": dump_modalities(tracker), "cfg": tracker.cfg,
             "tikhonov": tracker.tikhonov, "free_mask": tracker.free_mask, "lower": tracker.lower,
             "upper": tracker.upper}
 

@@ -38,7 +38,7 @@ from torchtrack.tracking.hypotheses import mirrored_leg, model_leg, uncrossed_le
 from torchtrack.tracking.modalities.region import RegionConfig, RegionModality
 from torchtrack.tracking.modalities.temporal import temporal_modality
 from torchtrack.tracking.modality import Modality
-from torchtrack.tracking.parallel import HypothesisProcess, copy_modalities, frame_state, load_state
+from torchtrack.tracking.parallel import HypothesisProcess, copy_modalities, frame_state, load_modalities, load_state
 from torchtrack.tracking.solver import evaluate_modalities, levenberg_marquardt, robust_cost
 
 
@@ -311,18 +311,19 @@ class Tracker:
             raise ValueError(f"choose_leg_hypothesis: positions {which} are not of the {n} leg_hypotheses")
         return which
 
-    def _solve_starts(self, starts: list, modalities: Optional[list] = None) -> list:
+    def _solve_starts(self, starts: list) -> list:
         """``solve_and_score`` of every start pose, in order: side by side where ``workers`` > 1 (and no LM callback
-        is set), else in this thread on ``modalities`` (``_solve_here``)."""
+        is set), else in this thread (``_solve_here``)."""
         if self.cfg.workers > 1 and len(starts) > 1 and _HypothesisWorkers.can_share(self):
             return self._side_by_side(starts)
-        return self._solve_here(starts, modalities)
+        return self._solve_here(starts)
 
     def _solve_here(self, starts: list, modalities: Optional[list] = None) -> list:
         """``solve_and_score`` of every start pose in this thread, on copies of the frame's modalities
         (``modalities``, or ``parallel.copy_modalities`` made now), so that the hypotheses leave the frame's own
         modalities in the state its solve left them, as when a hypothesis process or thread solves them (the
-        loop's ``keep_better`` then weighs the priors at the frame's own correspondences)."""
+        loop's ``keep_better`` then weighs the priors at the frame's own correspondences). When the copies are
+        made does not matter: a solve updates every modality's correspondences before it evaluates any."""
         own = self.modalities
         self.modalities = copy_modalities(self) if modalities is None else modalities
         try:
@@ -353,20 +354,20 @@ class Tracker:
         which = self._which(which)
         starts = [self.leg_hypothesis(self.cfg.leg_hypotheses[j], start) for j in which]
         if not self._in_processes():
-            return which, starts, [], copy_modalities(self)   # the frame's modalities as a process would get them
+            return which, starts, []
         self._start_processes()
         self.region.prepare_cells(start)        # the cells the frame's first render (at ``start``) would make
         procs = self._processes[:min(self.cfg.workers - 1, len(starts))]
         for k, proc in enumerate(procs):
             proc.submit(self, starts[k::len(procs)])
-        return which, starts, procs, None
+        return which, starts, procs
 
     def end_leg_hypotheses(self, job: tuple, pose: torch.Tensor) -> HypothesisChoice:
         """``begin_leg_hypotheses``' hypotheses refined (or their results collected) and the choice between them
         and the tracked ``pose`` (B, P), as ``choose_leg_hypothesis`` makes it."""
-        which, starts, procs, modalities = job
+        which, starts, procs = job
         if not procs:
-            return self._choose(pose, which, self._solve_starts(starts, modalities))
+            return self._choose(pose, which, self._solve_starts(starts))
         shares = [proc.results() for proc in procs]
         n = len(procs)
         return self._choose(pose, which, [shares[i % n][i // n] for i in range(len(starts))])
@@ -628,5 +629,6 @@ class _HypothesisWorkers:
         step = self.n + 1
         state = frame_state(tracker)
         futures = {i: self.pool.submit(self._job, state, p) for i, p in enumerate(starts) if i % step}
-        mine = dict(zip(range(0, len(starts), step), tracker._solve_here(starts[::step])))
+        mine = tracker._solve_here(starts[::step], load_modalities(tracker, state["modalities"]))
+        mine = dict(zip(range(0, len(starts), step), mine))
         return [mine[i] if i in mine else futures[i].result() for i in range(len(starts))]
