@@ -331,11 +331,12 @@ class Tracker:
         finally:
             self.modalities = own
 
-    def _choose(self, pose: torch.Tensor, which: tuple, solved: list) -> HypothesisChoice:
+    def _choose(self, pose: torch.Tensor, which: tuple, solved: list,
+                score: Optional[torch.Tensor] = None) -> HypothesisChoice:
         """The ``HypothesisChoice`` between the tracked ``pose`` (B, P) and the refined hypotheses ``solved``
-        ((pose, score) of each of the positions ``which``)."""
+        ((pose, score) of each of the positions ``which``); ``score``: ``pose``'s image score (B,) if known."""
         kinds = tuple(self.cfg.leg_hypotheses[j] for j in which)
-        score = self.region.image_score(pose)
+        score = self.region.image_score(pose) if score is None else score
         alts, scores = (torch.stack(x) for x in zip(*solved))                      # (N, B, P), (N, B)
         margin = torch.tensor([self.cfg.uncrossed_margin if k == "uncrossed" else self.cfg.hypothesis_margin
                                for k in kinds], dtype=scores.dtype)
@@ -368,9 +369,10 @@ class Tracker:
         which, starts, procs = job
         if not procs:
             return self._choose(pose, which, self._solve_starts(starts))
+        score = self.region.image_score(pose)        # while the processes finish theirs
         shares = [proc.results() for proc in procs]
         n = len(procs)
-        return self._choose(pose, which, [shares[i % n][i // n] for i in range(len(starts))])
+        return self._choose(pose, which, [shares[i % n][i // n] for i in range(len(starts))], score)
 
     def _side_by_side(self, starts: list) -> list:
         """``solve_and_score`` of every start, in order, on ``workers`` solvers: start i on solver i mod workers,
