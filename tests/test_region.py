@@ -5,8 +5,10 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 
-from torchtrack.tracking.colour import ColourConfig, ColourModel, dilate3, nearest_link, quantise_images
+from torchtrack.tracking.colour import (ColourConfig, ColourModel, dilate3, nearest_link, quantise_images,
+                                       split_pixels)
 from torchtrack.tracking.modalities.region import RegionConfig, RegionModality, contour_pixels
 
 from scenes import W, make_scene
@@ -102,7 +104,6 @@ def test_foreground_models_keep_a_share_of_the_first_frame():
 
 @pytest.mark.parametrize("sigma", [0.5, 1.0])
 def test_histogram_smoothing_is_a_separable_gaussian_with_replicate_border(sigma):
-    import torch.nn.functional as F
 
     from torchtrack.tracking.colour import _smooth3d
 
@@ -125,6 +126,43 @@ def test_nearest_link_at_block_resolution():
     assert near[0, 12, 10] == 0 and near[0, 12, 53] == 1        # next to each link
     assert near[0, 12, 32] == -1                                  # farther than 16 px (2 blocks) from both
     assert (near[links >= 0] == links[links >= 0]).all()
+
+
+def test_split_pixels_interior_and_band_by_their_definitions():
+    """Interior: a foreground pixel whose four neighbours (itself beyond the image edge) carry its label; band: a
+    background pixel off the silhouette's 3x3 dilation and within the band (8-px blocks); the rest -1."""
+    g = torch.Generator().manual_seed(3)
+    labels = torch.full((2, 45, 70), -1)
+    labels[:, 10:30, 20:40] = torch.randint(0, 3, (2, 20, 20), generator=g)
+    labels[:, 12:28, 22:38] = 1
+    labels[1, 0:6, 0:9] = 2                                        # touches the image's edges
+    out = split_pixels(labels, 3, 16)
+    p = F.pad(labels[:, None].float(), (1, 1, 1, 1), mode="replicate")[:, 0]
+    same = ((p[:, :-2, 1:-1] == labels) & (p[:, 2:, 1:-1] == labels) & (p[:, 1:-1, :-2] == labels)
+            & (p[:, 1:-1, 2:] == labels))
+    fg = labels >= 0
+    torch.testing.assert_close(out[fg], torch.where(same, labels, -1)[fg])
+    assert out[1, 0, 0] == 2 and out[1, 5, 8] == -1                # the edge counts as the same label
+    band = out == 3
+    assert band.any() and not (band & dilate3(fg)).any()
+    assert band[0, 20, 45] and not band[0, 20, 60] and (out[~fg & ~band] == -1).all()
+
+
+def test_colour_counts_are_those_of_the_split():
+    """The estimate's histograms count each used pixel once in its model's row (no smoothing, no prior)."""
+    cfg = ColourConfig(bins=4, blur_sigma=0.0, smooth_sigma=0.0, prior=0.0, bg_band_px=8, local_bg=False)
+    g = torch.Generator().manual_seed(1)
+    cells = torch.randint(-1, 64, (1, 2, 30, 40), generator=g)
+    groups = torch.full((1, 2, 30, 40), -1)
+    groups[0, :, 8:20, 10:25] = torch.randint(0, 2, (2, 12, 15), generator=g)
+    hist, n = ColourModel(2, cfg).estimate(cells, groups)
+    model = split_pixels(groups.reshape(2, 30, 40), 2, 8)
+    for c in range(2):
+        for r in range(3):
+            sel = (model[c] == r) & (cells[0, c] >= 0)
+            counts = torch.bincount(cells[0, c][sel], minlength=64).float()
+            assert n[0, c, r] == counts.sum()
+            torch.testing.assert_close(hist[0, c, r], counts / counts.sum())
 
 
 def test_local_background_separates_what_a_band_wide_model_mixes():

@@ -165,11 +165,16 @@ def split_pixels(labels: torch.Tensor, n_groups: int, bg_band_px: int) -> torch.
         (N, H, W) long in {−1, 0..G}.
     """
     fg = labels >= 0
-    # interior: all 4-neighbours carry the same label (the border pixel mixes two colours)
-    p = F.pad(labels[:, None].float(), (1, 1, 1, 1), mode="replicate")[:, 0]
-    same = ((p[:, :-2, 1:-1] == labels) & (p[:, 2:, 1:-1] == labels) & (p[:, 1:-1, :-2] == labels)
-            & (p[:, 1:-1, 2:] == labels))
-    out = torch.where(fg & same, labels, torch.full_like(labels, -1))
+    # interior: all 4-neighbours carry the same label (the border pixel mixes two colours; outside the image a
+    # pixel's neighbour is itself). Each equality of vertical / horizontal neighbours serves both pixels.
+    same = fg.clone()
+    eq = labels[:, 1:] == labels[:, :-1]                                             # (N, H-1, W)
+    same[:, 1:] &= eq
+    same[:, :-1] &= eq
+    eq = labels[:, :, 1:] == labels[:, :, :-1]                                       # (N, H, W-1)
+    same[:, :, 1:] &= eq
+    same[:, :, :-1] &= eq
+    out = torch.where(same, labels, torch.full_like(labels, -1))
     # background band: within bg_band_px of the silhouette but outside it (and one pixel off it). The dilation
     # runs on 8×8 blocks (a 2·band+1 max filter at full resolution is far slower), so the band is exact to
     # within one block.
@@ -259,14 +264,16 @@ class ColourModel:
         base = torch.arange(B * C).reshape(B, C, 1) * R
         cl = cells.reshape(B, C, H * W)
         use = (model >= 0) & (cl >= 0)                                              # cells < 0: not quantised
-        idx = [((base + model) * K + cl)[use]]
+        # every pixel is counted, the unused ones in one extra bin that is dropped (cheaper than selecting)
+        unused = B * C * R * K
+        idx = [torch.where(use, (base + model) * K + cl, unused).reshape(-1)]
         if L:
             if links is None:
                 raise ValueError("ColourModel.estimate: links are needed for the local background rows")
             near = nearest_link(links.reshape(B * C, H, W), L, self.cfg.bg_band_px).reshape(B, C, H * W)
             band = use & (model == G) & (near >= 0)
-            idx.append(((base + G + 1 + near) * K + cl)[band])
-        counts = torch.bincount(torch.cat(idx), minlength=B * C * R * K).reshape(B * C, R, K).float()
+            idx.append(torch.where(band, (base + G + 1 + near) * K + cl, unused).reshape(-1))
+        counts = torch.bincount(torch.cat(idx), minlength=unused + 1)[:unused].reshape(B * C, R, K).float()
         n = counts.sum(-1)
         h = _smooth3d(counts.reshape(-1, K), self.cfg.bins, self.cfg.smooth_sigma).reshape(B * C, R, K)
         h = h / h.sum(-1, keepdim=True).clamp_min(1e-12)
