@@ -74,8 +74,14 @@ def summarize(log: list, errors: dict, bins: list) -> list:
         cur, prev = errors[it], errors[it - 1]
         recs = [r for r in log if r["pass"] == it]
         for lo, hi in zip(bins[:-1], bins[1:]):
-            sel = [r["frame"] for r in recs if not r["taken"] and lo < r["gain"] <= hi]
+            kept = [r for r in recs if not r["taken"] and lo < r["gain"] <= hi]
+            sel = [r["frame"] for r in kept]
+            blocking: dict = {}
+            for r in kept:
+                for name in r["blocking"]:
+                    blocking[name] = blocking.get(name, 0) + 1
             rows.append({"iteration": it, "gain_from": lo, "gain_to": hi, "frames": len(sel),
+                         "blocking": dict(sorted(blocking.items(), key=lambda kv: -kv[1])),
                          "earlier_closer": sum(prev[f] < cur[f] for f in sel),
                          "mean_mm_kept": sum(cur[f] for f in sel) / len(sel) if sel else None,
                          "mean_mm_earlier": sum(prev[f] for f in sel) / len(sel) if sel else None,
@@ -106,14 +112,16 @@ def main() -> int:
     errors = {int(it["iteration"]): it["per_frame_mm"] for it in metrics["iterations"]}
     rows = summarize([r for r in log if r["problem"] == 0], errors, bins)
     atomic_write_json(Path(args.json), {"command": sys.argv[1:], "summary": rows, "log": log})
-    print("| iteration | gain (fraction of the energy) | not taken | earlier pose closer | mean mm: kept → earlier |")
-    print("|---|---|---|---|---|")
+    print("| iteration | gain (fraction of the energy) | not taken | earlier pose closer | mean mm: kept → earlier "
+          "| priors costing more at the earlier pose (frames) |")
+    print("|---|---|---|---|---|---|")
     for r in rows:
         if "frames" in r and r["frames"]:
             print(f"| {r['iteration']} | ({r['gain_from']:g}, {r['gain_to']:g}] | {r['frames']} | "
-                  f"{r['earlier_closer']} | {r['mean_mm_kept']:.1f} → {r['mean_mm_earlier']:.1f} |")
+                  f"{r['earlier_closer']} | {r['mean_mm_kept']:.1f} → {r['mean_mm_earlier']:.1f} | "
+                  + ", ".join(f"{k} {v}" for k, v in r["blocking"].items()) + " |")
         elif "taken" in r:
-            print(f"| {r['iteration']} | taken | {r['taken']} of {r['offered']} | | |")
+            print(f"| {r['iteration']} | taken | {r['taken']} of {r['offered']} | | | |")
     return 0
 
 
