@@ -488,6 +488,23 @@ def test_pass_config_ignores_only_what_does_not_change_a_pass(tmp_path):
             check_same_pass_config(path, apply_overrides(track, [on]), priors, 3, threads=1)
     with pytest.raises(ValueError, match="config.priors"):
         check_same_pass_config(path, track, apply_overrides(priors, ["loop.image_margin=0.2"]), 3, threads=1)
+    # a margin per iteration: the passes up to N are reusable where their margins are the run's
+    per_iteration = apply_overrides(priors, ["loop.image_margin=[0.1, 0.02]"])
+    check_same_pass_config(path, track, per_iteration, 1, threads=1)
+    with pytest.raises(ValueError, match="config.priors"):
+        check_same_pass_config(path, track, per_iteration, 2, threads=1)
+
+
+def test_image_margin_per_loop_iteration():
+    from torchtrack.pipeline import _loop_options, image_margin_at
+    priors = load_config(None, "priors.toml")
+    *_, margins, _ = _loop_options(apply_overrides(priors, ["loop.image_margin=[0.1, -1, 0.02]"]))
+    assert [image_margin_at(margins, k) for k in (1, 2, 3, 4)] == [0.1, None, 0.02, 0.02]
+    *_, margins, _ = _loop_options(priors)
+    assert [image_margin_at(margins, k) for k in (1, 5)] == [0.1, 0.1]
+    for bad in ("loop.image_margin=[]", 'loop.image_margin=[0.1, "x"]', "loop.image_margin=[true]"):
+        with pytest.raises(ValueError, match="image_margin"):
+            _loop_options(apply_overrides(priors, [bad]))
 
 
 def _script(name):

@@ -486,7 +486,8 @@ def load_pass(it_dir: Path, rig, gt_markers: Optional[torch.Tensor] = None, stop
 def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iteration: int, threads: int = 1) -> None:
     """Raise an InputError unless the run whose metrics.json is ``path`` tracked its iterations 1..``iteration``
     with this tracker configuration, these priors/loop settings (``[loop] earlier_passes`` may differ where it
-    offers the same passes up to that iteration: min(iteration, N) equal) and as many torch threads (another
+    offers the same passes up to that iteration: min(iteration, N) equal; ``image_margin`` where its margins of
+    iterations 1..``iteration`` are equal) and as many torch threads (another
     count changes the order of floating-point sums, which a re-track amplifies). ``[confidence]`` and
     ``[export]`` of configs/track.toml (reporting and the exported files only) and ``[allocation]`` /
     ``[confidence]`` of configs/priors.toml may differ: the latter act only through the priors, which
@@ -510,15 +511,20 @@ def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iterati
     def tracked(c):             # configs/track.toml without [confidence] and [export] (not the passes)
         return {k: v for k, v in c.items() if k not in ("confidence", "export")}
 
-    def rest(c):                # configs/priors.toml without [allocation], [confidence] and earlier_passes
+    def rest(c):                # configs/priors.toml without [allocation], [confidence], earlier_passes, image_margin
         c = copy.deepcopy({k: v for k, v in c.items() if k not in ("allocation", "confidence")})
         c.get("loop", {}).pop("earlier_passes", None)
+        c.get("loop", {}).pop("image_margin", None)
         return c
+
+    def margins(c):             # the image margins of iterations 1..iteration
+        m = _image_margins(c.get("loop", {}))
+        return [image_margin_at(m, k) for k in range(1, iteration + 1)]
 
     if tracked(cfg.get("track", {})) != tracked(track_cfg):
         raise InputError(str(path), "config.track", "differs from this run's: its passes cannot be reused")
     theirs = cfg.get("priors", {})
-    if rest(theirs) != rest(prior_cfg) or passes(theirs) != passes(prior_cfg):
+    if rest(theirs) != rest(prior_cfg) or passes(theirs) != passes(prior_cfg) or margins(theirs) != margins(prior_cfg):
         raise InputError(str(path), "config.priors", f"differs from this run's for iteration {iteration}: that "
                                                      "pass cannot be reused")
 
@@ -622,7 +628,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
            "timing": {"threads": threads, "iterations": []},
            "config": {"track": track_cfg, "retrieval": retrieval_cfg, "priors": prior_cfg},
            "surface": surface.to_dict()}
-    keep_earlier, earlier_at_priors, earlier_margin, earlier_passes = _loop_options(prior_cfg)
+    keep_earlier, earlier_at_priors, margins, earlier_passes = _loop_options(prior_cfg)
     pose_model = pose_model_modality(prior_cfg, rig)
     if initial_upto:
         check_same_pass_config(Path(initial) / "metrics.json", track_cfg, prior_cfg, initial_upto, threads)
@@ -643,6 +649,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
             earlier = None
             if k > 0 and keep_earlier:            # (K, T, P): the last earlier_passes passes, newest first
                 earlier = torch.stack(history[::-1][:earlier_passes])
+            earlier_margin = image_margin_at(margins, k) if k > 0 else None
             sig = specs_signature(specs, earlier, earlier_at_priors, earlier_margin)
             if 0 < k <= initial_upto:
                 src = Path(initial) / f"iter{k}"
@@ -754,22 +761,38 @@ def _warn_lost(k: int, conf: dict, first: int, stop: int) -> None:
           f"({100 * conf['lost_share']:.0f} %, confidence < {conf['threshold']}): frames {spans}{more}")
 
 
-def _loop_options(prior_cfg: dict) -> tuple[bool, bool, Optional[float], int]:
-    """(keep_better_earlier, earlier_at_prior_frames, image_margin or None, earlier_passes) of
-    configs/priors.toml's ``[loop]`` (a missing key is off, a negative margin too, earlier_passes defaults to 1;
-    an unknown key is an error)."""
+def _loop_options(prior_cfg: dict) -> tuple[bool, bool, tuple, int]:
+    """(keep_better_earlier, earlier_at_prior_frames, image margins, earlier_passes) of configs/priors.toml's
+    ``[loop]`` (a missing key is off, a negative margin too, earlier_passes defaults to 1; an unknown key is an
+    error). The margins are one per loop iteration 1, 2, … (``image_margin_at``): a number for all of them, or a
+    list whose last entry repeats; None where off."""
     from torchtrack.core import InputError, known_keys
 
     keys = ("keep_better_earlier", "earlier_at_prior_frames", "image_margin", "earlier_passes")
     loop = known_keys(prior_cfg.get("loop", {}), keys, "configs/priors.toml", "loop")
-    m = loop.get("image_margin", -1.0)
-    if isinstance(m, bool) or not isinstance(m, (int, float)) or m != m:
-        raise InputError("configs/priors.toml", "loop.image_margin", f"expected a number, got {m!r}")
-    margin = float(m) if m >= 0 else None
+    margins = _image_margins(loop)
     n = loop.get("earlier_passes", 1)
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise InputError("configs/priors.toml", "loop.earlier_passes", f"expected an integer >= 1, got {n!r}")
-    return bool(loop.get(keys[0], False)), bool(loop.get(keys[1], False)), margin, n
+    return bool(loop.get(keys[0], False)), bool(loop.get(keys[1], False)), margins, n
+
+
+def _image_margins(loop: dict) -> tuple:
+    """``[loop] image_margin`` as a tuple of margins (float, or None where negative: off), one per loop iteration
+    from 1 on, the last repeating."""
+    from torchtrack.core import InputError
+
+    m = loop.get("image_margin", -1.0)
+    ms = m if isinstance(m, list) else [m]
+    if not ms or any(isinstance(x, bool) or not isinstance(x, (int, float)) or x != x for x in ms):
+        raise InputError("configs/priors.toml", "loop.image_margin",
+                         f"expected a number or a non-empty list of numbers (one per loop iteration), got {m!r}")
+    return tuple(float(x) if x >= 0 else None for x in ms)
+
+
+def image_margin_at(margins: tuple, k: int) -> Optional[float]:
+    """The image margin of loop iteration ``k`` ≥ 1 (``_image_margins``: the last entry repeats)."""
+    return margins[min(k, len(margins)) - 1]
 
 
 class _FirstFrames:

@@ -29,6 +29,9 @@ def load_config(path: str | Path | None, default_name: str) -> dict:
 # Keys whose value is a string or a number, whatever their default (``recording.floor_height = "auto"`` or
 # metres): ``--set`` gives a number where the value reads as one, else the string.
 STRING_OR_NUMBER = frozenset({"recording.floor_height", "surface.offset"})
+# Keys whose value is a number or a list of numbers, whatever their default (``loop.image_margin``: one margin,
+# or one per loop iteration): ``--set`` gives a number where the value reads as one, else a list of numbers.
+NUMBER_OR_LIST = frozenset({"loop.image_margin"})
 
 _TRUE, _FALSE = {"true", "yes", "on", "1"}, {"false", "no", "off", "0"}
 _INT = re.compile(r"[+-]?[0-9]+")
@@ -147,12 +150,13 @@ def _from_text(text: str, default):
 
 
 def _value_for(key: str, default, convert):
-    """``convert(default)``, or for the keys of ``STRING_OR_NUMBER`` a number where it reads as one."""
-    if key in STRING_OR_NUMBER:
+    """``convert(default)``, or for the keys of ``STRING_OR_NUMBER`` (``NUMBER_OR_LIST``) a number where it reads
+    as one, else a string (a list of numbers)."""
+    if key in STRING_OR_NUMBER or key in NUMBER_OR_LIST:
         try:
             return convert(0.0)
         except _Mismatch:
-            return convert("")
+            return convert("" if key in STRING_OR_NUMBER else [0.0])
     return convert(default)
 
 
