@@ -26,11 +26,8 @@ from torchtrack.report.table import load_metrics
 def logged_track(argv: list, first_pass: int) -> list:
     """``torchtrack track`` with ``argv``; returns one record per ``keep_better`` call: pass (loop iteration,
     counted from ``first_pass``), frame, gain, taken, blocking (names of the priors that cost more)."""
-    import torch
-
     import torchtrack.tracking.tracker as tracker_module
     from torchtrack.cli import main as cli
-    from torchtrack.tracking.solver import evaluate_modalities, robust_cost
 
     log: list = []
     keep_better = tracker_module.Tracker.keep_better
@@ -38,23 +35,16 @@ def logged_track(argv: list, first_pass: int) -> list:
     def logged(self, pose, candidates, margin=None, dominance=True):
         cand = self.clamp(candidates.to(pose.dtype))
         s_c, s_p = self.region.image_score(cand), self.region.image_score(pose)
-        others = [m for m in self.modalities if m is not self.region]
-        blocking = [[] for _ in range(pose.shape[0])]
-        if others:
-            _, at_pose = robust_cost(evaluate_modalities(others, pose.double(), with_jacobian=False), others)
-            _, at_cand = robust_cost(evaluate_modalities(others, cand.double(), with_jacobian=False), others)
-            for name, c in at_cand.items():
-                for b in torch.nonzero(c > at_pose[name] * (1 + 1e-9) + 1e-12).flatten().tolist():
-                    blocking[b].append(name)
+        costlier = self.costlier_modalities(pose, cand)
         out, taken = keep_better(self, pose, candidates, margin, dominance)
-        if log and self.frame < log[-1]["frame"]:
-            first = log[-1]["pass"] + 1
-        else:
-            first = log[-1]["pass"] if log else first_pass
+        if not log:
+            pass_no = first_pass
+        else:                                 # a pass starts again at its first frame
+            pass_no = log[-1]["pass"] + int(self.frame < log[-1]["frame"])
         for b in range(pose.shape[0]):
-            log.append({"pass": first, "frame": int(self.frame), "problem": b,
+            log.append({"pass": pass_no, "frame": int(self.frame), "problem": b,
                         "gain": float((s_c[b] - s_p[b]) / s_c[b].abs()), "taken": bool(taken[b]),
-                        "blocking": blocking[b]})
+                        "blocking": [name for name, c in costlier.items() if bool(c[b])]})
         return out, taken
 
     tracker_module.Tracker.keep_better = logged

@@ -592,7 +592,12 @@ def test_keep_better_takes_the_candidate_only_where_it_explains_the_images_bette
 
     link_idx, local = rig.marker_binding()
     target = rig.markers(off[None].double())
+    assert tracker.costlier_modalities(off[None], pose[None]) == {}                 # the region modality only
     tracker.modalities.append(PointTargetModality(rig, link_idx, local, target, sigma=0.05))
+    costlier = tracker.costlier_modalities(off[None], pose[None])
+    assert len(costlier) == 1 and [c.tolist() for c in costlier.values()] == [[True]]
+    assert [c.tolist() for c in tracker.costlier_modalities(pose[None], off[None]).values()] == [[False]]
+    assert [c.tolist() for c in tracker.costlier_modalities(off[None], off[None]).values()] == [[False]]
     kept, taken = tracker.keep_better(off[None], pose[None])
     assert taken.tolist() == [False]
     torch.testing.assert_close(kept[0], off)

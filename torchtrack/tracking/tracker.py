@@ -430,18 +430,26 @@ class Tracker:
         cand = self.clamp(candidates.to(pose.dtype))
         s_c, s_p = self.region.image_score(cand), self.region.image_score(pose)
         better = s_c > s_p
-        others = [m for m in self.modalities if m is not self.region]
-        if others and bool(better.any()):
+        if any(m is not self.region for m in self.modalities) and bool(better.any()):
             ok = torch.full_like(better, bool(dominance))
             if dominance:
-                _, at_pose = robust_cost(evaluate_modalities(others, pose.double(), with_jacobian=False), others)
-                _, at_cand = robust_cost(evaluate_modalities(others, cand.double(), with_jacobian=False), others)
-                for name, c in at_cand.items():
-                    ok &= c <= at_pose[name] * (1 + 1e-9) + 1e-12
+                for costlier in self.costlier_modalities(pose, cand).values():
+                    ok &= ~costlier
             if margin is not None:
                 ok |= (s_c - s_p) > float(margin) * s_c.abs()
             better &= ok
         return torch.where(better[:, None], cand, pose), better
+
+    def costlier_modalities(self, pose: torch.Tensor, other: torch.Tensor) -> dict:
+        """Per modality other than the region one (the active priors, a temporal term): (B,) bool, True where its
+        robust cost at ``other`` (B, P) exceeds that at ``pose`` (B, P) beyond rounding (``keep_better``'s
+        dominance test)."""
+        others = [m for m in self.modalities if m is not self.region]
+        if not others:
+            return {}
+        _, at_pose = robust_cost(evaluate_modalities(others, pose.double(), with_jacobian=False), others)
+        _, at_other = robust_cost(evaluate_modalities(others, other.double(), with_jacobian=False), others)
+        return {name: ~(c <= at_pose[name] * (1 + 1e-9) + 1e-12) for name, c in at_other.items()}
 
     def step(self, images: torch.Tensor, candidates: Optional[torch.Tensor] = None,
              margin: Optional[float] = None, dominance: bool = True, next_images: Optional[torch.Tensor] = None
