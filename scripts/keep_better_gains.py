@@ -25,7 +25,8 @@ from torchtrack.report.table import load_metrics
 
 def logged_track(argv: list, first_pass: int) -> list:
     """``torchtrack track`` with ``argv``; returns one record per ``keep_better`` call: pass (loop iteration,
-    counted from ``first_pass``), frame, gain, taken, blocking (names of the priors that cost more)."""
+    counted from ``first_pass``), frame, gain, taken, blocking (names of the priors that cost more), costs (per
+    modality other than the region one, its weighted cost at the re-tracked and at the earlier pose)."""
     import torchtrack.tracking.tracker as tracker_module
     from torchtrack.cli import main as cli
 
@@ -36,6 +37,7 @@ def logged_track(argv: list, first_pass: int) -> list:
         cand = self.clamp(candidates.to(pose.dtype))
         s_c, s_p = self.region.image_score(cand), self.region.image_score(pose)
         costlier = self.costlier_modalities(pose, cand)
+        at_pose, at_cand = self.other_modality_costs(pose), self.other_modality_costs(cand)
         out, taken = keep_better(self, pose, candidates, margin, dominance)
         if not log:
             pass_no = first_pass
@@ -44,7 +46,8 @@ def logged_track(argv: list, first_pass: int) -> list:
         for b in range(pose.shape[0]):
             log.append({"pass": pass_no, "frame": int(self.frame), "problem": b,
                         "gain": float((s_c[b] - s_p[b]) / s_c[b].abs()), "taken": bool(taken[b]),
-                        "blocking": [name for name, c in costlier.items() if bool(c[b])]})
+                        "blocking": [name for name, c in costlier.items() if bool(c[b])],
+                        "costs": {name: [float(at_pose[name][b]), float(at_cand[name][b])] for name in at_pose}})
         return out, taken
 
     tracker_module.Tracker.keep_better = logged

@@ -493,6 +493,12 @@ def test_pass_config_ignores_only_what_does_not_change_a_pass(tmp_path):
     check_same_pass_config(path, track, per_iteration, 1, threads=1)
     with pytest.raises(ValueError, match="config.priors"):
         check_same_pass_config(path, track, per_iteration, 2, threads=1)
+    # the prior slack likewise: the default's 0 written out or as a list starting with it reuses iteration 1
+    check_same_pass_config(path, track, apply_overrides(priors, ["loop.prior_slack=0"]), 3, threads=1)
+    slack = apply_overrides(priors, ["loop.prior_slack=[0, 5]"])
+    check_same_pass_config(path, track, slack, 1, threads=1)
+    with pytest.raises(ValueError, match="config.priors"):
+        check_same_pass_config(path, track, slack, 2, threads=1)
 
 
 def test_image_margin_per_loop_iteration():
@@ -504,6 +510,19 @@ def test_image_margin_per_loop_iteration():
     assert [image_margin_at(margins, k) for k in (1, 5)] == [0.1, 0.1]
     for bad in ("loop.image_margin=[]", 'loop.image_margin=[0.1, "x"]', "loop.image_margin=[true]"):
         with pytest.raises(ValueError, match="image_margin"):
+            _loop_options(apply_overrides(priors, [bad]))
+
+
+def test_prior_slack_per_loop_iteration():
+    from torchtrack.pipeline import _loop_options, _prior_slacks, image_margin_at
+    priors = load_config(None, "priors.toml")
+    assert _prior_slacks(priors["loop"]) == (0.0,)
+    assert _prior_slacks({}) == (0.0,)                      # runs from before the key: every increase blocks
+    slacks = _prior_slacks(apply_overrides(priors, ["loop.prior_slack=[0, 5]"])["loop"])
+    assert [image_margin_at(slacks, k) for k in (1, 2, 3)] == [0.0, 5.0, 5.0]
+    for bad in ("loop.prior_slack=-1", "loop.prior_slack=[]", 'loop.prior_slack=[1, "x"]', "loop.prior_slack=[true]",
+                "loop.prior_slack=nan"):
+        with pytest.raises(ValueError, match="prior_slack"):
             _loop_options(apply_overrides(priors, [bad]))
 
 

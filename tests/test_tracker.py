@@ -598,6 +598,22 @@ def test_keep_better_takes_the_candidate_only_where_it_explains_the_images_bette
     assert len(costlier) == 1 and [c.tolist() for c in costlier.values()] == [[True]]
     assert [c.tolist() for c in tracker.costlier_modalities(pose[None], off[None]).values()] == [[False]]
     assert [c.tolist() for c in tracker.costlier_modalities(off[None], off[None]).values()] == [[False]]
+    # the costs behind the test: the point prior's weighted robust cost, 0 at its own target
+    prior = tracker.modalities[-1]
+    costs = {name: float(c[0]) for name, c in tracker.other_modality_costs(pose[None]).items()}
+    r = prior.residuals(pose[None].double(), with_jacobian=False)
+    assert list(costs) == [prior.name]
+    assert costs[prior.name] == pytest.approx(float(prior.weight) * 0.5 * float((r.r ** 2).sum()))
+    assert float(tracker.other_modality_costs(off[None])[prior.name][0]) == pytest.approx(0.0, abs=1e-12)
+    # a slack (in the prior's own units, cost / weight) lets an increase below it pass, not one above it
+    excess = costs[prior.name] / float(prior.weight)
+    assert [c.tolist() for c in tracker.costlier_modalities(off[None], pose[None], 1.01 * excess).values()] == [[False]]
+    assert [c.tolist() for c in tracker.costlier_modalities(off[None], pose[None], 0.99 * excess).values()] == [[True]]
+    prior.weight = 4.0                                    # the allowance scales with the weight
+    assert [c.tolist() for c in tracker.costlier_modalities(off[None], pose[None], 1.01 * excess).values()] == [[False]]
+    assert tracker.keep_better(off[None], pose[None], slack=1.01 * excess)[1].tolist() == [True]
+    assert tracker.keep_better(off[None], pose[None], slack=0.99 * excess)[1].tolist() == [False]
+    prior.weight = 1.0
     kept, taken = tracker.keep_better(off[None], pose[None])
     assert taken.tolist() == [False]
     torch.testing.assert_close(kept[0], off)

@@ -158,7 +158,7 @@ def with_next(items):
 def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[dict] = None,
                gt_markers: Optional[torch.Tensor] = None, board=None, progress: bool = True,
                desc: str = "track", earlier: Optional[torch.Tensor] = None,
-               earlier_at_priors: bool = False, earlier_margin: Optional[float] = None,
+               earlier_at_priors: bool = False, earlier_margin: Optional[float] = None, earlier_slack: float = 0.0,
                keypoints=None, pose_model=None) -> PassResult:
     """Track every frame of ``dataset`` from its given first-frame pose, with the priors in ``specs`` (a list of
     ``PriorSpec``; none for the initial step) added per frame as modalities.
@@ -178,6 +178,8 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
         earlier_margin: at frames where priors act, also keep the earlier pose where it explains the images
             better by more than this fraction of its image energy, whatever the priors say (``[loop]
             image_margin``; None = not).
+        earlier_slack: ``Tracker.keep_better``'s slack: an active prior blocks the earlier pose only where it costs
+            more there by more than this, in its own units (``[loop] prior_slack``; 0 = any increase blocks).
         keypoints: optional ``keypoints(t, rig) -> list of modalities``: the 2D keypoints of frame t as a
             modality where a recording has them (``keypoint_modalities``; off by default).
         pose_model: optional (``make(image) -> PoseModelModality``, gate, gate_frames) (``pose_model_modality``):
@@ -225,7 +227,8 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                 if earlier is not None and (earlier_at_priors or earlier_margin is not None or not mods):
                     cand = earlier[t][None] if earlier.dim() == 2 else earlier[:, t, None]
                 pose, info = tracker.step(images, candidates=cand, margin=earlier_margin,
-                                          dominance=earlier_at_priors or not mods, next_images=next_images)
+                                          dominance=earlier_at_priors or not mods, next_images=next_images,
+                                          slack=earlier_slack)
                 if earlier is not None:
                     result.taken.append(info.timing.get("candidate_taken", 0.0))
                 result.ms.append(info.ms)
@@ -287,7 +290,7 @@ def keypoint_modalities(dataset, rc: dict):
 
 
 def specs_signature(specs, earlier: Optional[torch.Tensor] = None, earlier_at_priors: bool = False,
-                    earlier_margin: Optional[float] = None) -> str:
+                    earlier_margin: Optional[float] = None, earlier_slack: float = 0.0) -> str:
     """An exact fingerprint of what a pass depends on besides the data: the list of ``PriorSpec`` (every field,
     arrays by their bytes) and, with ``[loop] keep_better_earlier``, the earlier poses it may keep and where.
     Two iterations with the same signature track with the same modalities and candidates at every frame, and
@@ -303,6 +306,8 @@ def specs_signature(specs, earlier: Optional[torch.Tensor] = None, earlier_at_pr
             h.update(b"-" if arr is None else np.ascontiguousarray(arr, dtype=np.float64).tobytes())
     if earlier is not None:
         h.update(f"earlier:{bool(earlier_at_priors)}:{earlier_margin!r}".encode())
+        if earlier_slack:
+            h.update(f"slack:{float(earlier_slack)!r}".encode())
         h.update(np.ascontiguousarray(earlier.detach().double().numpy()).tobytes())
     return h.hexdigest()
 
@@ -486,8 +491,8 @@ def load_pass(it_dir: Path, rig, gt_markers: Optional[torch.Tensor] = None, stop
 def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iteration: int, threads: int = 1) -> None:
     """Raise an InputError unless the run whose metrics.json is ``path`` tracked its iterations 1..``iteration``
     with this tracker configuration, these priors/loop settings (``[loop] earlier_passes`` may differ where it
-    offers the same passes up to that iteration: min(iteration, N) equal; ``image_margin`` where its margins of
-    iterations 1..``iteration`` are equal) and as many torch threads (another
+    offers the same passes up to that iteration: min(iteration, N) equal; ``image_margin`` and ``prior_slack``
+    where their values of iterations 1..``iteration`` are equal) and as many torch threads (another
     count changes the order of floating-point sums, which a re-track amplifies). ``[confidence]`` and
     ``[export]`` of configs/track.toml (reporting and the exported files only) and ``[allocation]`` /
     ``[confidence]`` of configs/priors.toml may differ: the latter act only through the priors, which
@@ -511,15 +516,15 @@ def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iterati
     def tracked(c):             # configs/track.toml without [confidence] and [export] (not the passes)
         return {k: v for k, v in c.items() if k not in ("confidence", "export")}
 
-    def rest(c):                # configs/priors.toml without [allocation], [confidence], earlier_passes, image_margin
+    def rest(c):                # configs/priors.toml without [allocation], [confidence] and the per-iteration keys
         c = copy.deepcopy({k: v for k, v in c.items() if k not in ("allocation", "confidence")})
-        c.get("loop", {}).pop("earlier_passes", None)
-        c.get("loop", {}).pop("image_margin", None)
+        for key in ("earlier_passes", "image_margin", "prior_slack"):
+            c.get("loop", {}).pop(key, None)
         return c
 
-    def margins(c):             # the image margins of iterations 1..iteration
-        m = _image_margins(c.get("loop", {}))
-        return [image_margin_at(m, k) for k in range(1, iteration + 1)]
+    def margins(c):             # the image margins and prior slacks of iterations 1..iteration
+        m, s = _image_margins(c.get("loop", {})), _prior_slacks(c.get("loop", {}))
+        return [(image_margin_at(m, k), image_margin_at(s, k)) for k in range(1, iteration + 1)]
 
     if tracked(cfg.get("track", {})) != tracked(track_cfg):
         raise InputError(str(path), "config.track", "differs from this run's: its passes cannot be reused")
@@ -629,6 +634,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
            "config": {"track": track_cfg, "retrieval": retrieval_cfg, "priors": prior_cfg},
            "surface": surface.to_dict()}
     keep_earlier, earlier_at_priors, margins, earlier_passes = _loop_options(prior_cfg)
+    slacks = _prior_slacks(prior_cfg.get("loop", {}))
     pose_model = pose_model_modality(prior_cfg, rig)
     if initial_upto:
         check_same_pass_config(Path(initial) / "metrics.json", track_cfg, prior_cfg, initial_upto, threads)
@@ -650,7 +656,8 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
             if k > 0 and keep_earlier:            # (K, T, P): the last earlier_passes passes, newest first
                 earlier = torch.stack(history[::-1][:earlier_passes])
             earlier_margin = image_margin_at(margins, k) if k > 0 else None
-            sig = specs_signature(specs, earlier, earlier_at_priors, earlier_margin)
+            earlier_slack = image_margin_at(slacks, k) if k > 0 else 0.0
+            sig = specs_signature(specs, earlier, earlier_at_priors, earlier_margin, earlier_slack)
             if 0 < k <= initial_upto:
                 src = Path(initial) / f"iter{k}"
                 try:
@@ -675,7 +682,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                     res = track_pass(view, rig, configs, specs=specs, prior_cfg=prior_cfg, gt_markers=gt_markers,
                                      board=board, progress=progress, desc=f"iter {k}", earlier=earlier,
                                      earlier_at_priors=earlier_at_priors, earlier_margin=earlier_margin,
-                                     keypoints=keypoints, pose_model=pose_model)
+                                     earlier_slack=earlier_slack, keypoints=keypoints, pose_model=pose_model)
                 finally:
                     board.close()
             passes.setdefault(sig, (k, res))
@@ -768,8 +775,9 @@ def _loop_options(prior_cfg: dict) -> tuple[bool, bool, tuple, int]:
     list whose last entry repeats; None where off."""
     from torchtrack.core import InputError, known_keys
 
-    keys = ("keep_better_earlier", "earlier_at_prior_frames", "image_margin", "earlier_passes")
+    keys = ("keep_better_earlier", "earlier_at_prior_frames", "image_margin", "earlier_passes", "prior_slack")
     loop = known_keys(prior_cfg.get("loop", {}), keys, "configs/priors.toml", "loop")
+    _prior_slacks(loop)
     margins = _image_margins(loop)
     n = loop.get("earlier_passes", 1)
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
@@ -790,8 +798,22 @@ def _image_margins(loop: dict) -> tuple:
     return tuple(float(x) if x >= 0 else None for x in ms)
 
 
+def _prior_slacks(loop: dict) -> tuple:
+    """``[loop] prior_slack`` as a tuple of slacks ≥ 0, one per loop iteration from 1 on, the last repeating
+    (default 0: every increase of a prior's cost blocks the earlier pose)."""
+    from torchtrack.core import InputError
+
+    s = loop.get("prior_slack", 0.0)
+    ss = s if isinstance(s, list) else [s]
+    if not ss or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not x >= 0 for x in ss):
+        raise InputError("configs/priors.toml", "loop.prior_slack",
+                         f"expected a number >= 0 or a non-empty list of them (one per loop iteration), got {s!r}")
+    return tuple(float(x) for x in ss)
+
+
 def image_margin_at(margins: tuple, k: int) -> Optional[float]:
-    """The image margin of loop iteration ``k`` ≥ 1 (``_image_margins``: the last entry repeats)."""
+    """The entry of loop iteration ``k`` ≥ 1 of a per-iteration tuple (``_image_margins``, ``_prior_slacks``: the
+    last entry repeats)."""
     return margins[min(k, len(margins)) - 1]
 
 

@@ -31,7 +31,7 @@ def load_config(path: str | Path | None, default_name: str) -> dict:
 STRING_OR_NUMBER = frozenset({"recording.floor_height", "surface.offset"})
 # Keys whose value is a number or a list of numbers, whatever their default (``loop.image_margin``: one margin,
 # or one per loop iteration): ``--set`` gives a number where the value reads as one, else a list of numbers.
-NUMBER_OR_LIST = frozenset({"loop.image_margin"})
+NUMBER_OR_LIST = frozenset({"loop.image_margin", "loop.prior_slack"})
 
 _TRUE, _FALSE = {"true", "yes", "on", "1"}, {"false", "no", "off", "0"}
 _INT = re.compile(r"[+-]?[0-9]+")

@@ -105,7 +105,7 @@ def evaluate_modalities(modalities: Sequence[Modality], pose: torch.Tensor, with
     return [m.residuals(pose, with_jacobian=with_jacobian).validate(B, P) for m in modalities]
 
 
-def _modality_weight(mod: Modality, batch: int, like: torch.Tensor) -> torch.Tensor:
+def modality_weight(mod: Modality, batch: int, like: torch.Tensor) -> torch.Tensor:
     """The modality's weight as a (B,) tensor."""
     w = torch.as_tensor(mod.weight, dtype=like.dtype, device=like.device)
     return w.expand(batch) if w.dim() == 0 else w.reshape(batch)
@@ -124,7 +124,7 @@ def robust_cost(blocks: Sequence[Residuals], modalities: Sequence[Modality]) -> 
     total, parts = None, {}
     for blk, mod in zip(blocks, modalities):
         _, s = _unit_norms(blk)
-        c = robust.rho(mod.loss, s.double(), mod.loss_scale).sum(-1) * _modality_weight(mod, s.shape[0], s).double()
+        c = robust.rho(mod.loss, s.double(), mod.loss_scale).sum(-1) * modality_weight(mod, s.shape[0], s).double()
         parts[mod.name] = parts.get(mod.name, 0) + c
         total = c if total is None else total + c
     return total, parts
@@ -147,7 +147,7 @@ def normal_equations(blocks: Sequence[Residuals], modalities: Sequence[Modality]
         if blk.group > 1:
             omega = omega.repeat_interleave(blk.group, dim=1)
         c = omega if blk.w is None else omega * blk.w.clamp_min(0)
-        sq = (c * _modality_weight(mod, c.shape[0], c)[:, None]).clamp_min(0).sqrt()   # (B, M)
+        sq = (c * modality_weight(mod, c.shape[0], c)[:, None]).clamp_min(0).sqrt()   # (B, M)
         for a in range(0, blk.r.shape[1], _ROW_CHUNK):
             sJ = blk.J[:, a:a + _ROW_CHUNK] * sq[:, a:a + _ROW_CHUNK, None]            # (B, m, P)
             sJt = sJ.transpose(1, 2)                                                   # (B, P, m)

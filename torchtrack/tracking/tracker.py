@@ -39,7 +39,7 @@ from torchtrack.tracking.modalities.region import RegionConfig, RegionModality
 from torchtrack.tracking.modalities.temporal import temporal_modality
 from torchtrack.tracking.modality import Modality
 from torchtrack.tracking.parallel import HypothesisProcess, copy_modalities, frame_state, load_modalities, load_state
-from torchtrack.tracking.solver import evaluate_modalities, levenberg_marquardt, robust_cost
+from torchtrack.tracking.solver import evaluate_modalities, levenberg_marquardt, modality_weight, robust_cost
 
 
 LEG_HYPOTHESES = ("uncrossed", "mirror_left", "mirror_right", "model_left", "model_right")
@@ -415,7 +415,7 @@ class Tracker:
         return self.clamp(x1 + self.cfg.velocity * (x1 - self.history[-2]))
 
     def keep_better(self, pose: torch.Tensor, candidates: torch.Tensor, margin: Optional[float] = None,
-                    dominance: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+                    dominance: bool = True, slack: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
         """Per problem, the candidate (B, P) instead of the tracked ``pose`` (B, P) where it explains the current
         images better (``RegionModality.image_score``) *and* no other modality of the tracker (the priors
         active at this frame, a temporal term) costs more at it: the candidate is at least as good on
@@ -424,43 +424,57 @@ class Tracker:
         ``margin`` (optional, ≥ 0): the candidate is also taken where it explains the images better by more
         than this fraction of its image energy, s_c − s_p > margin·|s_c|, whatever the other modalities say: a
         prior may decide where the images are ambiguous, not overrule them by that much (``[loop]
-        image_margin``). ``dominance`` False: only that rule (where other modalities are present). Candidates are
-        scored as they are, not refined. Returns the pose (B, P) and (B,) bool, True where the candidate was
-        taken."""
+        image_margin``). ``dominance`` False: only that rule (where other modalities are present). ``slack`` ≥ 0:
+        in the dominance test a modality counts as costing more only where it does by more than ``slack`` times
+        its weight, i.e. by more than ``slack`` in its own units (½ (r/σ)² summed over rows for a squared loss;
+        ``[loop] prior_slack``). Candidates are scored as they are, not refined. Returns the pose (B, P) and (B,)
+        bool, True where the candidate was taken."""
         cand = self.clamp(candidates.to(pose.dtype))
         s_c, s_p = self.region.image_score(cand), self.region.image_score(pose)
         better = s_c > s_p
         if any(m is not self.region for m in self.modalities) and bool(better.any()):
             ok = torch.full_like(better, bool(dominance))
             if dominance:
-                for costlier in self.costlier_modalities(pose, cand).values():
+                for costlier in self.costlier_modalities(pose, cand, slack).values():
                     ok &= ~costlier
             if margin is not None:
                 ok |= (s_c - s_p) > float(margin) * s_c.abs()
             better &= ok
         return torch.where(better[:, None], cand, pose), better
 
-    def costlier_modalities(self, pose: torch.Tensor, other: torch.Tensor) -> dict:
-        """Per modality other than the region one (the active priors, a temporal term): (B,) bool, True where its
-        robust cost at ``other`` (B, P) exceeds that at ``pose`` (B, P) beyond rounding (``keep_better``'s
-        dominance test)."""
+    def other_modality_costs(self, pose: torch.Tensor) -> dict:
+        """Per modality name other than the region one (the active priors, a temporal term): its weighted robust
+        cost (B,) float64 at ``pose`` (B, P), the solver's units (``solver.robust_cost``); {} where there are
+        none."""
         others = [m for m in self.modalities if m is not self.region]
         if not others:
             return {}
-        _, at_pose = robust_cost(evaluate_modalities(others, pose.double(), with_jacobian=False), others)
-        _, at_other = robust_cost(evaluate_modalities(others, other.double(), with_jacobian=False), others)
-        return {name: ~(c <= at_pose[name] * (1 + 1e-9) + 1e-12) for name, c in at_other.items()}
+        return robust_cost(evaluate_modalities(others, pose.double(), with_jacobian=False), others)[1]
+
+    def costlier_modalities(self, pose: torch.Tensor, other: torch.Tensor, slack: float = 0.0) -> dict:
+        """Per modality name other than the region one: (B,) bool, True where its robust cost at ``other`` (B, P)
+        exceeds that at ``pose`` (B, P) beyond rounding, and by more than ``slack`` times its weight (the weights
+        of the modalities of that name summed; ``keep_better``'s dominance test)."""
+        at_pose = self.other_modality_costs(pose)
+        at_other = self.other_modality_costs(other) if at_pose else {}
+        allow = {name: 0.0 for name in at_pose}
+        if slack:
+            B = pose.shape[0]
+            for m in self.modalities:
+                if m is not self.region:
+                    allow[m.name] = allow[m.name] + float(slack) * modality_weight(m, B, at_pose[m.name])
+        return {name: ~(c <= at_pose[name] * (1 + 1e-9) + 1e-12 + allow[name]) for name, c in at_other.items()}
 
     def step(self, images: torch.Tensor, candidates: Optional[torch.Tensor] = None,
-             margin: Optional[float] = None, dominance: bool = True, next_images: Optional[torch.Tensor] = None
-             ) -> tuple[torch.Tensor, FrameInfo]:
+             margin: Optional[float] = None, dominance: bool = True, next_images: Optional[torch.Tensor] = None,
+             slack: float = 0.0) -> tuple[torch.Tensor, FrameInfo]:
         """Track the next frame from its images (B, C, H, W, 3) uint8; returns the pose (B, P) and a FrameInfo.
 
         ``candidates`` (B, P) or (K, B, P), optional: poses of this frame from elsewhere (the loop passes the
         earlier iterations' poses, ``pipeline.track_pass``); each replaces the tracked pose where it is better on
         the images and no worse on every other modality (``dominance``), or better on the images by more than
-        ``margin`` (``keep_better``; FrameInfo.timing["candidate_taken"]). K candidates are offered in turn, each
-        against the pose the ones before it left.
+        ``margin`` (``keep_better``, with its ``slack``; FrameInfo.timing["candidate_taken"]). K candidates are
+        offered in turn, each against the pose the ones before it left.
 
         ``next_images`` (B, C, H, W, 3), optional: the frame that the next ``step`` will be given. Its colour cells
         are then quantised in a second thread while this frame's agreement and colour update run, and the next
@@ -490,7 +504,7 @@ class Tracker:
             stack = candidates if candidates.dim() == 3 else candidates[None]
             taken = torch.zeros(pose.shape[0], dtype=torch.bool)
             for cand in stack:
-                pose, took = self.keep_better(pose, cand, margin, dominance)
+                pose, took = self.keep_better(pose, cand, margin, dominance, slack)
                 taken |= took
             info.timing["candidate_ms"] = 1000 * (time.perf_counter() - tc)
             info.timing["candidate_taken"] = float(taken.float().mean())
