@@ -613,6 +613,9 @@ def test_keep_better_takes_the_candidate_only_where_it_explains_the_images_bette
     assert [c.tolist() for c in tracker.costlier_modalities(off[None], pose[None], 1.01 * excess).values()] == [[False]]
     assert tracker.keep_better(off[None], pose[None], slack=1.01 * excess)[1].tolist() == [True]
     assert tracker.keep_better(off[None], pose[None], slack=0.99 * excess)[1].tolist() == [False]
+    # per modality name: only the named ones get it
+    assert tracker.keep_better(off[None], pose[None], slack={prior.name: 1.01 * excess})[1].tolist() == [True]
+    assert tracker.keep_better(off[None], pose[None], slack={"another": 1e9})[1].tolist() == [False]
     prior.weight = 1.0
     kept, taken = tracker.keep_better(off[None], pose[None])
     assert taken.tolist() == [False]

@@ -178,8 +178,9 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
         earlier_margin: at frames where priors act, also keep the earlier pose where it explains the images
             better by more than this fraction of its image energy, whatever the priors say (``[loop]
             image_margin``; None = not).
-        earlier_slack: ``Tracker.keep_better``'s slack: an active prior blocks the earlier pose only where it costs
-            more there by more than this, in its own units (``[loop] prior_slack``; 0 = any increase blocks).
+        earlier_slack: ``Tracker.keep_better``'s slack for the priors of ``specs``: one of them blocks the earlier
+            pose only where it costs more there by more than this, in its own units (``[loop] prior_slack``; 0 =
+            any increase blocks; the pose model and a temporal term keep 0).
         keypoints: optional ``keypoints(t, rig) -> list of modalities``: the 2D keypoints of frame t as a
             modality where a recording has them (``keypoint_modalities``; off by default).
         pose_model: optional (``make(image) -> PoseModelModality``, gate, gate_frames) (``pose_model_modality``):
@@ -228,7 +229,7 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                     cand = earlier[t][None] if earlier.dim() == 2 else earlier[:, t, None]
                 pose, info = tracker.step(images, candidates=cand, margin=earlier_margin,
                                           dominance=earlier_at_priors or not mods, next_images=next_images,
-                                          slack=earlier_slack)
+                                          slack={m.name: earlier_slack for m in mods} if earlier_slack else 0.0)
                 if earlier is not None:
                     result.taken.append(info.timing.get("candidate_taken", 0.0))
                 result.ms.append(info.ms)

@@ -415,7 +415,7 @@ class Tracker:
         return self.clamp(x1 + self.cfg.velocity * (x1 - self.history[-2]))
 
     def keep_better(self, pose: torch.Tensor, candidates: torch.Tensor, margin: Optional[float] = None,
-                    dominance: bool = True, slack: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+                    dominance: bool = True, slack: float | dict = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
         """Per problem, the candidate (B, P) instead of the tracked ``pose`` (B, P) where it explains the current
         images better (``RegionModality.image_score``) *and* no other modality of the tracker (the priors
         active at this frame, a temporal term) costs more at it: the candidate is at least as good on
@@ -427,7 +427,7 @@ class Tracker:
         image_margin``). ``dominance`` False: only that rule (where other modalities are present). ``slack`` ≥ 0:
         in the dominance test a modality counts as costing more only where it does by more than ``slack`` times
         its weight, i.e. by more than ``slack`` in its own units (½ (r/σ)² summed over rows for a squared loss;
-        ``[loop] prior_slack``). Candidates are scored as they are, not refined. Returns the pose (B, P) and (B,)
+        ``[loop] prior_slack``); a number for every other modality, or a dict name → slack (the rest 0). Candidates are scored as they are, not refined. Returns the pose (B, P) and (B,)
         bool, True where the candidate was taken."""
         cand = self.clamp(candidates.to(pose.dtype))
         s_c, s_p = self.region.image_score(cand), self.region.image_score(pose)
@@ -451,23 +451,24 @@ class Tracker:
             return {}
         return robust_cost(evaluate_modalities(others, pose.double(), with_jacobian=False), others)[1]
 
-    def costlier_modalities(self, pose: torch.Tensor, other: torch.Tensor, slack: float = 0.0) -> dict:
+    def costlier_modalities(self, pose: torch.Tensor, other: torch.Tensor, slack: float | dict = 0.0) -> dict:
         """Per modality name other than the region one: (B,) bool, True where its robust cost at ``other`` (B, P)
-        exceeds that at ``pose`` (B, P) beyond rounding, and by more than ``slack`` times its weight (the weights
-        of the modalities of that name summed; ``keep_better``'s dominance test)."""
+        exceeds that at ``pose`` (B, P) beyond rounding, and by more than its slack times its weight (the weights
+        of the modalities of that name summed; ``slack`` as in ``keep_better``; its dominance test)."""
         at_pose = self.other_modality_costs(pose)
         at_other = self.other_modality_costs(other) if at_pose else {}
         allow = {name: 0.0 for name in at_pose}
-        if slack:
-            B = pose.shape[0]
-            for m in self.modalities:
-                if m is not self.region:
-                    allow[m.name] = allow[m.name] + float(slack) * modality_weight(m, B, at_pose[m.name])
+        per_name = slack if isinstance(slack, dict) else {name: slack for name in at_pose}
+        B = pose.shape[0]
+        for m in self.modalities:
+            s = float(per_name.get(m.name, 0.0)) if m is not self.region else 0.0
+            if s:
+                allow[m.name] = allow[m.name] + s * modality_weight(m, B, at_pose[m.name])
         return {name: ~(c <= at_pose[name] * (1 + 1e-9) + 1e-12 + allow[name]) for name, c in at_other.items()}
 
     def step(self, images: torch.Tensor, candidates: Optional[torch.Tensor] = None,
              margin: Optional[float] = None, dominance: bool = True, next_images: Optional[torch.Tensor] = None,
-             slack: float = 0.0) -> tuple[torch.Tensor, FrameInfo]:
+             slack: float | dict = 0.0) -> tuple[torch.Tensor, FrameInfo]:
         """Track the next frame from its images (B, C, H, W, 3) uint8; returns the pose (B, P) and a FrameInfo.
 
         ``candidates`` (B, P) or (K, B, P), optional: poses of this frame from elsewhere (the loop passes the
