@@ -427,8 +427,9 @@ class Tracker:
         image_margin``). ``dominance`` False: only that rule (where other modalities are present). ``slack`` ≥ 0:
         in the dominance test a modality counts as costing more only where it does by more than ``slack`` times
         its weight, i.e. by more than ``slack`` in its own units (½ (r/σ)² summed over rows for a squared loss;
-        ``[loop] prior_slack``); a number for every other modality, or a dict name → slack (the rest 0). Candidates are scored as they are, not refined. Returns the pose (B, P) and (B,)
-        bool, True where the candidate was taken."""
+        ``[loop] prior_slack``); a number for every other modality, or a dict name → slack (the rest 0).
+        Candidates are scored as they are, not refined. Returns the pose (B, P) and (B,) bool, True where the
+        candidate was taken."""
         cand = self.clamp(candidates.to(pose.dtype))
         s_c, s_p = self.region.image_score(cand), self.region.image_score(pose)
         better = s_c > s_p
