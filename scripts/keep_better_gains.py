@@ -25,7 +25,8 @@ from torchtrack.report.table import load_metrics
 
 def logged_track(argv: list, first_pass: int) -> list:
     """``torchtrack track`` with ``argv``; returns one record per ``keep_better`` call: pass (loop iteration,
-    counted from ``first_pass``), frame, gain, taken, blocking (names of the priors that cost more), costs (per
+    counted from ``first_pass``), frame, gain, taken, blocking (names of the priors that cost more, beyond the
+    pass's ``[loop] prior_slack``), costs (per
     modality other than the region one, its weighted cost at the re-tracked and at the earlier pose)."""
     import torchtrack.tracking.tracker as tracker_module
     from torchtrack.cli import main as cli
@@ -33,12 +34,12 @@ def logged_track(argv: list, first_pass: int) -> list:
     log: list = []
     keep_better = tracker_module.Tracker.keep_better
 
-    def logged(self, pose, candidates, margin=None, dominance=True):
+    def logged(self, pose, candidates, margin=None, dominance=True, slack=0.0):
         cand = self.clamp(candidates.to(pose.dtype))
         s_c, s_p = self.region.image_score(cand), self.region.image_score(pose)
-        costlier = self.costlier_modalities(pose, cand)
+        costlier = self.costlier_modalities(pose, cand, slack)
         at_pose, at_cand = self.other_modality_costs(pose), self.other_modality_costs(cand)
-        out, taken = keep_better(self, pose, candidates, margin, dominance)
+        out, taken = keep_better(self, pose, candidates, margin, dominance, slack)
         if not log:
             pass_no = first_pass
         else:                                 # a pass starts again at its first frame
