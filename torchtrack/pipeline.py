@@ -28,6 +28,7 @@ import shutil
 import copy
 import dataclasses
 import itertools
+import math
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -786,30 +787,30 @@ def _loop_options(prior_cfg: dict) -> tuple[bool, bool, tuple, int]:
     return bool(loop.get(keys[0], False)), bool(loop.get(keys[1], False)), margins, n
 
 
+def _per_iteration(loop: dict, key: str, default: float, lowest: float = -math.inf) -> tuple:
+    """``[loop] key`` (a number, or a non-empty list with one per loop iteration from 1 on, the last repeating) as a
+    tuple of floats; InputError unless every entry is a number (not NaN) ≥ ``lowest``."""
+    from torchtrack.core import InputError
+
+    v = loop.get(key, default)
+    vs = v if isinstance(v, list) else [v]
+    if not vs or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not x >= lowest for x in vs):
+        low = "" if lowest == -math.inf else f" >= {lowest:g}"
+        raise InputError("configs/priors.toml", f"loop.{key}", f"expected a number{low} or a non-empty list of "
+                                                              f"them (one per loop iteration), got {v!r}")
+    return tuple(float(x) for x in vs)
+
+
 def _image_margins(loop: dict) -> tuple:
     """``[loop] image_margin`` as a tuple of margins (float, or None where negative: off), one per loop iteration
     from 1 on, the last repeating."""
-    from torchtrack.core import InputError
-
-    m = loop.get("image_margin", -1.0)
-    ms = m if isinstance(m, list) else [m]
-    if not ms or any(isinstance(x, bool) or not isinstance(x, (int, float)) or x != x for x in ms):
-        raise InputError("configs/priors.toml", "loop.image_margin",
-                         f"expected a number or a non-empty list of numbers (one per loop iteration), got {m!r}")
-    return tuple(float(x) if x >= 0 else None for x in ms)
+    return tuple(m if m >= 0 else None for m in _per_iteration(loop, "image_margin", -1.0))
 
 
 def _prior_slacks(loop: dict) -> tuple:
     """``[loop] prior_slack`` as a tuple of slacks ≥ 0, one per loop iteration from 1 on, the last repeating
     (default 0: every increase of a prior's cost blocks the earlier pose)."""
-    from torchtrack.core import InputError
-
-    s = loop.get("prior_slack", 0.0)
-    ss = s if isinstance(s, list) else [s]
-    if not ss or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not x >= 0 for x in ss):
-        raise InputError("configs/priors.toml", "loop.prior_slack",
-                         f"expected a number >= 0 or a non-empty list of them (one per loop iteration), got {s!r}")
-    return tuple(float(x) for x in ss)
+    return _per_iteration(loop, "prior_slack", 0.0, lowest=0.0)
 
 
 def image_margin_at(margins: tuple, k: int) -> Optional[float]:
