@@ -1,6 +1,7 @@
 """The iterative loop (track -> classify -> allocate -> re-track) on a tiny S4-synth: the files of every
 iteration, and priors/poses that do not depend on the ground truth being present."""
 
+import copy
 import json
 import shutil
 
@@ -235,6 +236,11 @@ def test_specs_signature_is_exact():
     assert specs_signature([foot], earlier, True) != specs_signature([foot], earlier)
     assert specs_signature([foot], earlier, True, 0.1) != specs_signature([foot], earlier, True)
     assert specs_signature([pose, foot]) != specs_signature([foot, pose])
+    # the hypothesis veto changes a pass with priors (with its slack), not one without
+    vetoed = specs_signature([foot], earlier, True, 0.1, 0.0, True)
+    assert vetoed != specs_signature([foot], earlier, True, 0.1) and vetoed != specs_signature([foot], earlier, True,
+                                                                                               0.1, 5.0, True)
+    assert specs_signature([], earlier, True, 0.1, 0.0, True) == specs_signature([], earlier, True, 0.1)
 
 
 def test_keep_better_earlier_keeps_the_earlier_pose_only_where_no_prior_acts(tiny):
@@ -297,6 +303,43 @@ def test_keep_better_earlier_keeps_the_earlier_pose_only_where_no_prior_acts(tin
     assert not kept_2[10:20].any() and kept_2[spoiled.numpy()].any() and kept_2.sum() > kept.sum()
     truth = gt.pose[:T].double().clamp(rig.lower.double(), rig.upper.double()).float().double()
     np.testing.assert_array_equal(res_2.pose[kept_2].numpy(), truth[kept_2].numpy())   # the true one of the two
+
+
+def test_hypothesis_veto_hands_the_frames_template_priors_to_the_tracker(tiny, monkeypatch):
+    """track_pass(hypothesis_veto=True): at a frame with template priors, Tracker.step gets them by name with the
+    prior slack as its veto (the choice itself: tests/test_tracker.py); at other frames, and without it, none."""
+    from torchtrack.data import load_dataset
+    from torchtrack.pipeline import _FirstFrames, track_pass
+    from torchtrack.priors import HitRef, PriorSpec
+    from torchtrack.rig import Rig
+    from torchtrack.tracking.tracker import Tracker, config_from_dict
+
+    root, track = tiny
+    rig = Rig.load()
+    ds = load_dataset(root / "data", param_names=rig.param_names)
+    specs = [PriorSpec("foot_on_ground", "left", 3, 5, 1.0, HitRef(0, "walk2StepsL", 0, 30, 0.03))]
+    seen = []
+    step = Tracker.step
+
+    def spy(self, images, *args, **kwargs):
+        prior_names = [m.name for m in self.modalities if m is not self.region]
+        seen.append((self.frame + 1, kwargs.get("veto"), prior_names))
+        return step(self, images, *args, **kwargs)
+
+    monkeypatch.setattr(Tracker, "step", spy)
+    try:
+        for veto in (True, False):
+            seen.clear()
+            track_pass(_FirstFrames(ds, 8), rig, config_from_dict(track), specs=specs,
+                       prior_cfg=load_config(None, "priors.toml"), progress=False, hypothesis_veto=veto,
+                       earlier_slack=2.5)
+            for t, got, names in seen:
+                if veto and 3 <= t <= 5:
+                    assert got and set(got) <= set(names) and set(got.values()) == {2.5}, (t, got, names)
+                else:
+                    assert got is None, (t, got)
+    finally:
+        ds.close()
 
 
 def test_loop_options_are_validated(tiny, runs, tmp_path):
@@ -499,6 +542,13 @@ def test_pass_config_ignores_only_what_does_not_change_a_pass(tmp_path):
     check_same_pass_config(path, track, slack, 1, threads=1)
     with pytest.raises(ValueError, match="config.priors"):
         check_same_pass_config(path, track, slack, 2, threads=1)
+    # the hypothesis veto acts in every loop pass: on, no pass is reusable; off, as in a run from before the key
+    with pytest.raises(ValueError, match="config.priors"):
+        check_same_pass_config(path, track, apply_overrides(priors, ["loop.hypothesis_veto=true"]), 1, threads=1)
+    before = copy.deepcopy(priors)
+    before["loop"].pop("hypothesis_veto")
+    path.write_text(json.dumps({"config": {"track": track, "priors": before}, "timing": {"threads": 1}}))
+    check_same_pass_config(path, track, priors, 3, threads=1)
 
 
 def test_image_margin_per_loop_iteration():
@@ -524,6 +574,11 @@ def test_prior_slack_per_loop_iteration():
                 "loop.prior_slack=nan"):
         with pytest.raises(ValueError, match="prior_slack"):
             _loop_options(apply_overrides(priors, [bad]))
+    assert priors["loop"]["hypothesis_veto"] is False
+    _loop_options(apply_overrides(priors, ["loop.hypothesis_veto=true"]))
+    for bad in (1, "yes"):                                  # as a configuration file may write it (--set checks)
+        with pytest.raises(ValueError, match="hypothesis_veto"):
+            _loop_options({**priors, "loop": {**priors["loop"], "hypothesis_veto": bad}})
 
 
 def _script(name):

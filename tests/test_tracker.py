@@ -574,6 +574,51 @@ def test_leg_hypotheses_are_validated():
         TrackerConfig(leg_hypotheses=("sideways",))
 
 
+def test_leg_hypothesis_vetoed_by_a_prior_that_costs_more_at_it(scene):
+    """``veto`` (the loop's ``[loop] hypothesis_veto``): a hypothesis the images prefer is refused where a vetoing
+    prior of the frame costs more at it than at the tracked pose, beyond that prior's slack; a prior that is not
+    named, or that likes the hypothesis too, does not stop it; without a veto the images alone choose."""
+    from torchtrack.tracking.hypotheses import PointTargetModality
+
+    rig, pose = scene[0], scene[4]
+    tracker = started_tracker(scene, 2)
+    names = list(rig.param_names)
+    off = pose.clone()
+    off[names.index("left_hip_x")] += 0.6
+    off[names.index("left_knee")] -= 0.5
+    score_true, score_off = tracker.region.image_score(pose[None]), tracker.region.image_score(off[None])
+    assert float(score_true) > float(score_off)
+    # the tracked pose is ``off``; the one hypothesis tried solved to the truth, which the images prefer
+    solved = [(pose[None], score_true)]
+    link_idx, local = rig.marker_binding()
+    choice = tracker._choose(off[None], (0,), solved)
+    assert choice.kept.tolist() == [0] and choice.vetoed is None
+    torch.testing.assert_close(choice.pose[0], pose)
+    # a point prior at the tracked (wrong) pose's markers costs more at the hypothesis: vetoed by name
+    prior = PointTargetModality(rig, link_idx, local, rig.markers(off[None].double()), sigma=0.05)
+    tracker.modalities.append(prior)
+    excess = float(tracker.other_modality_costs(pose[None])[prior.name][0]) / float(prior.weight)
+    assert excess > 0
+    choice = tracker._choose(off[None], (0,), solved, veto={prior.name: 0.0})
+    assert choice.kept.tolist() == [-1] and choice.vetoed.tolist() == [[True]]
+    torch.testing.assert_close(choice.pose[0], off)
+    assert choice.switched == 0.0
+    # beyond its slack only; a prior of another name vetoes nothing; no veto: the images choose as before
+    assert tracker._choose(off[None], (0,), solved, veto={prior.name: 1.01 * excess}).kept.tolist() == [0]
+    assert tracker._choose(off[None], (0,), solved, veto={prior.name: 0.99 * excess}).kept.tolist() == [-1]
+    assert tracker._choose(off[None], (0,), solved, veto={"another": 0.0}).kept.tolist() == [0]
+    assert tracker._choose(off[None], (0,), solved).kept.tolist() == [0]
+    # a prior that likes the hypothesis as much lets it through
+    tracker.modalities[-1] = PointTargetModality(rig, link_idx, local, rig.markers(pose[None].double()), sigma=0.05)
+    choice = tracker._choose(off[None], (0,), solved, veto={tracker.modalities[-1].name: 0.0})
+    assert choice.kept.tolist() == [0] and choice.vetoed.tolist() == [[False]]
+    # a hypothesis the images do not prefer is not "vetoed": it loses on the images
+    tracker.modalities[-1] = prior
+    choice = tracker._choose(pose[None], (0,), [(off[None], score_off)], veto={prior.name: 0.0})
+    assert choice.kept.tolist() == [-1] and choice.vetoed is None
+    tracker.close()
+
+
 def test_keep_better_takes_the_candidate_only_where_it_explains_the_images_better(scene):
     rig, pose = scene[0], scene[4]
     tracker = started_tracker(scene, 2)

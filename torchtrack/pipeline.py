@@ -160,6 +160,7 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                gt_markers: Optional[torch.Tensor] = None, board=None, progress: bool = True,
                desc: str = "track", earlier: Optional[torch.Tensor] = None,
                earlier_at_priors: bool = False, earlier_margin: Optional[float] = None, earlier_slack: float = 0.0,
+               hypothesis_veto: bool = False,
                keypoints=None, pose_model=None) -> PassResult:
     """Track every frame of ``dataset`` from its given first-frame pose, with the priors in ``specs`` (a list of
     ``PriorSpec``; none for the initial step) added per frame as modalities.
@@ -179,6 +180,8 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
         earlier_margin: at frames where priors act, also keep the earlier pose where it explains the images
             better by more than this fraction of its image energy, whatever the priors say (``[loop]
             image_margin``; None = not).
+        hypothesis_veto: the priors of ``specs`` also veto a leg hypothesis that costs them more (beyond
+            ``earlier_slack``) at a frame (``Tracker.step``'s ``veto``; ``[loop] hypothesis_veto``).
         earlier_slack: ``Tracker.keep_better``'s slack for the priors of ``specs``: one of them blocks the earlier
             pose only where it costs more there by more than this, in its own units (``[loop] prior_slack``; 0 =
             any increase blocks; the pose model and a temporal term keep 0).
@@ -228,9 +231,11 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                 cand = None
                 if earlier is not None and (earlier_at_priors or earlier_margin is not None or not mods):
                     cand = earlier[t][None] if earlier.dim() == 2 else earlier[:, t, None]
+                named = {m.name: earlier_slack for m in mods}
                 pose, info = tracker.step(images, candidates=cand, margin=earlier_margin,
                                           dominance=earlier_at_priors or not mods, next_images=next_images,
-                                          slack={m.name: earlier_slack for m in mods} if earlier_slack else 0.0)
+                                          slack=named if earlier_slack else 0.0,
+                                          veto=named if hypothesis_veto and mods else None)
                 if earlier is not None:
                     result.taken.append(info.timing.get("candidate_taken", 0.0))
                 result.ms.append(info.ms)
@@ -292,7 +297,8 @@ def keypoint_modalities(dataset, rc: dict):
 
 
 def specs_signature(specs, earlier: Optional[torch.Tensor] = None, earlier_at_priors: bool = False,
-                    earlier_margin: Optional[float] = None, earlier_slack: float = 0.0) -> str:
+                    earlier_margin: Optional[float] = None, earlier_slack: float = 0.0,
+                    hypothesis_veto: bool = False) -> str:
     """An exact fingerprint of what a pass depends on besides the data: the list of ``PriorSpec`` (every field,
     arrays by their bytes) and, with ``[loop] keep_better_earlier``, the earlier poses it may keep and where.
     Two iterations with the same signature track with the same modalities and candidates at every frame, and
@@ -301,6 +307,8 @@ def specs_signature(specs, earlier: Optional[torch.Tensor] = None, earlier_at_pr
     import hashlib
 
     h = hashlib.sha256()
+    if hypothesis_veto and specs:
+        h.update(f"veto:{float(earlier_slack)!r}".encode())
     for sp in specs or ():
         h.update(repr((sp.kind, sp.side, sp.start, sp.end, float(sp.confidence), sp.source, sp.target_hit,
                        sp.joint_names)).encode())
@@ -522,6 +530,8 @@ def check_same_pass_config(path: Path, track_cfg: dict, prior_cfg: dict, iterati
         c = copy.deepcopy({k: v for k, v in c.items() if k not in ("allocation", "confidence")})
         for key in ("earlier_passes", "image_margin", "prior_slack"):
             c.get("loop", {}).pop(key, None)
+        if not c.get("loop", {}).get("hypothesis_veto", False):
+            c.get("loop", {}).pop("hypothesis_veto", None)       # off: as in runs from before the key
         return c
 
     def margins(c):             # the image margins and prior slacks of iterations 1..iteration
@@ -637,6 +647,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
            "surface": surface.to_dict()}
     keep_earlier, earlier_at_priors, margins, earlier_passes = _loop_options(prior_cfg)
     slacks = _prior_slacks(prior_cfg.get("loop", {}))
+    veto = bool(prior_cfg.get("loop", {}).get("hypothesis_veto", False))
     pose_model = pose_model_modality(prior_cfg, rig)
     if initial_upto:
         check_same_pass_config(Path(initial) / "metrics.json", track_cfg, prior_cfg, initial_upto, threads)
@@ -659,7 +670,7 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                 earlier = torch.stack(history[::-1][:earlier_passes])
             earlier_margin = image_margin_at(margins, k) if k > 0 else None
             earlier_slack = image_margin_at(slacks, k) if k > 0 else 0.0
-            sig = specs_signature(specs, earlier, earlier_at_priors, earlier_margin, earlier_slack)
+            sig = specs_signature(specs, earlier, earlier_at_priors, earlier_margin, earlier_slack, veto)
             if 0 < k <= initial_upto:
                 src = Path(initial) / f"iter{k}"
                 try:
@@ -684,7 +695,8 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
                     res = track_pass(view, rig, configs, specs=specs, prior_cfg=prior_cfg, gt_markers=gt_markers,
                                      board=board, progress=progress, desc=f"iter {k}", earlier=earlier,
                                      earlier_at_priors=earlier_at_priors, earlier_margin=earlier_margin,
-                                     earlier_slack=earlier_slack, keypoints=keypoints, pose_model=pose_model)
+                                     earlier_slack=earlier_slack, hypothesis_veto=veto, keypoints=keypoints,
+                                     pose_model=pose_model)
                 finally:
                     board.close()
             passes.setdefault(sig, (k, res))
@@ -777,9 +789,13 @@ def _loop_options(prior_cfg: dict) -> tuple[bool, bool, tuple, int]:
     list whose last entry repeats; None where off."""
     from torchtrack.core import InputError, known_keys
 
-    keys = ("keep_better_earlier", "earlier_at_prior_frames", "image_margin", "earlier_passes", "prior_slack")
+    keys = ("keep_better_earlier", "earlier_at_prior_frames", "image_margin", "earlier_passes", "prior_slack",
+            "hypothesis_veto")
     loop = known_keys(prior_cfg.get("loop", {}), keys, "configs/priors.toml", "loop")
     _prior_slacks(loop)
+    if not isinstance(loop.get("hypothesis_veto", False), bool):
+        raise InputError("configs/priors.toml", "loop.hypothesis_veto",
+                         f"expected true or false, got {loop['hypothesis_veto']!r}")
     margins = _image_margins(loop)
     n = loop.get("earlier_passes", 1)
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:

@@ -24,6 +24,7 @@ The tracker never sees ground truth; the first frame's pose is given (HumanEva's
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -157,6 +158,8 @@ class HypothesisChoice:
         score: (B,) the tracked pose's ``RegionModality.image_score``; scores: (N, B) each refined hypothesis's.
         kept: (B,) long, the index into ``kinds`` of the hypothesis kept, −1 where the tracked pose was.
         which: (N,) the positions of ``kinds`` in ``TrackerConfig.leg_hypotheses`` (default 0..N−1: all of them).
+        vetoed: (N, B) bool, where a hypothesis that the images preferred was refused because a vetoing prior
+            costs more at it (``Tracker.step``'s ``veto``), or None where no veto was asked for.
     """
 
     pose: torch.Tensor
@@ -165,6 +168,7 @@ class HypothesisChoice:
     scores: torch.Tensor
     kept: torch.Tensor
     which: Optional[tuple] = None
+    vetoed: Optional[torch.Tensor] = None
 
     @property
     def kept_kind(self) -> torch.Tensor:
@@ -290,17 +294,22 @@ class Tracker:
             return tuple(range(n)) if frame % every == 0 else ()
         return tuple(j for j in range(n) if j % every == frame % every)
 
-    def choose_leg_hypothesis(self, pose: torch.Tensor, which: Optional[Sequence[int]] = None) -> HypothesisChoice:
+    def choose_leg_hypothesis(self, pose: torch.Tensor, which: Optional[Sequence[int]] = None,
+                              veto: Optional[dict] = None) -> HypothesisChoice:
         """Track the configured leg hypotheses of ``pose`` (B, P) (those at positions ``which`` of
         ``leg_hypotheses``, default all) on the current images and keep, per problem, the one whose
         ``RegionModality.image_score`` beats ``pose``'s by the most beyond its margin (``hypothesis_margin``, or
         ``uncrossed_margin`` for "uncrossed", times |``pose``'s score|; the first of equals), where it does.
 
+        ``veto`` (optional, modality name → slack): a hypothesis is refused where one of the frame's modalities of
+        these names (the loop's template priors) costs more at it than at ``pose``, by more than its slack in its
+        own units (``costlier_modalities``; ``[loop] hypothesis_veto``).
+
         With ``workers`` > 1 the hypotheses are solved side by side (``_HypothesisWorkers``); the result is the
         same. Needs at least one hypothesis in ``leg_hypotheses``."""
         which = self._which(which)
         starts = [self.leg_hypothesis(self.cfg.leg_hypotheses[j], pose) for j in which]
-        return self._choose(pose, which, self._solve_starts(starts))
+        return self._choose(pose, which, self._solve_starts(starts), veto=veto)
 
     def _which(self, which: Optional[Sequence[int]]) -> tuple:
         n = len(self.cfg.leg_hypotheses)
@@ -332,20 +341,32 @@ class Tracker:
             self.modalities = own
 
     def _choose(self, pose: torch.Tensor, which: tuple, solved: list,
-                score: Optional[torch.Tensor] = None) -> HypothesisChoice:
+                score: Optional[torch.Tensor] = None, veto: Optional[dict] = None) -> HypothesisChoice:
         """The ``HypothesisChoice`` between the tracked ``pose`` (B, P) and the refined hypotheses ``solved``
-        ((pose, score) of each of the positions ``which``); ``score``: ``pose``'s image score (B,) if known."""
+        ((pose, score) of each of the positions ``which``); ``score``: ``pose``'s image score (B,) if known;
+        ``veto`` as in ``choose_leg_hypothesis``."""
         kinds = tuple(self.cfg.leg_hypotheses[j] for j in which)
         score = self.region.image_score(pose) if score is None else score
         alts, scores = (torch.stack(x) for x in zip(*solved))                      # (N, B, P), (N, B)
         margin = torch.tensor([self.cfg.uncrossed_margin if k == "uncrossed" else self.cfg.hypothesis_margin
                                for k in kinds], dtype=scores.dtype)
         excess = scores - score - margin[:, None] * score.abs()                    # (N, B) gain beyond the margin
+        vetoed = None
+        names = set(veto or ()) & {m.name for m in self.modalities if m is not self.region}
+        if names and bool((excess > 0).any()):
+            vetoed = torch.zeros_like(excess, dtype=torch.bool)
+            for n in range(len(kinds)):
+                if bool((excess[n] > 0).any()):
+                    costlier = self.costlier_modalities(pose, self.clamp(alts[n].to(pose.dtype)), veto)
+                    for name in names:
+                        vetoed[n] |= costlier[name]
+            vetoed &= excess > 0
+            excess = excess.masked_fill(vetoed, -math.inf)
         top = excess.argmax(0)                                                     # (B,) first of the highest
         b = torch.arange(pose.shape[0])
         better = excess[top, b] > 0
         best = torch.where(better[:, None], alts[top, b], pose)
-        return HypothesisChoice(best, kinds, score, scores, torch.where(better, top, -1), which)
+        return HypothesisChoice(best, kinds, score, scores, torch.where(better, top, -1), which, vetoed)
 
     def begin_leg_hypotheses(self, which: Sequence[int], start: torch.Tensor) -> tuple:
         """Start the hypotheses at positions ``which`` of ``leg_hypotheses`` from ``start`` (B, P), the frame's
@@ -363,16 +384,16 @@ class Tracker:
             proc.submit(self, starts[k::len(procs)])
         return which, starts, procs
 
-    def end_leg_hypotheses(self, job: tuple, pose: torch.Tensor) -> HypothesisChoice:
+    def end_leg_hypotheses(self, job: tuple, pose: torch.Tensor, veto: Optional[dict] = None) -> HypothesisChoice:
         """``begin_leg_hypotheses``' hypotheses refined (or their results collected) and the choice between them
-        and the tracked ``pose`` (B, P), as ``choose_leg_hypothesis`` makes it."""
+        and the tracked ``pose`` (B, P), as ``choose_leg_hypothesis`` makes it (with its ``veto``)."""
         which, starts, procs = job
         if not procs:
-            return self._choose(pose, which, self._solve_starts(starts))
+            return self._choose(pose, which, self._solve_starts(starts), veto=veto)
         score = self.region.image_score(pose)        # while the processes finish theirs
         shares = [proc.results() for proc in procs]
         n = len(procs)
-        return self._choose(pose, which, [shares[i % n][i // n] for i in range(len(starts))], score)
+        return self._choose(pose, which, [shares[i % n][i // n] for i in range(len(starts))], score, veto)
 
     def _side_by_side(self, starts: list) -> list:
         """``solve_and_score`` of every start, in order, on ``workers`` solvers: start i on solver i mod workers,
@@ -469,7 +490,7 @@ class Tracker:
 
     def step(self, images: torch.Tensor, candidates: Optional[torch.Tensor] = None,
              margin: Optional[float] = None, dominance: bool = True, next_images: Optional[torch.Tensor] = None,
-             slack: float | dict = 0.0) -> tuple[torch.Tensor, FrameInfo]:
+             slack: float | dict = 0.0, veto: Optional[dict] = None) -> tuple[torch.Tensor, FrameInfo]:
         """Track the next frame from its images (B, C, H, W, 3) uint8; returns the pose (B, P) and a FrameInfo.
 
         ``candidates`` (B, P) or (K, B, P), optional: poses of this frame from elsewhere (the loop passes the
@@ -477,6 +498,9 @@ class Tracker:
         the images and no worse on every other modality (``dominance``), or better on the images by more than
         ``margin`` (``keep_better``, with its ``slack``; FrameInfo.timing["candidate_taken"]). K candidates are
         offered in turn, each against the pose the ones before it left.
+
+        ``veto`` (optional, modality name → slack): the frame's leg hypotheses are refused where a modality of
+        these names costs more at them (``choose_leg_hypothesis``; the loop's ``[loop] hypothesis_veto``).
 
         ``next_images`` (B, C, H, W, 3), optional: the frame that the next ``step`` will be given. Its colour cells
         are then quantised in a second thread while this frame's agreement and colour update run, and the next
@@ -496,8 +520,8 @@ class Tracker:
         self.frame += 1
         th = time.perf_counter()
         if due:
-            info.hypotheses = self.choose_leg_hypothesis(pose, due) if early is None \
-                else self.end_leg_hypotheses(early, pose)
+            info.hypotheses = self.choose_leg_hypothesis(pose, due, veto) if early is None \
+                else self.end_leg_hypotheses(early, pose, veto)
             pose = info.hypotheses.pose
             self.switches += info.hypotheses.switched
         info.timing["hypothesis_ms"] = 1000 * (time.perf_counter() - th + t_begin)
