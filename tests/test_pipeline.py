@@ -330,9 +330,10 @@ def test_hypothesis_veto_hands_the_frames_template_priors_to_the_tracker(tiny, m
     try:
         for veto in (True, False):
             seen.clear()
-            track_pass(_FirstFrames(ds, 8), rig, config_from_dict(track), specs=specs,
-                       prior_cfg=load_config(None, "priors.toml"), progress=False, hypothesis_veto=veto,
-                       earlier_slack=2.5)
+            res = track_pass(_FirstFrames(ds, 8), rig, config_from_dict(track), specs=specs,
+                             prior_cfg=load_config(None, "priors.toml"), progress=False, hypothesis_veto=veto,
+                             earlier_slack=2.5)
+            assert set(res.vetoed) <= ({3, 4, 5} if veto else set())       # where a prior refused a hypothesis
             for t, got, names in seen:
                 if veto and 3 <= t <= 5:
                     assert got and set(got) <= set(names) and set(got.values()) == {2.5}, (t, got, names)

@@ -59,7 +59,8 @@ class PassResult:
 
     Attributes: pose (T, P) float64, markers (T, 15, 3) float64, per-frame error in mm (T,) or None,
     ms / lm_iterations per tracked frame (frame 0 is given), prior_count (T,) active priors per frame, taken: per
-    tracked frame, 1 where the earlier pass's pose was kept (``track_pass(earlier=...)``).
+    tracked frame, 1 where the earlier pass's pose was kept (``track_pass(earlier=...)``); vetoed: the frames where
+    a prior refused a leg hypothesis that the images preferred (``track_pass(hypothesis_veto=True)``).
     """
 
     pose: torch.Tensor
@@ -69,6 +70,7 @@ class PassResult:
     lm_iterations: list[int] = field(default_factory=list)
     prior_count: Optional[np.ndarray] = None
     taken: list[float] = field(default_factory=list)
+    vetoed: list[int] = field(default_factory=list)
     agreement: Optional[np.ndarray] = None
     agreement_pixels: Optional[np.ndarray] = None
     link_names: list[str] = field(default_factory=list)
@@ -238,6 +240,9 @@ def track_pass(dataset, rig, configs: tuple, *, specs=None, prior_cfg: Optional[
                                           veto=named if hypothesis_veto and mods else None)
                 if earlier is not None:
                     result.taken.append(info.timing.get("candidate_taken", 0.0))
+                if info.hypotheses is not None and info.hypotheses.vetoed is not None \
+                        and bool(info.hypotheses.vetoed.any()):
+                    result.vetoed.append(t)
                 result.ms.append(info.ms)
                 result.lm_iterations.append(int(info.lm_iterations[0]))
                 agree.append(info.agreement[0].numpy())
@@ -705,6 +710,8 @@ def run_pipeline(dataset_dir: str | Path, out: str | Path, *, iterations: int, t
             timing["track_ms_per_frame_median"] = float(np.median(res.ms)) if res.ms else None
             if earlier is not None:
                 timing["earlier_pose_kept_frames"] = int(round(sum(res.taken)))
+            if veto and k > 0:
+                timing["hypothesis_vetoed_frames"] = list(res.vetoed)
             timing["lm_iterations_per_frame"] = float(np.mean(res.lm_iterations)) if res.lm_iterations else None
             save_pass(it_dir, rig, res, ds.fps, getattr(ds, "world_from_internal", None))
             if res.agreement is not None:

@@ -3,7 +3,8 @@
 Tags: ``error/frame_mm`` (when ground truth is known), ``lm/cost``, ``lm/initial_cost``, ``lm/iterations``,
 ``region/lines``, ``region/abs_mu_px``, ``confidence/frame`` (``tracking/confidence.py``), ``time/frame_ms`` and
 per-stage ``time/<stage>``; on leg-hypothesis frames ``hypotheses/gain`` (the best hypothesis's relative gain in
-region energy) and ``hypotheses/kept`` (the index of the one kept in ``[tracker] leg_hypotheses``, −1 = none).
+region energy) and ``hypotheses/kept`` (the index of the one kept in ``[tracker] leg_hypotheses``, −1 = none), with
+``[loop] hypothesis_veto`` also ``hypotheses/vetoed`` (how many the priors refused).
 The step is the frame.
 Every ``image_every`` frames also the image ``overlay/views``: all views side by side with the tracked mesh
 outline and skeleton drawn (``report.overlay``), so a long run can be watched while it runs.
@@ -46,6 +47,8 @@ class TrackingBoard:
         if hyp is not None:
             w.add_scalar("hypotheses/gain", float(hyp.gain[problem]), t)
             w.add_scalar("hypotheses/kept", float(hyp.kept_kind[problem]), t)   # position in leg_hypotheses
+            if hyp.vetoed is not None:                                          # [loop] hypothesis_veto
+                w.add_scalar("hypotheses/vetoed", float(hyp.vetoed[:, problem].sum()), t)
 
     def wants_image(self, t: int) -> bool:
         """Whether frame ``t`` gets an overlay image."""
