@@ -159,7 +159,8 @@ class HypothesisChoice:
         kept: (B,) long, the index into ``kinds`` of the hypothesis kept, −1 where the tracked pose was.
         which: (N,) the positions of ``kinds`` in ``TrackerConfig.leg_hypotheses`` (default 0..N−1: all of them).
         vetoed: (N, B) bool, where a hypothesis that the images preferred was refused because a vetoing prior
-            costs more at it (``Tracker.step``'s ``veto``), or None where no veto was asked for.
+            costs more at it (``Tracker.step``'s ``veto``); None where no veto was asked for, or no hypothesis
+            beat the tracked pose on the images.
     """
 
     pose: torch.Tensor
