@@ -47,6 +47,14 @@ def moving_frames(scene, n, step_m, joint, step_rad):
     return frames
 
 
+def moved(rig, pose, **deltas):
+    """A copy of ``pose`` (P,) with the named parameters moved by the given radians / metres."""
+    out = pose.clone()
+    for name, d in deltas.items():
+        out[list(rig.param_names).index(name)] += d
+    return out
+
+
 def marker_error_mm(rig, a, b):
     return 1000 * (rig.markers(a) - rig.markers(b)).norm(dim=-1).mean(-1)
 
@@ -582,10 +590,7 @@ def test_leg_hypothesis_vetoed_by_a_prior_that_costs_more_at_it(scene):
 
     rig, pose = scene[0], scene[4]
     tracker = started_tracker(scene, 2)
-    names = list(rig.param_names)
-    off = pose.clone()
-    off[names.index("left_hip_x")] += 0.6
-    off[names.index("left_knee")] -= 0.5
+    off = moved(rig, pose, left_hip_x=0.6, left_knee=-0.5)
     score_true, score_off = tracker.region.image_score(pose[None]), tracker.region.image_score(off[None])
     assert float(score_true) > float(score_off)
     # the tracked pose is ``off``; the one hypothesis tried solved to the truth, which the images prefer
@@ -622,10 +627,7 @@ def test_leg_hypothesis_vetoed_by_a_prior_that_costs_more_at_it(scene):
 def test_keep_better_takes_the_candidate_only_where_it_explains_the_images_better(scene):
     rig, pose = scene[0], scene[4]
     tracker = started_tracker(scene, 2)
-    names = list(rig.param_names)
-    off = pose.clone()
-    off[names.index("left_hip_x")] += 0.6
-    off[names.index("right_shoulder_z")] -= 0.5
+    off = moved(rig, pose, left_hip_x=0.6, right_shoulder_z=-0.5)
     kept, taken = tracker.keep_better(off[None], pose[None])          # tracked badly: the candidate is taken
     assert taken.tolist() == [True]
     torch.testing.assert_close(kept[0], pose)
