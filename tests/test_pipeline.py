@@ -305,9 +305,10 @@ def test_keep_better_earlier_keeps_the_earlier_pose_only_where_no_prior_acts(tin
     np.testing.assert_array_equal(res_2.pose[kept_2].numpy(), truth[kept_2].numpy())   # the true one of the two
 
 
-def test_hypothesis_veto_hands_the_frames_template_priors_to_the_tracker(tiny, monkeypatch):
+def test_hypothesis_veto_hands_the_frames_template_priors_to_the_tracker(tiny, monkeypatch, tmp_path):
     """track_pass(hypothesis_veto=True): at a frame with template priors, Tracker.step gets them by name with the
-    prior slack as its veto (the choice itself: tests/test_tracker.py); at other frames, and without it, none."""
+    prior slack as its veto (the choice itself: tests/test_tracker.py); at other frames, and without it, none. The
+    frames with a veto survive save_pass / load_pass."""
     from torchtrack.data import load_dataset
     from torchtrack.pipeline import _FirstFrames, track_pass
     from torchtrack.priors import HitRef, PriorSpec
@@ -339,6 +340,14 @@ def test_hypothesis_veto_hands_the_frames_template_priors_to_the_tracker(tiny, m
                     assert got and set(got) <= set(names) and set(got.values()) == {2.5}, (t, got, names)
                 else:
                     assert got is None, (t, got)
+        # a reused pass (``--initial``) reports the frames it was saved with, cut to its first ``stop`` frames
+        from torchtrack.pipeline import load_pass, save_pass
+        res.vetoed = [3, 5]
+        save_pass(tmp_path, rig, res, ds.fps)
+        assert load_pass(tmp_path, rig).vetoed == [3, 5] and load_pass(tmp_path, rig, stop=5).vetoed == [3]
+        res.vetoed = []
+        save_pass(tmp_path, rig, res, ds.fps)
+        assert load_pass(tmp_path, rig).vetoed == []
     finally:
         ds.close()
 

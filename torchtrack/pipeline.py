@@ -451,8 +451,9 @@ def subject_surface(dataset, rig, track_cfg: dict, configs: tuple):
 
 def save_pass(it_dir: Path, rig, res: PassResult, fps: float, world_from_internal: Optional[np.ndarray] = None
               ) -> None:
-    """poses.npz (pose (T, P), param_names, fps, frames, prior_count (T,) priors active per frame and, with
-    ``[loop] keep_better_earlier``, earlier_kept (T,) bool) and markers.npz of one pass, written atomically.
+    """poses.npz (pose (T, P), param_names, fps, frames, prior_count (T,) priors active per frame, with
+    ``[loop] keep_better_earlier`` earlier_kept (T,) bool and, where a prior refused a leg hypothesis
+    (``[loop] hypothesis_veto``), hypothesis_vetoed (T,) bool) and markers.npz of one pass, written atomically.
     The markers are in the calibration's world frame (``world_from_internal`` (3, 3) applied, where the
     calibration is not z-up); the poses in the tracker's z-up frame (poses.npz holds the matrix too)."""
     T = res.pose.shape[0]
@@ -462,6 +463,8 @@ def save_pass(it_dir: Path, rig, res: PassResult, fps: float, world_from_interna
         extra["prior_count"] = np.asarray(res.prior_count)
     if res.taken:                          # frame 0 is given
         extra["earlier_kept"] = np.concatenate([[False], np.asarray(res.taken) > 0.5])
+    if res.vetoed:
+        extra["hypothesis_vetoed"] = np.isin(frames, res.vetoed)
     Q = np.eye(3) if world_from_internal is None else np.asarray(world_from_internal, dtype=np.float64)
     atomic_save_npz(it_dir / "poses.npz", pose=res.pose.numpy(), param_names=np.array(rig.param_names),
                     fps=np.float64(fps), frames=frames, world_from_internal=Q, **extra)
@@ -487,15 +490,17 @@ def load_pass(it_dir: Path, rig, gt_markers: Optional[torch.Tensor] = None, stop
         pose = torch.as_tensor(z["pose"], dtype=torch.float64)
         count = np.asarray(z["prior_count"]) if "prior_count" in z else np.zeros(len(pose), dtype=np.int64)
         kept = np.asarray(z["earlier_kept"], dtype=np.float64) if "earlier_kept" in z else None
+        vetoed = np.flatnonzero(z["hypothesis_vetoed"]) if "hypothesis_vetoed" in z else np.zeros(0, dtype=np.int64)
     if stop is not None:
         if pose.shape[0] < stop:
             raise InputError(str(path), "pose", f"has {pose.shape[0]} frames, need {stop}")
         pose, count = pose[:stop], count[:stop]
         kept = None if kept is None else kept[:stop]
+        vetoed = vetoed[vetoed < stop]
     markers = rig.markers(pose.float()).double()
     err = None if gt_markers is None else per_frame_error_mm(markers, gt_markers)
     res = PassResult(pose=pose, markers=markers, error_mm=err, prior_count=count,
-                     taken=[] if kept is None else kept[1:].tolist())
+                     taken=[] if kept is None else kept[1:].tolist(), vetoed=vetoed.tolist())
     if (Path(it_dir) / "agreement.npz").is_file():
         with np.load(Path(it_dir) / "agreement.npz") as z:
             res.agreement, res.agreement_pixels = z["agreement"][:stop], z["pixels"][:stop]
