@@ -11,7 +11,9 @@ tracker merges them, ``priors.active_specs``) is evaluated at the *true* pose th
   the hit or its alignment put the prior on frames where the true motion does not do that (misallocated), as
   opposed to a geometric mismatch (e.g. a foot that the synthetic subject holds above the floor);
 - a pose prior's target is compared with the true joint angles (RMS over the non-root angles, degrees) and
-  with the angles it replaces (the previous pass's tracked pose at that frame).
+  with the angles it replaces (the previous pass's tracked pose at that frame), over all pose priors and per class
+  of the hit whose template gave the target (``by_class``: a class whose database motion differs from the
+  subject's shows a target far from the truth).
 
 It also counts frames where one foot is told both "on ground" and "moves to front" (two hits disagree) and lists
 the specs the truth violates most, with their source hit and the true motion label there. Ground truth is read
@@ -50,6 +52,7 @@ def score_iteration(rig, truth: torch.Tensor, tracked: np.ndarray, specs, modali
     T = truth.shape[0]
     kinds: dict = {}
     per_spec: dict = {}
+    pose_classes: dict = {}                      # class -> {"frames", "target_sq", "tracked_sq"}
     conflicts = Counter()
     for t in range(1, T):
         act = active_specs(specs, t)
@@ -60,8 +63,11 @@ def score_iteration(rig, truth: torch.Tensor, tracked: np.ndarray, specs, modali
             k["frames"] += 1
             if sp.kind == "pose":
                 target = np.asarray(sp.target(t), dtype=np.float64).reshape(-1)
-                k["target_sq"] += float(np.mean((target - truth[t].numpy()[joints]) ** 2))
-                k["tracked_sq"] += float(np.mean((tracked[t][joints] - truth[t].numpy()[joints]) ** 2))
+                c = pose_classes.setdefault(sp.source.class_name, {"frames": 0, "target_sq": 0.0, "tracked_sq": 0.0})
+                for acc in (k, c):
+                    acc["target_sq"] += float(np.mean((target - truth[t].numpy()[joints]) ** 2))
+                    acc["tracked_sq"] += float(np.mean((tracked[t][joints] - truth[t].numpy()[joints]) ** 2))
+                c["frames"] += 1
                 continue
             mod = build_prior_modality(rig, **sp.modality_args(t), previous_pose=truth[t - 1:t], dt=1.0 / fps,
                                        options=modality_cfg[sp.kind])
@@ -85,13 +91,16 @@ def score_iteration(rig, truth: torch.Tensor, tracked: np.ndarray, specs, modali
         for side, ks in sides.items():
             if len(ks) == 2:
                 conflicts[side] += 1
+    def angles(k: dict) -> dict:
+        n = max(k["frames"], 1)
+        return {"frames": k["frames"], "target_rms_deg": round(float(np.degrees(np.sqrt(k["target_sq"] / n))), 1),
+                "replaced_rms_deg": round(float(np.degrees(np.sqrt(k["tracked_sq"] / n))), 1)}
+
     out = {}
     for kind, k in kinds.items():
         row = {"frames": k["frames"]}
         if kind == "pose":
-            n = max(k["frames"], 1)
-            row["target_rms_deg"] = round(float(np.degrees(np.sqrt(k["target_sq"] / n))), 1)
-            row["replaced_rms_deg"] = round(float(np.degrees(np.sqrt(k["tracked_sq"] / n))), 1)
+            row.update(angles(k), by_class={c: angles(v) for c, v in sorted(pose_classes.items())})
         else:
             row["violated_fraction"] = round(k["violated"] / max(k["frames"], 1), 3)
             row["strongly_violated_fraction"] = round(k["strong"] / max(k["frames"], 1), 3)

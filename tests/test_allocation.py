@@ -364,6 +364,19 @@ def test_prior_truth_script_tells_a_misplaced_prior_from_a_mistimed_one(rig):
     assert fog["mistimed_fraction"] < 0.5 * share                                # ... mostly slow, so not mistimed
     assert out["kinds"]["pose"]["target_rms_deg"] == pytest.approx(np.degrees(0.1), abs=0.1)
     assert out["kinds"]["pose"]["replaced_rms_deg"] == 0.0
+    # per class of the hit that gave the target: a second class's prior, 0.3 rad off, is told apart
+    other = PriorSpec("pose", "both", 80, 89, 1.0, HitRef(1, "jog2StepsR", 80, 89, 0.01),
+                      target_hit=HitRef(1, "jog2StepsR", 80, 89, 0.01), joint_names=tuple(names),
+                      targets=truth[80:90].numpy()[:, joints] - 0.3, reference_frames=np.arange(80, 90.0))
+    by = mod.score_iteration(rig, truth, truth.numpy(), [pose, other], load_config(None, "priors.toml")["modalities"],
+                             FPS, list(labels), features)["kinds"]["pose"]
+    assert by["frames"] == 30 and set(by["by_class"]) == {"walk2StepsL", "jog2StepsR"}
+    assert by["by_class"]["walk2StepsL"] == {"frames": 20, "target_rms_deg": pytest.approx(np.degrees(0.1), abs=0.1),
+                                             "replaced_rms_deg": 0.0}
+    assert by["by_class"]["jog2StepsR"]["frames"] == 10
+    assert by["by_class"]["jog2StepsR"]["target_rms_deg"] == pytest.approx(np.degrees(0.3), abs=0.1)
+    overall = np.degrees(np.sqrt((20 * 0.1 ** 2 + 10 * 0.3 ** 2) / 30))
+    assert by["target_rms_deg"] == pytest.approx(overall, abs=0.1)
     # the contact model (only the lowest sole point pushed down) still finds the held-up foot, and only it
     band = apply_overrides(load_config(None, "priors.toml"), ["modalities.foot_on_ground.contact_band=0.0"])
     fog = mod.score_iteration(rig, truth, truth.numpy(), [stance, held_up], band["modalities"], FPS, list(labels),

@@ -546,12 +546,14 @@ def test_pass_config_ignores_only_what_does_not_change_a_pass(tmp_path):
     check_same_pass_config(path, track, per_iteration, 1, threads=1)
     with pytest.raises(ValueError, match="config.priors"):
         check_same_pass_config(path, track, per_iteration, 2, threads=1)
-    # the prior slack likewise: the default's 0 written out or as a list starting with it reuses iteration 1
-    check_same_pass_config(path, track, apply_overrides(priors, ["loop.prior_slack=0"]), 3, threads=1)
-    slack = apply_overrides(priors, ["loop.prior_slack=[0, 5]"])
-    check_same_pass_config(path, track, slack, 1, threads=1)
-    with pytest.raises(ValueError, match="config.priors"):
-        check_same_pass_config(path, track, slack, 2, threads=1)
+    # the prior slack likewise: the default's [0, 5] written out another way reuses every pass; 0 (as before the
+    # default changed) or another list starting with 0 reuses iteration 1 only
+    check_same_pass_config(path, track, apply_overrides(priors, ["loop.prior_slack=[0, 5, 5]"]), 3, threads=1)
+    for other in ("loop.prior_slack=0", "loop.prior_slack=[0, 2]"):
+        slack = apply_overrides(priors, [other])
+        check_same_pass_config(path, track, slack, 1, threads=1)
+        with pytest.raises(ValueError, match="config.priors"):
+            check_same_pass_config(path, track, slack, 2, threads=1)
     # the hypothesis veto acts in every loop pass: on, no pass is reusable; off, as in a run from before the key
     with pytest.raises(ValueError, match="config.priors"):
         check_same_pass_config(path, track, apply_overrides(priors, ["loop.hypothesis_veto=true"]), 1, threads=1)
@@ -576,10 +578,10 @@ def test_image_margin_per_loop_iteration():
 def test_prior_slack_per_loop_iteration():
     from torchtrack.pipeline import _loop_options, _prior_slacks, image_margin_at
     priors = load_config(None, "priors.toml")
-    assert _prior_slacks(priors["loop"]) == (0.0,)
-    assert _prior_slacks({}) == (0.0,)                      # runs from before the key: every increase blocks
-    slacks = _prior_slacks(apply_overrides(priors, ["loop.prior_slack=[0, 5]"])["loop"])
+    slacks = _prior_slacks(priors["loop"])                  # the default: none in iteration 1, 5 units from 2 on
     assert [image_margin_at(slacks, k) for k in (1, 2, 3)] == [0.0, 5.0, 5.0]
+    assert _prior_slacks({}) == (0.0,)                      # runs from before the key: every increase blocks
+    assert _prior_slacks(apply_overrides(priors, ["loop.prior_slack=0"])["loop"]) == (0.0,)
     for bad in ("loop.prior_slack=-1", "loop.prior_slack=[]", 'loop.prior_slack=[1, "x"]', "loop.prior_slack=[true]",
                 "loop.prior_slack=nan"):
         with pytest.raises(ValueError, match="prior_slack"):

@@ -837,7 +837,7 @@ def _image_margins(loop: dict) -> tuple:
 
 def _prior_slacks(loop: dict) -> tuple:
     """``[loop] prior_slack`` as a tuple of slacks ≥ 0, one per loop iteration from 1 on, the last repeating
-    (default 0: every increase of a prior's cost blocks the earlier pose)."""
+    (a missing key, as in runs from before it: 0, every increase of a prior's cost blocks the earlier pose)."""
     return _per_iteration(loop, "prior_slack", 0.0, lowest=0.0)
 
 
