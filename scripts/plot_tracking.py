@@ -2,9 +2,12 @@
 images of the estimated skeleton (green) against the ground truth (red) in all views.
 
     python scripts/plot_tracking.py error RUN DIR --out docs/figures/s4_error.png [--run2 RUN2 --label2 ...] [--iteration K]
+        [--iteration2 K2] [--frames A:B]
     python scripts/plot_tracking.py overlay RUN DIR --frames 500,620 --out docs/figures/s4_overlay.png
 
-The ground truth is used here for display only (the tracker never reads it). PNGs are written at a size that
+``error`` draws RUN's iteration K and RUN2's iteration K2 (default K; RUN2 may be RUN itself, e.g. the initial step
+against the last iteration), over frames A..B−1 only with ``--frames`` (the means in the legend are then those of
+the window). The ground truth is used here for display only (the tracker never reads it). PNGs are written at a size that
 keeps each file well under 1 MB (overlays are downscaled by ``--scale``).
 """
 
@@ -48,22 +51,51 @@ def per_frame(run: Path, iteration: int = 0) -> tuple[np.ndarray, np.ndarray, di
     return np.arange(a, b), np.asarray(it["per_frame_mm"]), it
 
 
-def plot_error(args) -> None:
+def frame_window(spec: str | None, n: int) -> tuple[int, int]:
+    """``--frames A:B`` as (A, B) within [0, n] (the whole sequence without it); SystemExit if malformed."""
+    if not spec:
+        return 0, n
+    try:
+        a, b = (int(x) for x in spec.split(":"))
+    except ValueError:
+        raise SystemExit(f"--frames: expected A:B, got {spec!r}") from None
+    if not 0 <= a < b <= n:
+        raise SystemExit(f"--frames: expected 0 <= A < B <= {n} (the data set's frames), got {spec!r}")
+    return a, b
+
+
+def plot_error(args) -> dict:
+    """Draw the figure; returns {label: (frames, error mm)} of the curves drawn (inside the window)."""
     from torchtrack.data import load_groundtruth
 
     labels = load_groundtruth(args.dataset).labels
+    lo, hi = frame_window(getattr(args, "frames", None), len(labels))
     fig, ax = plt.subplots(figsize=(11, 3.6), dpi=100)
     for lab, a, b in segments(labels):
+        a, b = max(a, lo), min(b, hi)
+        if a >= b:
+            continue
         ax.axvspan(a, b, color=SEGMENT_COLOURS.get(lab, "#eeeeee"), lw=0)
         ax.text((a + b) / 2, 0.02, lab, transform=ax.get_xaxis_transform(), ha="center", va="bottom", fontsize=8)
-    runs = [(Path(args.run), args.label)] + ([(Path(args.run2), args.label2)] if args.run2 else [])
-    for (run, label), col in zip(runs, ("C0", "C3")):
-        f, e, it = per_frame(run, args.iteration)
-        ax.plot(f, e, color=col, lw=0.9,
-                label=f"{label}: mean {it['mean_mm']:.1f} / σ {it['std_mm']:.1f} / max {it['max_mm']:.1f} mm")
-    ax.axhline(80, color="k", ls="--", lw=0.6)
-    ax.axhline(250, color="k", ls=":", lw=0.6)
-    ax.set_xlim(0, len(labels))
+    it2 = args.iteration if getattr(args, "iteration2", None) is None else args.iteration2
+    runs = [(Path(args.run), args.label, args.iteration)]
+    if args.run2:
+        runs.append((Path(args.run2), args.label2, it2))
+    drawn = {}
+    for (run, label, k), col in zip(runs, ("C0", "C3")):
+        f, e, it = per_frame(run, k)
+        keep = (f >= lo) & (f < hi)
+        f, e = f[keep], e[keep]
+        if (lo, hi) == (0, len(labels)):
+            stats = f"mean {it['mean_mm']:.1f} / σ {it['std_mm']:.1f} / max {it['max_mm']:.1f} mm"
+        else:
+            stats = f"frames {lo}–{hi - 1}: mean {e.mean():.1f} / max {e.max():.1f} mm" if len(e) else "no frames"
+        ax.plot(f, e, color=col, lw=0.9, label=f"{label}: {stats}")
+        drawn[label] = (f, e)
+    if hi - lo == len(labels):
+        ax.axhline(80, color="k", ls="--", lw=0.6)
+        ax.axhline(250, color="k", ls=":", lw=0.6)
+    ax.set_xlim(lo, hi)
     ax.set_xlabel("frame")
     ax.set_ylabel("HumanEva error (mm)")
     ax.set_title(args.title)
@@ -72,7 +104,9 @@ def plot_error(args) -> None:
     fig.tight_layout()
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out)
+    plt.close(fig)
     print(f"wrote {args.out}")
+    return drawn
 
 
 def plot_overlay(args) -> None:
@@ -141,6 +175,8 @@ def main() -> None:
     e.add_argument("--label2", default="run 2")
     e.add_argument("--title", default="S4-synth, initial step")
     e.add_argument("--iteration", type=int, default=0, help="which iteration of both runs to plot (0 = initial step)")
+    e.add_argument("--iteration2", type=int, default=None, help="run 2's iteration instead (default: --iteration)")
+    e.add_argument("--frames", default=None, metavar="A:B", help="only frames A..B-1 (default: all)")
     o = sub.add_parser("overlay", help="estimated vs true skeleton in all views at some frames")
     o.add_argument("run")
     o.add_argument("dataset")

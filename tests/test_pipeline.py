@@ -764,6 +764,41 @@ def test_prior_markers_script_splits_the_frames_by_pose_prior(tmp_path):
     assert not (tmp_path / "x.json").exists()
 
 
+def test_plot_tracking_error_zooms_and_compares_two_iterations_of_one_run(tmp_path):
+    """scripts/plot_tracking.py error: --frames A:B draws only that window (the legend's means are the window's),
+    --iteration2 takes run 2's curve from another iteration (here the same run's); a bad window is one error."""
+    from types import SimpleNamespace
+
+    from torchtrack.data import save_groundtruth
+
+    mod = _script("plot_tracking")
+    T = 40
+    data, run = tmp_path / "data", tmp_path / "run"
+    data.mkdir()
+    run.mkdir()
+    save_groundtruth(data, np.zeros((T, 1, 3)), ["pelvis"], np.zeros((T, 1)), ["root_x"],
+                     ["walk"] * 20 + ["jog"] * 20, 60.0)
+    err = {0: np.arange(T, dtype=float), 3: np.full(T, 5.0)}
+    (run / "metrics.json").write_text(json.dumps({"iterations": [
+        {"iteration": k, "frames": [0, T], "per_frame_mm": e.tolist(), "mean_mm": float(e.mean()),
+         "std_mm": float(e.std()), "max_mm": float(e.max())} for k, e in err.items()]}))
+    args = SimpleNamespace(run=str(run), dataset=str(data), run2=str(run), label="initial", label2="last",
+                           iteration=0, iteration2=3, frames="10:30", title="t", out=str(tmp_path / "f.png"))
+    drawn = mod.plot_error(args)
+    assert (tmp_path / "f.png").stat().st_size > 1000
+    f, e = drawn["initial"]
+    assert f.tolist() == list(range(10, 30)) and e.tolist() == list(range(10, 30))
+    f, e = drawn["last"]
+    assert f.tolist() == list(range(10, 30)) and (e == 5.0).all()
+    args.frames, args.iteration2 = None, None                    # the whole sequence, both curves iteration 0
+    drawn = mod.plot_error(args)
+    assert len(drawn["last"][0]) == T and drawn["last"][1].tolist() == err[0].tolist()
+    for bad in ("30:10", "0:41", "a:b"):
+        args.frames = bad
+        with pytest.raises(SystemExit, match="--frames"):
+            mod.plot_error(args)
+
+
 def test_hypothesis_gains_script_groups_the_kept_hypotheses_by_gain(tmp_path):
     """scripts/hypothesis_gains.py: from a run's TensorBoard log and metrics.json, per gain bin the kept hypotheses
     and the change of the error they brought; a run without the log is one clear error."""
