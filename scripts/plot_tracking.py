@@ -51,25 +51,14 @@ def per_frame(run: Path, iteration: int = 0) -> tuple[np.ndarray, np.ndarray, di
     return np.arange(a, b), np.asarray(it["per_frame_mm"]), it
 
 
-def frame_window(spec: str | None, n: int) -> tuple[int, int]:
-    """``--frames A:B`` as (A, B) within [0, n] (the whole sequence without it); SystemExit if malformed."""
-    if not spec:
-        return 0, n
-    try:
-        a, b = (int(x) for x in spec.split(":"))
-    except ValueError:
-        raise SystemExit(f"--frames: expected A:B, got {spec!r}") from None
-    if not 0 <= a < b <= n:
-        raise SystemExit(f"--frames: expected 0 <= A < B <= {n} (the data set's frames), got {spec!r}")
-    return a, b
-
-
 def plot_error(args) -> dict:
     """Draw the figure; returns {label: (frames, error mm)} of the curves drawn (inside the window)."""
+    from torchtrack.commands.track import parse_frames
     from torchtrack.data import load_groundtruth
 
     labels = load_groundtruth(args.dataset).labels
-    lo, hi = frame_window(getattr(args, "frames", None), len(labels))
+    lo, hi = parse_frames(args.frames, len(labels))
+    whole = (lo, hi) == (0, len(labels))
     fig, ax = plt.subplots(figsize=(11, 3.6), dpi=100)
     for lab, a, b in segments(labels):
         a, b = max(a, lo), min(b, hi)
@@ -77,7 +66,7 @@ def plot_error(args) -> dict:
             continue
         ax.axvspan(a, b, color=SEGMENT_COLOURS.get(lab, "#eeeeee"), lw=0)
         ax.text((a + b) / 2, 0.02, lab, transform=ax.get_xaxis_transform(), ha="center", va="bottom", fontsize=8)
-    it2 = args.iteration if getattr(args, "iteration2", None) is None else args.iteration2
+    it2 = args.iteration if args.iteration2 is None else args.iteration2
     runs = [(Path(args.run), args.label, args.iteration)]
     if args.run2:
         runs.append((Path(args.run2), args.label2, it2))
@@ -86,13 +75,13 @@ def plot_error(args) -> dict:
         f, e, it = per_frame(run, k)
         keep = (f >= lo) & (f < hi)
         f, e = f[keep], e[keep]
-        if (lo, hi) == (0, len(labels)):
+        if whole:
             stats = f"mean {it['mean_mm']:.1f} / σ {it['std_mm']:.1f} / max {it['max_mm']:.1f} mm"
         else:
             stats = f"frames {lo}–{hi - 1}: mean {e.mean():.1f} / max {e.max():.1f} mm" if len(e) else "no frames"
         ax.plot(f, e, color=col, lw=0.9, label=f"{label}: {stats}")
         drawn[label] = (f, e)
-    if hi - lo == len(labels):
+    if whole:
         ax.axhline(80, color="k", ls="--", lw=0.6)
         ax.axhline(250, color="k", ls=":", lw=0.6)
     ax.set_xlim(lo, hi)
@@ -186,7 +175,12 @@ def main() -> None:
     o.add_argument("--crop", type=float, default=40.0,
                    help="crop each view to the skeletons plus this many pixels (0: whole image)")
     args = p.parse_args()
-    plot_error(args) if args.cmd == "error" else plot_overlay(args)
+    from torchtrack.core import InputError
+
+    try:
+        plot_error(args) if args.cmd == "error" else plot_overlay(args)
+    except InputError as e:                        # a bad --frames: one line, no traceback
+        raise SystemExit(str(e)) from None
 
 
 if __name__ == "__main__":

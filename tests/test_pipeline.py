@@ -793,9 +793,10 @@ def test_plot_tracking_error_zooms_and_compares_two_iterations_of_one_run(tmp_pa
     args.frames, args.iteration2 = None, None                    # the whole sequence, both curves iteration 0
     drawn = mod.plot_error(args)
     assert len(drawn["last"][0]) == T and drawn["last"][1].tolist() == err[0].tolist()
+    from torchtrack.core import InputError
     for bad in ("30:10", "0:41", "a:b"):
         args.frames = bad
-        with pytest.raises(SystemExit, match="--frames"):
+        with pytest.raises(InputError, match="--frames"):
             mod.plot_error(args)
 
 
