@@ -63,11 +63,14 @@ def score_iteration(rig, truth: torch.Tensor, tracked: np.ndarray, specs, modali
             k["frames"] += 1
             if sp.kind == "pose":
                 target = np.asarray(sp.target(t), dtype=np.float64).reshape(-1)
+                true = truth[t].numpy()[joints]
+                target_sq = float(np.mean((target - true) ** 2))
+                tracked_sq = float(np.mean((tracked[t][joints] - true) ** 2))
                 c = pose_classes.setdefault(sp.source.class_name, {"frames": 0, "target_sq": 0.0, "tracked_sq": 0.0})
-                for acc in (k, c):
-                    acc["target_sq"] += float(np.mean((target - truth[t].numpy()[joints]) ** 2))
-                    acc["tracked_sq"] += float(np.mean((tracked[t][joints] - truth[t].numpy()[joints]) ** 2))
                 c["frames"] += 1
+                for acc in (k, c):
+                    acc["target_sq"] += target_sq
+                    acc["tracked_sq"] += tracked_sq
                 continue
             mod = build_prior_modality(rig, **sp.modality_args(t), previous_pose=truth[t - 1:t], dt=1.0 / fps,
                                        options=modality_cfg[sp.kind])
