@@ -57,6 +57,7 @@ import torch
 import torch.nn.functional as F
 
 from torchtrack.camera import CameraSet
+from torchtrack.core.kernels import kernel
 from torchtrack.render import Renderer, surface_points
 from torchtrack.rig.mesh import MESH_DETAILS
 from torchtrack.tracking.colour import ColourConfig, ColourModel, quantise_images
@@ -93,6 +94,8 @@ class RegionConfig:
             and their normals with the pose instead (``update_correspondences``); iteration 0 always renders.
         mesh: the resolution of the rig's surface that is rendered and fitted (``rig.mesh.MESH_DETAILS``:
             "fine", the rig's ``mesh``, or "coarse", the same shapes in fewer triangles).
+        compile: run the line distributions and the contour residuals as compiled kernels
+            (``torchtrack.core.kernels``: the same results up to rounding; the first frames of a process compile).
     """
 
     lines_per_link: int = 24
@@ -113,6 +116,7 @@ class RegionConfig:
     loss_scale: float = 2.0
     rerender: Sequence[bool] = ()
     mesh: str = "fine"
+    compile: bool = True
 
     def __post_init__(self):
         if self.mesh not in MESH_DETAILS:
@@ -247,6 +251,79 @@ def contour_pixels(label: torch.Tensor, group: torch.Tensor, depth: torch.Tensor
     outside = torch.full_like(label, n_groups)
     outside.view(-1)[flat] = torch.where(any_bg, torch.full_like(far_group, n_groups), far_group)
     return is_contour, outside
+
+
+def line_distribution(b_idx, c_idx, bc, lab, in_model, out_model, uv, nrm, s_line, label, group_img, y0, x0,
+                      cells, hist, n_samples: int, n_groups: int, local_bg: bool, segments: int,
+                      step_amplitude: float, step_slope: float, posterior_clip: float):
+    """Mean and variance (pixels, pixels²) of the contour displacement on M lines (module docstring, 5).
+
+    A sample says nothing about this contour — and counts as p = ½ — where the render at the current pose
+    explains it by another part of the body: on the inner side, a pixel not of the line's own link (the
+    far side of a thin limb, an occluder); on the outer side, a pixel of another link unless it is the
+    farther link whose appearance is the line's outer model.
+
+    Args: b_idx, c_idx, bc, lab, in_model, out_model: (M,) long problem, camera, problem·C + camera, link,
+        inner and outer colour model (G = ``n_groups``: the background); uv (M, 2) contour pixel; nrm (M, 2)
+        outward normal; s_line (M,) pixels per segment; label, group_img (BC, h, w) rendered link and group crops
+        with origins y0, x0 (BC,); cells (B, C, H, W) colour cells (−1 outside the quantised window); hist (B, C,
+        G + 1 [+ L], K) colour models (``ColourModel.hist``; ``local_bg``: rows G + 1 + l are the background near
+        link l); n_samples: P samples per segment (at least max s_line), each standing for s_line / P pixels;
+        segments, step_amplitude, step_slope, posterior_clip: ``RegionConfig``'s.
+    Returns: mu, var (M,).
+    """
+    M = uv.shape[0]
+    n_seg = int(segments)
+    P = int(n_samples)                                                              # samples per segment
+    C, H, W = cells.shape[1:]
+    h, w = label.shape[1:]
+    i = torch.arange(2 * n_seg, dtype=torch.float32)
+    p = (torch.arange(P, dtype=torch.float32) + 0.5) / P
+    t_unit = (i[:, None] - n_seg + p[None, :]).reshape(-1)                          # (S,) segments from the boundary
+    t = 0.5 + t_unit[None, :] * s_line[:, None]                                     # (M, S) px from the pixel centre
+    ui = (uv[:, 0:1] + t * nrm[:, 0:1]).round().long()                              # (M, S) sample pixels
+    vi = (uv[:, 1:2] + t * nrm[:, 1:2]).round().long()
+    uk, vk = ui.clamp(0, W - 1), vi.clamp(0, H - 1)
+    in_img = (uk == ui) & (vk == vi)
+    lin = ((b_idx[:, None] * C + c_idx[:, None]) * H + vk) * W + uk
+    cell = torch.take(cells, lin)                                                   # (M, S), −1 outside the ROI
+    in_img &= cell >= 0
+    cell = cell.clamp_min(0).long()
+    # rendered link / group at the samples (outside the crop: background)
+    uc, vc = ui - x0[bc][:, None], vi - y0[bc][:, None]
+    uk, vk = uc.clamp(0, w - 1), vc.clamp(0, h - 1)
+    in_crop = (uk == uc) & (vk == vc)
+    cidx = (bc[:, None] * h + vk) * w + uk
+    r_lab = torch.where(in_crop, torch.take(label, cidx), -1)
+    r_grp = torch.where(in_crop, torch.take(group_img, cidx), -1)
+    own = r_lab == lab[:, None]
+    outer = t_unit[None, :] > 0
+    ok_out = own | (r_lab < 0) | (r_grp == out_model[:, None])
+    usable = in_img & torch.where(outer, ok_out, own)
+    # posterior of the inner model against the outer model, looked up per problem and view
+    Kc, G1 = hist.shape[-1], hist.shape[2]
+    base = (b_idx * C + c_idx) * G1
+    flat_h = hist.reshape(-1)
+    hf = torch.take(flat_h, ((base + in_model) * Kc)[:, None] + cell)
+    bg_row = n_groups + 1 + lab if local_bg else torch.full_like(lab, n_groups)     # ``ColourModel.bg_row``
+    out_row = torch.where(out_model == n_groups, bg_row, out_model)
+    hb = torch.take(flat_h, ((base + out_row) * Kc)[:, None] + cell)
+    pf = (hf / (hf + hb)).clamp(posterior_clip, 1 - posterior_clip)
+    logit = torch.where(usable, torch.log(pf) - torch.log1p(-pf), torch.zeros_like(pf))
+    # segment log-odds: product of the s pixel likelihoods (P samples stand for s pixels)
+    seg = logit.reshape(M, 2 * n_seg, P).sum(-1) * (s_line[:, None] / P)            # (M, 2n)
+    pseg = torch.sigmoid(seg)
+    x = i - n_seg + 0.5                                                             # segment centres
+    d = torch.arange(-(n_seg - 1), n_seg, dtype=torch.float32)                      # candidate boundaries
+    hstep = 0.5 - step_amplitude * torch.tanh((x[None, :] - d[:, None]) / (2 * step_slope))  # (D, 2n)
+    like = hstep[None] * pseg[:, None, :] + (1 - hstep[None]) * (1 - pseg[:, None, :])  # (M, D, 2n)
+    logp = torch.log(like).sum(-1)                                                  # (M, D)
+    prob = torch.softmax(logp, dim=1)
+    mu_seg = (prob * d).sum(1)
+    var_seg = (prob * (d[None] - mu_seg[:, None]) ** 2).sum(1)
+    mu = mu_seg * s_line
+    var = (var_seg + 1.0 / 12.0) * s_line ** 2                                      # + discretisation
+    return mu, var
 
 
 def _crops(x: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor, w: int, h: int) -> torch.Tensor:
@@ -665,100 +742,57 @@ class RegionModality(Modality):
 
     def _line_distribution(self, b_idx, c_idx, bc, lab, in_model, out_model, uv, nrm, s_line, label, group_img,
                            y0, x0, n_samples: int):
-        """Mean and variance (pixels, pixels²) of the contour displacement on M lines (module docstring, 5).
-
-        A sample says nothing about this contour — and counts as p = ½ — where the render at the current pose
-        explains it by another part of the body: on the inner side, a pixel not of the line's own link (the
-        far side of a thin limb, an occluder); on the outer side, a pixel of another link unless it is the
-        farther link whose appearance is the line's outer model.
-
-        Args: b_idx, c_idx, bc, lab, in_model, out_model: (M,) long problem, camera, problem·C + camera, link,
-            inner and outer colour model; uv (M, 2) contour pixel; nrm (M, 2) outward normal; s_line (M,) pixels
-            per segment; label, group_img (BC, h, w) rendered link and group crops with origins y0, x0 (BC,);
-            n_samples: P samples per segment (at least max s_line), each standing for s_line / P pixels.
-        """
+        """``line_distribution`` of these lines under the current cells and colour models (compiled unless
+        ``cfg.compile`` is false; ``torchtrack.core.kernels``)."""
         cfg = self.cfg
-        M = uv.shape[0]
-        n_seg = cfg.segments
-        P = int(n_samples)                                                          # samples per segment
-        H, W, C = self.H, self.W, len(self.cams)
-        h, w = label.shape[1:]
-        i = torch.arange(2 * n_seg, dtype=torch.float32)
-        p = (torch.arange(P, dtype=torch.float32) + 0.5) / P
-        t_unit = (i[:, None] - n_seg + p[None, :]).reshape(-1)                      # (S,) segments from the boundary
-        t = 0.5 + t_unit[None, :] * s_line[:, None]                                 # (M, S) px from the pixel centre
-        ui = (uv[:, 0:1] + t * nrm[:, 0:1]).round().long()                          # (M, S) sample pixels
-        vi = (uv[:, 1:2] + t * nrm[:, 1:2]).round().long()
-        uk, vk = ui.clamp(0, W - 1), vi.clamp(0, H - 1)
-        in_img = (uk == ui) & (vk == vi)
-        lin = ((b_idx[:, None] * C + c_idx[:, None]) * H + vk) * W + uk
-        cells = torch.take(self.cells, lin)                                         # (M, S), −1 outside the ROI
-        in_img &= cells >= 0
-        cells = cells.clamp_min(0).long()
-        # rendered link / group at the samples (outside the crop: background)
-        uc, vc = ui - x0[bc][:, None], vi - y0[bc][:, None]
-        uk, vk = uc.clamp(0, w - 1), vc.clamp(0, h - 1)
-        in_crop = (uk == uc) & (vk == vc)
-        cidx = (bc[:, None] * h + vk) * w + uk
-        r_lab = torch.where(in_crop, torch.take(label, cidx), -1)
-        r_grp = torch.where(in_crop, torch.take(group_img, cidx), -1)
-        own = r_lab == lab[:, None]
-        outer = t_unit[None, :] > 0
-        ok_out = own | (r_lab < 0) | (r_grp == out_model[:, None])
-        usable = in_img & torch.where(outer, ok_out, own)
-        # posterior of the inner model against the outer model, looked up per problem and view
-        hist = self.colour.hist                                                     # (B, C, G+1, K)
-        Kc, G1 = hist.shape[-1], hist.shape[2]
-        base = (b_idx * C + c_idx) * G1
-        flat_h = hist.reshape(-1)
-        hf = torch.take(flat_h, ((base + in_model) * Kc)[:, None] + cells)
-        out_row = torch.where(out_model == self.n_groups, self.colour.bg_row(lab), out_model)
-        hb = torch.take(flat_h, ((base + out_row) * Kc)[:, None] + cells)
-        eps = cfg.posterior_clip
-        pf = (hf / (hf + hb)).clamp(eps, 1 - eps)
-        logit = torch.where(usable, torch.log(pf) - torch.log1p(-pf), torch.zeros_like(pf))
-        # segment log-odds: product of the s pixel likelihoods (P samples stand for s pixels)
-        seg = logit.reshape(M, 2 * n_seg, P).sum(-1) * (s_line[:, None] / P)        # (M, 2n)
-        pseg = torch.sigmoid(seg)
-        x = i - n_seg + 0.5                                                         # segment centres
-        d = torch.arange(-(n_seg - 1), n_seg, dtype=torch.float32)                  # candidate boundaries
-        hstep = 0.5 - cfg.step_amplitude * torch.tanh((x[None, :] - d[:, None]) / (2 * cfg.step_slope))  # (D, 2n)
-        like = hstep[None] * pseg[:, None, :] + (1 - hstep[None]) * (1 - pseg[:, None, :])  # (M, D, 2n)
-        logp = torch.log(like).sum(-1)                                              # (M, D)
-        prob = torch.softmax(logp, dim=1)
-        mu_seg = (prob * d).sum(1)
-        var_seg = (prob * (d[None] - mu_seg[:, None]) ** 2).sum(1)
-        mu = mu_seg * s_line
-        var = (var_seg + 1.0 / 12.0) * s_line ** 2                                  # + discretisation
-        return mu, var
+        return kernel(line_distribution, cfg.compile)(
+            b_idx, c_idx, bc, lab, in_model, out_model, uv, nrm, s_line, label, group_img, y0, x0, self.cells,
+            self.colour.hist, int(n_samples), self.n_groups, bool(self.colour.n_links), cfg.segments,
+            float(cfg.step_amplitude), float(cfg.step_slope), float(cfg.posterior_clip))
 
     # ------------------------------------------------------------------ residuals (Eqs. 3–4)
     def residuals(self, pose: torch.Tensor, with_jacobian: bool = True) -> Residuals:
         if self.corr is None:
             raise RuntimeError(f"{self.name}: update_correspondences before residuals")
         c = self.corr
-        B, dt = pose.shape[0], pose.dtype
+        B = pose.shape[0]
         if c.local.shape[0] != B:
             raise ValueError(f"{self.name}: correspondences for B={c.local.shape[0]} problems, pose has B={B}")
-        local = c.local.to(dt)
-        n, m, e, s = c.n.to(dt), c.m.to(dt), c.e.to(dt), c.scale.to(dt)
-        w = c.weight.to(dt)
         normal = self.cfg.residual == "normal"
-        JX = Je = None
-        if with_jacobian and normal:
-            X, Je = self.rig.directional_jacobian(pose, self.slot_rig_link, local, e)  # (B,N,3), (B,N,P) = eᵀ∂X
-        elif with_jacobian:
-            X, JX = self.rig.jacobian(pose, self.slot_rig_link, local)             # (B,N,3), (B,N,3,P)
-        else:
-            X = self.rig.bound_points(pose, self.slot_rig_link, local)
-        rvec = torch.linalg.cross(X, n, dim=-1) - m                                 # Eq. 3, (B, N, 3)
+        r, J = kernel(contour_residuals, self.cfg.compile)(self.rig, pose, self.slot_rig_link, c.local, c.n, c.m,
+                                                            c.e, c.scale, bool(with_jacobian), normal)
+        w = c.weight.to(pose.dtype)
         if normal:
-            a = torch.linalg.cross(e, n, dim=-1)
-            r = s * (a * rvec).sum(-1)                                              # (B, N)
-            J = None if Je is None else s[..., None] * Je
             return Residuals(r=r, J=J, w=w, name=self.name, group=1)
-        r = (s[..., None] * rvec).reshape(B, -1)
-        J = None
-        if JX is not None:
-            J = (s[..., None, None] * torch.linalg.cross(JX, n[..., None].expand_as(JX), dim=2)).reshape(B, -1, JX.shape[-1])
         return Residuals(r=r, J=J, w=w.repeat_interleave(3, dim=1), name=self.name, group=3)
+
+
+def contour_residuals(rig, pose: torch.Tensor, link: torch.Tensor, local: torch.Tensor, n: torch.Tensor,
+                      m: torch.Tensor, e: torch.Tensor, scale: torch.Tensor, with_jacobian: bool, normal: bool
+                      ) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
+    """The contour residuals of ``RegionModality.residuals`` (Eqs. 3–4) and their Jacobian, in pose's dtype.
+
+    Args: rig; pose (B, P); link (N,) rig link of each slot; local (B, N, 3) link-frame points; (n, m) (B, N, 3)
+        Plücker lines of the targets; e (B, N, 3) observed directions; scale (B, N) pixels per metre;
+        normal: the residual along e (``RegionConfig.residual`` "normal") or the whole moment (3 rows a slot).
+    Returns: r (B, N) or (B, 3N) in pixels, J (B, N|3N, P) or None without ``with_jacobian``.
+    """
+    B, dt = pose.shape[0], pose.dtype
+    local, n, m, e, s = local.to(dt), n.to(dt), m.to(dt), e.to(dt), scale.to(dt)
+    JX = Je = None
+    if with_jacobian and normal:
+        X, Je = rig.directional_jacobian(pose, link, local, e)                     # (B,N,3), (B,N,P) = eᵀ∂X
+    elif with_jacobian:
+        X, JX = rig.jacobian(pose, link, local)                                     # (B,N,3), (B,N,3,P)
+    else:
+        X = rig.bound_points(pose, link, local)
+    rvec = torch.linalg.cross(X, n, dim=-1) - m                                     # Eq. 3, (B, N, 3)
+    if normal:
+        a = torch.linalg.cross(e, n, dim=-1)
+        r = s * (a * rvec).sum(-1)                                                  # (B, N)
+        return r, (None if Je is None else s[..., None] * Je)
+    r = (s[..., None] * rvec).reshape(B, -1)
+    J = None
+    if JX is not None:
+        J = (s[..., None, None] * torch.linalg.cross(JX, n[..., None].expand_as(JX), dim=2)).reshape(B, -1, JX.shape[-1])
+    return r, J
