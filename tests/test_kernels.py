@@ -1,5 +1,5 @@
 """Compiled kernels (``torchtrack.core.kernels``): the switch, the fall-back to eager code, and the region
-modality's compiled line distributions and residuals against the eager ones on a rendered scene."""
+modality's compiled line distributions, line targets and residuals against the eager ones on a rendered scene."""
 
 import warnings
 
@@ -8,7 +8,7 @@ import torch
 
 from torchtrack.core import kernels
 from torchtrack.tracking.colour import ColourConfig
-from torchtrack.tracking.modalities.region import RegionModality, contour_residuals, line_distribution
+from torchtrack.tracking.modalities.region import RegionModality, contour_residuals, line_distribution, line_targets
 
 from scenes import make_scene
 from test_region import small_region_config
@@ -82,8 +82,8 @@ def test_an_error_of_the_inputs_raises_as_without_compilation(monkeypatch):
 
 
 def test_compiled_line_distributions_and_residuals_equal_the_eager_ones(scene, monkeypatch):
-    """The modality's compiled kernels (the default) against the same functions run eagerly, on the lines of
-    a perturbed pose at a coarse scale (several samples per segment) and at the finest (one)."""
+    """The modality's compiled kernels (the default) against the same functions run eagerly, on the lines (their
+    distributions and targets) and residuals of a perturbed pose at a coarse scale (several samples per segment) and at the finest (one)."""
     monkeypatch.setenv("TORCHTRACK_COMPILE", "1")
     rig, cams, renderer, bg, pose, img = scene
     mod = RegionModality(rig, cams, small_region_config(scales=(4, 1), lines_per_link=12),
@@ -113,7 +113,7 @@ def test_compiled_line_distributions_and_residuals_equal_the_eager_ones(scene, m
         p64 = p.double()[None]
         mod.residuals(p64)
         mod.residuals(p64, with_jacobian=False)
-    assert [fn for fn, _, _ in seen] == [line_distribution, contour_residuals, contour_residuals] * 2
+    assert [fn for fn, _, _ in seen] == [line_distribution, line_targets, contour_residuals, contour_residuals] * 2
     assert {a[15] for fn, a, _ in seen if fn is line_distribution} == {4, 1}, "samples per segment"
     for fn, args, out in seen:
         ref = fn(*args)

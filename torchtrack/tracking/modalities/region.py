@@ -94,7 +94,7 @@ class RegionConfig:
             and their normals with the pose instead (``update_correspondences``); iteration 0 always renders.
         mesh: the resolution of the rig's surface that is rendered and fitted (``rig.mesh.MESH_DETAILS``:
             "fine", the rig's ``mesh``, or "coarse", the same shapes in fewer triangles).
-        compile: run the line distributions and the contour residuals as compiled kernels
+        compile: run the line distributions, their targets and the contour residuals as compiled kernels
             (``torchtrack.core.kernels``: the same results up to rounding; the first frames of a process compile).
     """
 
@@ -324,6 +324,34 @@ def line_distribution(b_idx, c_idx, bc, lab, in_model, out_model, uv, nrm, s_lin
     mu = mu_seg * s_line
     var = (var_seg + 1.0 / 12.0) * s_line ** 2                                      # + discretisation
     return mu, var
+
+
+def line_targets(uv, nrm, mu, var, ok, X0, cam, Kinv, Rt, centers, focal, sigma_it: float):
+    """Step 6 of ``RegionModality.update_correspondences`` for M lines: the target q = c + μ·n̂ (pixels), its
+    Plücker line (n_q, m_q) (Eq. 2), the observed direction e (a unit world vector ⊥ n_q that projects onto the
+    image normal), the pixels per metre at the model point, and the weight 1 / (σ_d² + σ_it²) (0 where not ok).
+
+    Args: uv, nrm (M, 2) contour pixel and unit image normal; mu, var (M,) the line distribution's mean and
+        variance (``line_distribution``); ok (M,) bool; X0 (M, 3) model points (world); cam (M,) long camera;
+        Kinv, Rt (C, 3, 3) inverse intrinsics and camera-to-world rotations; centers (C, 3); focal (C,) mean
+        focal length in pixels; sigma_it: the iteration's uncertainty in pixels.
+    Returns: n_q, m_q, e (M, 3), scale (M,), weight (M,).
+    """
+    q = uv + mu[:, None] * nrm                                                      # (M, 2)
+    Ki, R, Cc = Kinv[cam], Rt[cam], centers[cam]
+
+    def ray(px):
+        d = (R @ (Ki @ torch.cat([px, torch.ones_like(px[:, :1])], 1)[..., None]))[..., 0]
+        return d / d.norm(dim=1, keepdim=True)
+
+    n_q = ray(q)
+    e = ray(q + nrm) - n_q
+    e = e - (e * n_q).sum(1, keepdim=True) * n_q
+    e = e / e.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    m_q = torch.linalg.cross(Cc, n_q, dim=1)
+    scale = focal[cam] / ((X0 - Cc) * n_q).sum(1).clamp_min(1e-3)
+    weight = torch.where(ok, 1.0 / (var + sigma_it ** 2), torch.zeros_like(var))
+    return n_q, m_q, e, scale, weight
 
 
 def _crops(x: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor, w: int, h: int) -> torch.Tensor:
@@ -607,21 +635,8 @@ class RegionModality(Modality):
                                           label, group_img, y0, x0, n_samples)
 
         # 6. targets, Plücker lines, observed direction, pixel scale
-        q = uvf + mu[:, None] * nrm                                                 # (M', 2)
-        Kinv, Rt, Cc = self._Kinv[c_idx], self._Rt[c_idx], self._centers[c_idx]
-
-        def ray(px):
-            d = Rt @ (Kinv @ torch.cat([px, torch.ones_like(px[:, :1])], 1)[..., None])
-            d = d[..., 0]
-            return d / d.norm(dim=1, keepdim=True)
-
-        n_q = ray(q)
-        e = ray(q + nrm) - n_q
-        e = e - (e * n_q).sum(1, keepdim=True) * n_q
-        e = e / e.norm(dim=1, keepdim=True).clamp_min(1e-12)
-        m_q = torch.linalg.cross(Cc, n_q, dim=1)
-        scale = self._focal[c_idx] / ((X0 - Cc) * n_q).sum(1).clamp_min(1e-3)
-        weight = torch.where(ok, 1.0 / (var + sig_it ** 2), torch.zeros_like(var))
+        n_q, m_q, e, scale, weight = kernel(line_targets, cfg.compile)(
+            uvf, nrm, mu, var, ok, X0, c_idx, self._Kinv, self._Rt, self._centers, self._focal, float(sig_it))
 
         def scatter(x, fill=0.0):
             out = torch.full((B * N,) + x.shape[1:], fill, dtype=x.dtype)
