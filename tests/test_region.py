@@ -183,6 +183,9 @@ def test_local_background_separates_what_a_band_wide_model_mixes():
     model = ColourModel(1, cfg, n_links=2)
     model.update(cells, groups, reset=True, links=links)
     assert model.hist.shape == (1, 1, 1 + 1 + 2, 8 ** 3)
+    narrow = ColourModel(1, cfg, n_links=2)                       # the modality's int8 label crops: the same
+    narrow.update(cells.short(), groups.to(torch.int8), reset=True, links=links.to(torch.int8))
+    assert torch.equal(narrow.hist, model.hist)
     red, blue = int(cells[0, 0, 0, 0]), int(cells[0, 0, 0, 79])
     band, left, right = model.hist[0, 0, 1], model.hist[0, 0, 2], model.hist[0, 0, 3]
     assert band[red] > 0.2 and band[blue] > 0.2

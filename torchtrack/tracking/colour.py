@@ -160,9 +160,10 @@ def split_pixels(labels: torch.Tensor, n_groups: int, bg_band_px: int) -> torch.
     """Which model each pixel feeds: group g (interior of its projection), G (background band) or −1 (none).
 
     Args:
-        labels: (N, H, W) long appearance group of the visible surface, −1 on background.
+        labels: (N, H, W) signed integer appearance group of the visible surface, −1 on background (the
+            narrowest type that holds G is the cheapest).
     Returns:
-        (N, H, W) long in {−1, 0..G}.
+        (N, H, W) in {−1, 0..G}, of labels' dtype.
     """
     fg = labels >= 0
     # interior: all 4-neighbours carry the same label (the border pixel mixes two colours; outside the image a
@@ -195,7 +196,7 @@ def nearest_link(links: torch.Tensor, n_links: int, radius_px: int, blk: int = 8
     blocks, ties to the lower link index), −1 farther than ``radius_px`` from every link.
 
     Args:
-        links: (N, H, W) long link id in [0, n_links) of the visible surface, −1 on background.
+        links: (N, H, W) signed integer link id in [0, n_links) of the visible surface, −1 on background.
     Returns:
         (N, H, W) long nearest link (a pixel on a link is its own nearest).
     """
@@ -203,7 +204,7 @@ def nearest_link(links: torch.Tensor, n_links: int, radius_px: int, blk: int = 8
     hb, wb = -(-H // blk), -(-W // blk)
     fgp = (links >= 0).nonzero()                                                   # (M, 3): n, v, u
     occ = torch.zeros(N, n_links, hb * wb, dtype=torch.bool)
-    occ[fgp[:, 0], links[fgp[:, 0], fgp[:, 1], fgp[:, 2]], (fgp[:, 1] // blk) * wb + fgp[:, 2] // blk] = True
+    occ[fgp[:, 0], links[fgp[:, 0], fgp[:, 1], fgp[:, 2]].long(), (fgp[:, 1] // blk) * wb + fgp[:, 2] // blk] = True
     occ = occ.reshape(N * n_links, hb, wb)
     big = 1 << 20
     dist = torch.where(occ, 0, big)
@@ -251,9 +252,10 @@ class ColourModel:
         """Normalised, smoothed histograms of the current split, and the pixel count behind each.
 
         Args:
-            cells: (B, C, H, W) long colour cell of every pixel (``quantise_images``; −1 = unknown, skipped).
-            labels: (B, C, H, W) long appearance group of the rendered mesh, −1 on background.
-            links: (B, C, H, W) long body link of the rendered mesh, −1 on background (needed with local rows).
+            cells: (B, C, H, W) integer colour cell of every pixel (``quantise_images``; −1 = unknown, skipped).
+            labels: (B, C, H, W) signed integer appearance group of the rendered mesh, −1 on background.
+            links: (B, C, H, W) signed integer body link of the rendered mesh, −1 on background (needed with
+                local rows).
         Returns:
             hist (B, C, R, bins³) float32 (rows summing to 1), count (B, C, R) float32, R = G + 1 + L.
         """

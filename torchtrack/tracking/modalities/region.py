@@ -354,6 +354,13 @@ def line_targets(uv, nrm, mu, var, ok, X0, cam, Kinv, Rt, centers, focal, sigma_
     return n_q, m_q, e, scale, weight
 
 
+def _per_pixel(table: torch.Tensor, tri: torch.Tensor) -> torch.Tensor:
+    """``table[tri + 1]`` for a render's triangle ids tri (any shape, int32, −1 = background) and a per-triangle
+    table whose first entry is the background's: one gather by int32 indices (cheaper than ``torch.take``, which
+    needs them as int64)."""
+    return table.index_select(0, (tri + 1).reshape(-1)).reshape(tri.shape)
+
+
 def _crops(x: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor, w: int, h: int) -> torch.Tensor:
     """The windows of size h × w at origins (x0, y0) (N,) of images x (N, H, W, ...): (N, h, w, ...)."""
     return torch.stack([x[i, y:y + h, u:u + w] for i, (y, u) in enumerate(zip(y0.tolist(), x0.tolist()))])
@@ -399,11 +406,12 @@ class RegionModality(Modality):
         fv = mesh.faces[:, 0]
         self.face_link = compact[mesh.vertex_link[fv]]                              # (F,) compact link
         self.face_group = mesh.vertex_group[fv]                                     # (F,)
-        # the same with one more entry, −1, that a background id (−1) indexes: label images by one gather, in
-        # the narrowest integer type (the contour tests run over whole windows of them)
+        # the same with a first entry, −1, for the background (id −1 + 1): label images by one gather of the
+        # render's int32 ids (``_per_pixel``), in the narrowest integer type (the contour tests run over whole
+        # windows of them)
         small = torch.int8 if max(len(self.body_links), len(mesh.group_names)) < 127 else torch.int32
-        self._face_link_bg = torch.cat([self.face_link, self.face_link.new_tensor([-1])]).to(small)
-        self._face_group_bg = torch.cat([self.face_group.long(), torch.tensor([-1])]).to(small)
+        self._face_link_bg = torch.cat([self.face_link.new_tensor([-1]), self.face_link]).to(small)
+        self._face_group_bg = torch.cat([torch.tensor([-1]), self.face_group.long()]).to(small)
         self.n_groups = len(mesh.group_names)
         L = len(self.body_links)
         self.link_names = [rig.link_names[i] for i in self.body_links.tolist()]
@@ -506,7 +514,7 @@ class RegionModality(Modality):
         """Render every problem into windows around its projected mesh (``_windows`` with ``margin`` pixels),
         and quantise the frame's images on the first call.
 
-        Returns tri_id (B·C, h, w) int64 (−1 background), depth (B·C, h, w), the window origins y0, x0 (B·C,),
+        Returns tri_id (B·C, h, w) int32 (−1 background), depth (B·C, h, w), the window origins y0, x0 (B·C,),
         and the world vertices (B, V, 3); treat them as read-only: the last few renders of a frame are kept
         and returned again for the same pose and margin (the tracked pose is scored, checked for agreement
         and split for the colour update, all from one render)."""
@@ -523,7 +531,7 @@ class RegionModality(Modality):
             win = (x0[b * C:(b + 1) * C], y0[b * C:(b + 1) * C], w, h)
             out = self.renderer.render(verts[b], self.faces, self.cams, outputs=("depth", "tri_id"), window=win,
                                        cull_back_faces=True)       # the rig mesh is closed and outward
-            tris.append(out["tri_id"].long())
+            tris.append(out["tri_id"])
             depths.append(out["depth"])
         one = len(tris) == 1                                                        # B = 1: no copy
         out = (tris[0] if one else torch.cat(tris), depths[0] if one else torch.cat(depths), y0, x0, verts)
@@ -554,8 +562,8 @@ class RegionModality(Modality):
         bc, t, cell = bc[inside], t[inside], cell[inside].long()
         hist = self.colour.hist if hist is None else hist                          # (B, C, R, K)
         R, K = hist.shape[2:]
-        link = torch.take(self.face_link, t)
-        hf = torch.take(hist, (bc * R + torch.take(self.face_group, t)) * K + cell)
+        link = self.face_link.index_select(0, t)
+        hf = torch.take(hist, (bc * R + self.face_group.index_select(0, t)) * K + cell)
         hb = torch.take(hist, (bc * R + self.colour.bg_row(link)) * K + cell)
         b, c = bc // C, bc % C
         eps = self.cfg.posterior_clip
@@ -592,8 +600,8 @@ class RegionModality(Modality):
         B, C, H, W = self.cells.shape
         h, w = tri_c.shape[1:]
         cells = _crops(self.cells.reshape(B * C, H, W), x0, y0, w, h)
-        groups = torch.take(self._face_group_bg, tri_c).long()                      # −1 on background
-        links = torch.take(self._face_link_bg, tri_c).long()
+        groups = _per_pixel(self._face_group_bg, tri_c)                             # −1 on background
+        links = _per_pixel(self._face_link_bg, tri_c)
         self.colour.update(cells.reshape(B, C, h, w), groups.reshape(B, C, h, w), reset=reset,
                            links=links.reshape(B, C, h, w))
 
@@ -662,8 +670,8 @@ class RegionModality(Modality):
         # 1. everything below runs on per-view windows around the silhouettes (rendered so)
         tri, depth, y0, x0, verts = self.render(pose, cfg.normal_radius + 1)
         h, w = tri.shape[1:]
-        label = torch.take(self._face_link_bg, tri)                                 # (BC, h, w), −1 = bg
-        group_img = torch.take(self._face_group_bg, tri)
+        label = _per_pixel(self._face_link_bg, tri)                                 # (BC, h, w), −1 = bg
+        group_img = _per_pixel(self._face_group_bg, tri)
 
         # 2. contour pixels and their slots
         is_c, outside = contour_pixels(label, group_img, depth, self.n_groups, cfg.depth_margin,
