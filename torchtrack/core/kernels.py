@@ -1,11 +1,11 @@
 """Compiled tensor kernels: ``kernel(fn, enabled)`` is ``torch.compile(fn, dynamic=True)`` or ``fn`` itself.
 
-A few pure tensor functions of the tracker's hot path (the region modality's line distributions and contour
-residuals) are each a few dozen small operations. Eager PyTorch dispatches every one of them separately and
-writes every intermediate to memory; inductor fuses them into a few C++ loop nests (docs/results.md, "Compiled
-kernels"). The compiled function computes the same thing up to floating-point rounding (its sums may add in
-another order), so a tracked sequence with and without compilation parts after some frames, as under any
-perturbation of that size.
+A few pure tensor functions of the tracker's hot path (the region modality's line distributions, line targets
+and contour residuals, with ``[region] compile = true``) are each a few dozen small operations. Eager PyTorch
+dispatches every one of them separately and writes every intermediate to memory; inductor fuses them into a few
+C++ loop nests (docs/results.md, "Compiled kernels"). The compiled function computes the same thing up to
+floating-point rounding (its sums may add in another order), so a tracked sequence with and without compilation
+parts after some frames, as under any perturbation of that size.
 
 Costs and fall-backs:
 - the first call of each kernel in a process compiles it (some 5–15 s; once more for a shape inductor

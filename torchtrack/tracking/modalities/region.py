@@ -95,7 +95,8 @@ class RegionConfig:
         mesh: the resolution of the rig's surface that is rendered and fitted (``rig.mesh.MESH_DETAILS``:
             "fine", the rig's ``mesh``, or "coarse", the same shapes in fewer triangles).
         compile: run the line distributions, their targets and the contour residuals as compiled kernels
-            (``torchtrack.core.kernels``: the same results up to rounding; the first frames of a process compile).
+            (``torchtrack.core.kernels``: the same results up to rounding; the first frames of each process
+            compile them).
     """
 
     lines_per_link: int = 24
@@ -116,7 +117,7 @@ class RegionConfig:
     loss_scale: float = 2.0
     rerender: Sequence[bool] = ()
     mesh: str = "fine"
-    compile: bool = True
+    compile: bool = False
 
     def __post_init__(self):
         if self.mesh not in MESH_DETAILS:
