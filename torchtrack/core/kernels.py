@@ -3,15 +3,16 @@
 A few pure tensor functions of the tracker's hot path (the region modality's line distributions, line targets
 and contour residuals, with ``[region] compile = true``) are each a few dozen small operations. Eager PyTorch
 dispatches every one of them separately and writes every intermediate to memory; inductor fuses them into a few
-C++ loop nests (docs/results.md, "Compiled kernels"). The compiled function computes the same thing up to
-floating-point rounding (its sums may add in another order), so a tracked sequence with and without compilation
-parts after some frames, as under any perturbation of that size.
+C++ loop nests (docs/results.md, "Int32 triangle ids (exact), and compiled kernels (an option)"). The compiled
+function computes the same thing up to floating-point rounding (its sums may add in another order), so a tracked
+sequence with and without compilation parts after some frames, as under any perturbation of that size.
 
 Costs and fall-backs:
-- the first call of each kernel in a process compiles it (some 5–15 s; once more for a shape inductor
-  specialises, e.g. a size of 1), and inductor keeps the result on disk (``TORCHINDUCTOR_CACHE_DIR``, by default
-  under the system's temporary folder), so that later processes load it in about a second;
-- sizes are symbolic (``dynamic=True``): new numbers of lines, views or problems do not recompile;
+- the first call of each kernel in a process traces and compiles it; inductor keeps the C++ on disk
+  (``TORCHINDUCTOR_CACHE_DIR``, by default under the system's temporary folder), so later processes skip the
+  build but still trace: a tracking run takes 13 s longer with that cache filled, 36 s with it empty;
+- sizes are symbolic (``dynamic=True``): a new number of lines does not recompile (a size of 1 does: the finest
+  scale's one sample per segment compiles the line distribution once more);
 - where compilation fails (no C++ compiler, an inductor bug on this platform) the kernel warns once and runs
   eagerly from then on; ``TORCHTRACK_COMPILE=0`` in the environment turns every kernel eager.
 """
