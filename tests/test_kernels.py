@@ -82,8 +82,9 @@ def test_an_error_of_the_inputs_raises_as_without_compilation(monkeypatch):
 
 
 def test_compiled_line_distributions_and_residuals_equal_the_eager_ones(scene, monkeypatch):
-    """The modality's compiled kernels (``compile=True``) against the same functions run eagerly, on the lines (their
-    distributions and targets) and residuals of a perturbed pose at a coarse scale (several samples per segment) and at the finest (one)."""
+    """The modality's compiled kernels (``compile=True``) against the same functions run eagerly, on the lines
+    (their distributions and targets) and residuals of a perturbed pose, at a coarse scale (several samples per
+    segment) and at the finest (one)."""
     monkeypatch.setenv("TORCHTRACK_COMPILE", "1")
     rig, cams, renderer, bg, pose, img = scene
     mod = RegionModality(rig, cams, small_region_config(scales=(4, 1), lines_per_link=12, compile=True),
