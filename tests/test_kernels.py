@@ -114,7 +114,7 @@ def test_compiled_line_distributions_and_residuals_equal_the_eager_ones(scene, m
         mod.residuals(p64)
         mod.residuals(p64, with_jacobian=False)
     assert [fn for fn, _, _ in seen] == [line_distribution, line_targets, contour_residuals, contour_residuals] * 2
-    assert {a[15] for fn, a, _ in seen if fn is line_distribution} == {4, 1}, "samples per segment"
+    assert {a[16] for fn, a, _ in seen if fn is line_distribution} == {4, 1}, "samples per segment"
     for fn, args, out in seen:
         ref = fn(*args)
         for got, want in zip(out, ref):

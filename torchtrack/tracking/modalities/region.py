@@ -254,9 +254,9 @@ def contour_pixels(label: torch.Tensor, group: torch.Tensor, depth: torch.Tensor
     return is_contour, outside
 
 
-def line_distribution(b_idx, c_idx, bc, lab, in_model, out_model, uv, nrm, s_line, label, group_img, y0, x0,
-                      cells, hist, n_samples: int, n_groups: int, local_bg: bool, segments: int,
-                      step_amplitude: float, step_slope: float, posterior_clip: float):
+def line_distribution(b_idx, c_idx, bc, lab, in_model, out_model, bg_row, uv, nrm, s_line, label, group_img, y0,
+                      x0, cells, hist, n_samples: int, n_groups: int, segments: int, step_amplitude: float,
+                      step_slope: float, posterior_clip: float):
     """Mean and variance (pixels, pixels²) of the contour displacement on M lines (module docstring, 5).
 
     A sample says nothing about this contour — and counts as p = ½ — where the render at the current pose
@@ -265,12 +265,13 @@ def line_distribution(b_idx, c_idx, bc, lab, in_model, out_model, uv, nrm, s_lin
     farther link whose appearance is the line's outer model.
 
     Args: b_idx, c_idx, bc, lab, in_model, out_model: (M,) long problem, camera, problem·C + camera, link,
-        inner and outer colour model (G = ``n_groups``: the background); uv (M, 2) contour pixel; nrm (M, 2)
-        outward normal; s_line (M,) pixels per segment; label, group_img (BC, h, w) rendered link and group crops
-        with origins y0, x0 (BC,); cells (B, C, H, W) colour cells (−1 outside the quantised window); hist (B, C,
-        G + 1 [+ L], K) colour models (``ColourModel.hist``; ``local_bg``: rows G + 1 + l are the background near
-        link l); n_samples: P samples per segment (at least max s_line), each standing for s_line / P pixels;
-        segments, step_amplitude, step_slope, posterior_clip: ``RegionConfig``'s.
+        inner and outer colour model (G = ``n_groups``: the background); bg_row (M,) long the background row of
+        each line's link (``ColourModel.bg_row``), used where the outer model is G; uv (M, 2) contour pixel; nrm
+        (M, 2) outward normal; s_line (M,) pixels per segment; label, group_img (BC, h, w) rendered link and group
+        crops with origins y0, x0 (BC,); cells (B, C, H, W) colour cells (−1 outside the quantised window); hist
+        (B, C, R, K) colour models (``ColourModel.hist``); n_samples: P samples per segment (at least max
+        s_line), each standing for s_line / P pixels; segments, step_amplitude, step_slope, posterior_clip:
+        ``RegionConfig``'s.
     Returns: mu, var (M,).
     """
     M = uv.shape[0]
@@ -306,7 +307,6 @@ def line_distribution(b_idx, c_idx, bc, lab, in_model, out_model, uv, nrm, s_lin
     base = (b_idx * C + c_idx) * G1
     flat_h = hist.reshape(-1)
     hf = torch.take(flat_h, ((base + in_model) * Kc)[:, None] + cell)
-    bg_row = n_groups + 1 + lab if local_bg else torch.full_like(lab, n_groups)     # ``ColourModel.bg_row``
     out_row = torch.where(out_model == n_groups, bg_row, out_model)
     hb = torch.take(flat_h, ((base + out_row) * Kc)[:, None] + cell)
     pf = (hf / (hf + hb)).clamp(posterior_clip, 1 - posterior_clip)
@@ -770,8 +770,8 @@ class RegionModality(Modality):
         ``cfg.compile`` is false; ``torchtrack.core.kernels``)."""
         cfg = self.cfg
         return kernel(line_distribution, cfg.compile)(
-            b_idx, c_idx, bc, lab, in_model, out_model, uv, nrm, s_line, label, group_img, y0, x0, self.cells,
-            self.colour.hist, int(n_samples), self.n_groups, bool(self.colour.n_links), cfg.segments,
+            b_idx, c_idx, bc, lab, in_model, out_model, self.colour.bg_row(lab), uv, nrm, s_line, label, group_img,
+            y0, x0, self.cells, self.colour.hist, int(n_samples), self.n_groups, cfg.segments,
             float(cfg.step_amplitude), float(cfg.step_slope), float(cfg.posterior_clip))
 
     # ------------------------------------------------------------------ residuals (Eqs. 3–4)
