@@ -353,3 +353,22 @@ def test_renders_of_a_frame_are_reused_for_the_same_pose_and_margin(scene):
         assert torch.equal(x, y)
     mod.set_images(img[None])
     assert mod.render(pose[None], 5) is not a
+
+
+def test_a_render_without_depth_has_the_same_triangles_and_is_not_reused_for_depth(scene):
+    """The split's render reads no depth (one read-back fewer): the same triangle ids and windows as a render
+    with it; a kept render with depth serves one without, not the other way round."""
+    rig, cams, renderer, bg, pose, img = scene
+    mod = RegionModality(rig, cams, small_region_config(), ColourConfig(bg_band_px=12), renderer=renderer)
+    mod.set_images(img[None])
+    bare = mod.render(pose[None], 5, depth=False)
+    assert bare[1] is None
+    full = mod.render(pose[None], 5)
+    assert full is not bare and full[1] is not None and full[1].shape == full[0].shape
+    for x, y in zip(bare[2:4], full[2:4]):
+        assert torch.equal(x, y)
+    assert torch.equal(bare[0], full[0]) and bool((full[0] >= 0).any())
+    mod.set_images(img[None])
+    full = mod.render(pose[None], 5)
+    assert mod.render(pose[None], 5, depth=False) is full
+    assert mod.render_split(pose[None])[1] is None

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from torchtrack.camera import Camera, CameraSet
-from torchtrack.core import InputError
+from torchtrack.core import InputError, small_sum
 
 OUTPUTS = ("rgb", "mask", "depth", "tri_id")
 
@@ -219,7 +219,7 @@ class Renderer:
         if cull_back_faces:
             v0, v1, v2 = vertices.index_select(0, faces.reshape(-1)).reshape(-1, 3, 3).unbind(1)
             n = torch.linalg.cross(v1 - v0, v2 - v0, dim=-1)                            # (F, 3)
-            front = (n @ cams.centers.to(n.dtype).T - (n * v0).sum(-1, keepdim=True)).T > 0   # (C, F)
+            front = (n @ cams.centers.to(n.dtype).T - small_sum(n * v0, keepdim=True)).T > 0   # (C, F)
             counts = front.sum(1).tolist()
             draws = [(sum(counts[:c]), counts[c]) for c in range(C)]
             face_ids = front.nonzero()[:, 1]                 # view-major, as the draws take them

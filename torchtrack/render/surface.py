@@ -7,7 +7,7 @@ from typing import NamedTuple, Sequence
 import torch
 
 from torchtrack.camera import Camera, CameraSet
-from torchtrack.core import InputError
+from torchtrack.core import InputError, small_sum
 
 
 class SurfacePoints(NamedTuple):
@@ -29,14 +29,14 @@ def intersect_rays_triangles(origin: torch.Tensor, direction: torch.Tensor, v0: 
     """
     e1, e2 = v1 - v0, v2 - v0
     p = torch.linalg.cross(direction, e2, dim=-1)
-    det = (e1 * p).sum(-1)
+    det = small_sum(e1 * p)
     ok = det.abs() > eps
     inv = torch.where(ok, 1.0 / torch.where(ok, det, torch.ones_like(det)), torch.zeros_like(det))
     tvec = origin - v0
-    b1 = (tvec * p).sum(-1) * inv
+    b1 = small_sum(tvec * p) * inv
     q = torch.linalg.cross(tvec, e1, dim=-1)
-    b2 = (direction * q).sum(-1) * inv
-    s = (e2 * q).sum(-1) * inv
+    b2 = small_sum(direction * q) * inv
+    s = small_sum(e2 * q) * inv
     return s, torch.stack([1.0 - b1 - b2, b1, b2], dim=-1), ok
 
 
@@ -67,7 +67,7 @@ def surface_points(cameras: CameraSet | Sequence[Camera] | Camera, cam_idx: torc
     dtype = vertices.dtype
     cam_idx = cam_idx.long()
     uv = uv.to(dtype)
-    Kinv = torch.linalg.inv(cams._K64).to(dtype)[cam_idx]           # (N, 3, 3)
+    Kinv = cams._Kinv64.to(dtype)[cam_idx]                           # (N, 3, 3)
     R = cams._R64.to(dtype)[cam_idx]
     t = cams._t64.to(dtype)[cam_idx]
     origin = -(R.transpose(1, 2) @ t[..., None])[..., 0]             # camera centres (N, 3)

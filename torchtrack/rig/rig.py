@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 import pytorch_kinematics as pk
 
-from torchtrack.core import InputError, check_shape, read_json_object
+from torchtrack.core import InputError, check_shape, read_json_object, small_sum
 from torchtrack.rig.mesh import RigMesh, build_mesh
 
 ASSETS = Path(str(files("torchtrack") / "assets"))  # package data; the top-level assets/ links here
@@ -65,7 +65,7 @@ def _transform_points(T: torch.Tensor, link_idx: torch.Tensor, local: torch.Tens
     -> (..., N, 3). Written as broadcast products (tiny batched matmuls are slow on the CPU)."""
     T = T[..., link_idx, :3, :]                               # (..., N, 3, 4)
     local = local.to(T.dtype)
-    return (T[..., :3] * local.unsqueeze(-2)).sum(-1) + T[..., 3]
+    return small_sum(T[..., :3] * local.unsqueeze(-2)) + T[..., 3]
 
 
 class _TreeKinematics:

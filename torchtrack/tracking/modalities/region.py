@@ -57,6 +57,7 @@ import torch
 import torch.nn.functional as F
 
 from torchtrack.camera import CameraSet
+from torchtrack.core import small_sum
 from torchtrack.core.kernels import kernel
 from torchtrack.render import Renderer, surface_points
 from torchtrack.rig.mesh import MESH_DETAILS
@@ -312,7 +313,7 @@ def line_distribution(b_idx, c_idx, bc, lab, in_model, out_model, bg_row, uv, nr
     pf = (hf / (hf + hb)).clamp(posterior_clip, 1 - posterior_clip)
     logit = torch.where(usable, torch.log(pf) - torch.log1p(-pf), torch.zeros_like(pf))
     # segment log-odds: product of the s pixel likelihoods (P samples stand for s pixels)
-    seg = logit.reshape(M, 2 * n_seg, P).sum(-1) * (s_line[:, None] / P)            # (M, 2n)
+    seg = small_sum(logit.reshape(M, 2 * n_seg, P)) * (s_line[:, None] / P)            # (M, 2n)
     pseg = torch.sigmoid(seg)
     x = i - n_seg + 0.5                                                             # segment centres
     d = torch.arange(-(n_seg - 1), n_seg, dtype=torch.float32)                      # candidate boundaries
@@ -347,10 +348,10 @@ def line_targets(uv, nrm, mu, var, ok, X0, cam, Kinv, Rt, centers, focal, sigma_
 
     n_q = ray(q)
     e = ray(q + nrm) - n_q
-    e = e - (e * n_q).sum(1, keepdim=True) * n_q
+    e = e - small_sum(e * n_q, 1, keepdim=True) * n_q
     e = e / e.norm(dim=1, keepdim=True).clamp_min(1e-12)
     m_q = torch.linalg.cross(Cc, n_q, dim=1)
-    scale = focal[cam] / ((X0 - Cc) * n_q).sum(1).clamp_min(1e-3)
+    scale = focal[cam] / small_sum((X0 - Cc) * n_q, 1).clamp_min(1e-3)
     weight = torch.where(ok, 1.0 / (var + sigma_it ** 2), torch.zeros_like(var))
     return n_q, m_q, e, scale, weight
 
@@ -511,39 +512,43 @@ class RegionModality(Modality):
         make; no GL and no state, so a thread can prepare the next frame's (``set_images(images, cells)``)."""
         return self._cells(images, self.mesh_vertices(pose.detach().float()))
 
-    def render(self, pose: torch.Tensor, margin: int = 0):
+    def render(self, pose: torch.Tensor, margin: int = 0, depth: bool = True):
         """Render every problem into windows around its projected mesh (``_windows`` with ``margin`` pixels),
         and quantise the frame's images on the first call.
 
-        Returns tri_id (B·C, h, w) int32 (−1 background), depth (B·C, h, w), the window origins y0, x0 (B·C,),
-        and the world vertices (B, V, 3); treat them as read-only: the last few renders of a frame are kept
-        and returned again for the same pose and margin (the tracked pose is scored, checked for agreement
-        and split for the colour update, all from one render)."""
+        Returns tri_id (B·C, h, w) int32 (−1 background), depth (B·C, h, w) (None without ``depth``: one
+        read-back fewer, the same triangle ids), the window origins y0, x0 (B·C,), and the world vertices
+        (B, V, 3); treat them as read-only: the last few renders of a frame are kept and returned again for the
+        same pose and margin (the tracked pose is scored, checked for agreement and split for the colour
+        update, all from one render)."""
         pose = pose.detach().float()
         for p, m, out in self._renders:
-            if m == margin and p.shape == pose.shape and torch.equal(p, pose):
+            if m == margin and (out[1] is not None or not depth) and p.shape == pose.shape \
+                    and torch.equal(p, pose):
                 return out
         verts = self.mesh_vertices(pose)                                            # (B, V, 3)
         self._ensure_cells(verts)
         C = len(self.cams)
         x0, y0, w, h = self._windows(verts, margin)
+        outputs = ("depth", "tri_id") if depth else ("tri_id",)
         tris, depths = [], []
         for b in range(pose.shape[0]):
             win = (x0[b * C:(b + 1) * C], y0[b * C:(b + 1) * C], w, h)
-            out = self.renderer.render(verts[b], self.faces, self.cams, outputs=("depth", "tri_id"), window=win,
+            out = self.renderer.render(verts[b], self.faces, self.cams, outputs=outputs, window=win,
                                        cull_back_faces=True)       # the rig mesh is closed and outward
             tris.append(out["tri_id"])
-            depths.append(out["depth"])
+            depths.append(out.get("depth"))
         one = len(tris) == 1                                                        # B = 1: no copy
-        out = (tris[0] if one else torch.cat(tris), depths[0] if one else torch.cat(depths), y0, x0, verts)
+        depth_out = None if not depth else depths[0] if one else torch.cat(depths)
+        out = (tris[0] if one else torch.cat(tris), depth_out, y0, x0, verts)
         self._renders = [*self._renders[-(_RENDERS_KEPT - 1):], (pose.clone(), margin, out)]
         return out
 
     def render_split(self, pose: torch.Tensor):
         """``render`` at ``pose`` (B, P) in the windows that score, check and split it for the colour update
         (their margin is the colour model's background band; ``image_score``, ``link_agreement`` and
-        ``update_colours`` share this render)."""
-        return self.render(pose, self.colour.cfg.bg_band_px + 2)
+        ``update_colours`` share this render, and none reads depth)."""
+        return self.render(pose, self.colour.cfg.bg_band_px + 2, depth=False)
 
     def silhouette_posteriors(self, pose: torch.Tensor, hist: Optional[torch.Tensor] = None
                               ) -> tuple[torch.Tensor, ...]:
@@ -723,7 +728,7 @@ class RegionModality(Modality):
                 continue
             sp = surface_points(self.cams, c_idx[sel], uvf[sel], tri_sel[sel], verts[b], self.faces)
             X0[sel] = sp.X
-            local[sel] = (sp.bary[:, :, None] * mesh_v[self.faces[tri_sel[sel]]]).sum(1)
+            local[sel] = small_sum(sp.bary[:, :, None] * mesh_v[self.faces[tri_sel[sel]]], 1)
             ok[sel] &= sp.valid
         return ContourLines(b_idx, c_idx, bc, lab, in_model, out_model, slot, local, uvf, nrm, ok, X0, label,
                             group_img, y0, x0)
@@ -734,7 +739,7 @@ class RegionModality(Modality):
         projection gives the normal at another pose."""
         c_idx, uvf, nrm, X0 = lines.c_idx, lines.uv, lines.nrm, lines.X0
         Kinv, Rt, Cc = self._Kinv[c_idx], self._Rt[c_idx], self._centers[c_idx]
-        z = ((X0 - Cc) * Rt[:, :, 2]).sum(1, keepdim=True)                          # camera depth of X0
+        z = small_sum((X0 - Cc) * Rt[:, :, 2], 1, keepdim=True)                          # camera depth of X0
         px = torch.cat([uvf + nrm, torch.ones_like(uvf[:, :1])], 1)
         X1 = Cc + (Rt @ (Kinv @ px[..., None]))[..., 0] * z
         T = self.rig.link_transforms(pose.detach().float())[lines.b_idx, self.body_links[lines.lab]]   # (M, 4, 4)
@@ -813,7 +818,7 @@ def contour_residuals(rig, pose: torch.Tensor, link: torch.Tensor, local: torch.
     rvec = torch.linalg.cross(X, n, dim=-1) - m                                     # Eq. 3, (B, N, 3)
     if normal:
         a = torch.linalg.cross(e, n, dim=-1)
-        r = s * (a * rvec).sum(-1)                                                  # (B, N)
+        r = s * small_sum(a * rvec)                                                  # (B, N)
         return r, (None if Je is None else s[..., None] * Je)
     r = (s[..., None] * rvec).reshape(B, -1)
     J = None
