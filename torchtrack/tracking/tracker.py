@@ -536,23 +536,20 @@ class Tracker:
             info.timing["candidate_ms"] = 1000 * (time.perf_counter() - tc)
             info.timing["candidate_taken"] = float(taken.float().mean())
         self.history = [self.history[-1], pose]
-        # The frame's tail: the colour models' update here, with the next frame's colour cells quantised in a
-        # second thread meanwhile (the next frame starts with them), and the agreement (under the colour models
-        # before this frame's update) here after the update; without a next frame, the agreement goes to the
-        # thread instead. Both read the one render of the tracked pose, made here first (a GL context belongs
-        # to one thread).
+        # The frame's tail: the agreement (under the colour models before this frame's update) in a second
+        # thread while the colour models are updated here, and the next frame's colour cells after it. Both read
+        # the one render of the tracked pose, made here first (a GL context belongs to one thread).
         ta = time.perf_counter()
         self.region.render_split(pose)
-        hist = self.region.colour.hist                  # the update replaces it (it is not changed in place)
+        agreement = self._thread().submit(self.agreement, pose, self.region.colour.hist)
         self._prepare(next_images)
-        agreement = None if next_images is not None else self._thread().submit(self.agreement, pose, hist)
         t1 = time.perf_counter()
         self.region.update_colours(pose)
         t2 = time.perf_counter()
-        info.agreement, info.pixels = self.agreement(pose, hist) if agreement is None else agreement.result()
+        info.agreement, info.pixels = agreement.result()
         t3 = time.perf_counter()
         info.timing["colour_ms"] = 1000 * (t2 - t1)
-        info.timing["agreement_ms"] = 1000 * ((t1 - ta) + (t3 - t2))   # the render, and the agreement (or its wait)
+        info.timing["agreement_ms"] = 1000 * ((t1 - ta) + (t3 - t2))   # the render, and the wait for the thread
         info.ms = 1000 * (t3 - t0)
         return pose, info
 
