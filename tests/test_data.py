@@ -156,30 +156,6 @@ def test_init_pose_names_mismatch(ds_dir):
     expect_error(ds_dir, ds_dir / "init_pose.json", "pose", "expected a list of 4 numbers")
 
 
-@pytest.mark.parametrize("mode", ["RGB", "RGBA", "L", "LA", "P", "P_transparent", "1"])
-def test_read_png_gives_pillows_pixels(tmp_path, mode):
-    """OpenCV decodes the frames; every 8-bit PNG kind a data set may hold comes out as Pillow's RGB."""
-    from PIL import Image
-
-    from torchtrack.data.dataset import _read_png_pillow
-
-    rng = np.random.default_rng(3)
-    rgb = rng.integers(0, 256, (37, 53, 3), dtype=np.uint8)
-    two = rng.integers(0, 256, (37, 53, 2), dtype=np.uint8)
-    im = {"RGB": lambda: Image.fromarray(rgb), "L": lambda: Image.fromarray(rgb[..., 0]),
-          "RGBA": lambda: Image.fromarray(np.dstack([rgb, two[..., :1]])),
-          "LA": lambda: Image.fromarray(two, "LA"), "1": lambda: Image.fromarray(rgb[..., 0] > 128),
-          "P": lambda: Image.fromarray(rgb).convert("P", palette=Image.ADAPTIVE, colors=50),
-          "P_transparent": lambda: Image.fromarray(rgb).convert("P", palette=Image.ADAPTIVE, colors=50)}[mode]()
-    path = tmp_path / "000000.png"
-    im.save(path, transparency=3) if mode == "P_transparent" else im.save(path)
-    got = read_png(path, (53, 37))
-    assert got.shape == (37, 53, 3) and got.dtype == torch.uint8 and got.is_contiguous()
-    assert torch.equal(got, _read_png_pillow(path))
-    with pytest.raises(InputError, match="53×37 but its calibration says 52×37"):
-        read_png(path, (52, 37))
-
-
 def test_write_frame_png_round_trip_and_checks(tmp_path):
     img = torch.randint(0, 256, (H, W, 3), dtype=torch.uint8)
     p = write_frame_png(tmp_path / "a" / "000000.png", img)

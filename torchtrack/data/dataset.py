@@ -52,23 +52,7 @@ def png_size(path: Path) -> tuple[int, int]:
 
 def read_png(path: Path, size: tuple[int, int] | None = None) -> torch.Tensor:
     """Decode a PNG into an (H, W, 3) uint8 tensor (grey/palette/alpha converted to RGB); InputError if it is
-    unreadable or (when given) its (width, height) differs from ``size``.
-
-    OpenCV's decoder (libpng) gives Pillow's pixels in about two thirds of its time (5.7 against 8.9 ms for
-    one of S4-synth's 656×490 frames); a file it cannot read goes to Pillow, which names the fault."""
-    import cv2                       # imported here: ``torchtrack.data`` is imported by code that reads no images
-
-    arr = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)   # BGR; alpha dropped
-    if arr is None:
-        return _read_png_pillow(path, size)
-    if size is not None and (arr.shape[1], arr.shape[0]) != tuple(size):
-        raise InputError(str(path), "size", f"image is {arr.shape[1]}×{arr.shape[0]} but its calibration says "
-                                            f"{size[0]}×{size[1]}")
-    return torch.from_numpy(np.ascontiguousarray(arr[..., ::-1]))
-
-
-def _read_png_pillow(path: Path, size: tuple[int, int] | None = None) -> torch.Tensor:
-    """``read_png`` by Pillow (its errors name what is wrong with the file)."""
+    unreadable or (when given) its (width, height) differs from ``size``."""
     try:
         with Image.open(path) as im:
             im.load()
