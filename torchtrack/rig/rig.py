@@ -102,24 +102,26 @@ class _TreeKinematics:
         self._cast: dict = {}
 
     def _constants(self, dtype):
+        """The frames' constants in ``dtype``: static (F, 4, 4), axis (F, 3), [a]x, a aᵀ − I (F, 3, 3), I₃, and the
+        transforms' last row (1, 1, 1, 4) and the identity (1, 1, 4, 4) (made once: a few ATen calls fewer per
+        call)."""
         if dtype not in self._cast:
-            self._cast[dtype] = tuple(x.to(dtype) for x in (self.static, self.axis, self.cross, self.outer))
+            static, axis, cross, outer = (x.to(dtype) for x in (self.static, self.axis, self.cross, self.outer))
+            eye = torch.eye(3, dtype=dtype)
+            last = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype).reshape(1, 1, 1, 4)
+            self._cast[dtype] = (static, axis, cross, outer - eye, eye, last, torch.eye(4, dtype=dtype)[None, None])
         return self._cast[dtype]
 
     def __call__(self, th: torch.Tensor) -> torch.Tensor:
-        static, axis, cross, outer = self._constants(th.dtype)
+        static, axis, cross, outer_eye, eye, last, eye4 = self._constants(th.dtype)
         B, F_ = th.shape[0], static.shape[0]
         q = th[:, self.joint]                                                          # (B, F)
-        angle = torch.where(self.revolute, q, torch.zeros_like(q))[..., None, None]
-        eye = torch.eye(3, dtype=th.dtype)
+        angle = torch.where(self.revolute, q, 0.0)[..., None, None]
         # Rodrigues: R = I + sin θ [a]x + (1 − cos θ)([a]x)² , ([a]x)² = a aᵀ − I  (identity for fixed frames)
-        R = eye + torch.sin(angle) * cross + (1 - torch.cos(angle)) * (outer - eye)
-        t = torch.where(self.prismatic, q, torch.zeros_like(q))[..., None] * axis      # (B, F, 3)
-        J = torch.zeros(B, F_, 4, 4, dtype=th.dtype)
-        J[..., :3, :3] = R
-        J[..., :3, 3] = t
-        J[..., 3, 3] = 1.0
-        A = torch.cat([static @ J, torch.eye(4, dtype=th.dtype).expand(B, 1, 4, 4)], 1)  # local, (B, F + 1, 4, 4)
+        R = eye + torch.sin(angle) * cross + (1 - torch.cos(angle)) * outer_eye
+        t = torch.where(self.prismatic, q, 0.0)[..., None] * axis                      # (B, F, 3)
+        J = torch.cat([torch.cat([R, t[..., None]], -1), last.expand(B, F_, 1, 4)], -2)   # [R t; 0 1]
+        A = torch.cat([static @ J, eye4.expand(B, 1, 4, 4)], 1)                        # local, (B, F + 1, 4, 4)
         for jump in self.jumps:
             A = A[:, jump] @ A
         return A[:, :F_]

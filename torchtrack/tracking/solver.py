@@ -326,7 +326,10 @@ def levenberg_marquardt(
         ok = running & torch.isfinite(cost_new)
         accept = ok if gn else ok & (cost_new < cost)
         x = torch.where(accept[:, None], x_new, x)
-        blocks = [t.where(accept, b) for t, b in zip(trial, blocks)]
+        if bool(accept.all()):                   # every problem took its step (B = 1: the usual case)
+            blocks = trial
+        elif bool(accept.any()):
+            blocks = [t.where(accept, b) for t, b in zip(trial, blocks)]
         cost_prev = cost
         cost = torch.where(accept, cost_new, cost)
         n_accepted += accept.long()
