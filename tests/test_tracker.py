@@ -473,14 +473,21 @@ def test_hypotheses_from_the_prediction_are_spread_and_solved_while_the_frame_is
     in the prediction is found again by its mirror hypothesis."""
     rig, cams, renderer, bg, pose, _ = scene
     names = list(rig.param_names)
+    from torchtrack.motion.posemodel import PoseModelConfig, build_pose_model
+
     frames = moving_frames(scene, 6, 0.02, "left_knee", -0.04)
-    kinds = ("uncrossed", "mirror_left", "mirror_right")
+    kinds = ("uncrossed", "mirror_left", "mirror_right", "model_right")
+    gmm = build_pose_model(PoseModelConfig(clips=("humanoid3d_walk",), components=2, iterations=5))
     runs, due = {}, {}
     for workers, parallel in ((1, "process"), (2, "process"), (2, "thread")):
         tc, rc, cc = small_configs(2)
         tc.leg_hypothesis_every, tc.leg_hypotheses, tc.hypothesis_start = 2, kinds, "prediction"
         tc.workers, tc.parallel = workers, parallel
         tracker = Tracker(rig, cams, tc, rc, cc, renderer=renderer)
+        if workers == 2 and parallel == "process":     # the pose model is needed, and checked, here
+            with pytest.raises(ValueError, match="needs the pose model"):
+                tracker.begin_leg_hypotheses((3,), pose[None])
+        tracker.pose_model = gmm
         tracker.start(pose[None], frames[0])
         out = []
         for t in range(1, 6):
@@ -496,18 +503,18 @@ def test_hypotheses_from_the_prediction_are_spread_and_solved_while_the_frame_is
         assert len(tracker._processes) == (workers == 2 and parallel == "process")
         tracker.close()
         runs[workers, parallel] = out
-    # every 2: hypotheses 0 and 2 on even frames, 1 on odd ones
-    assert due == {1: (1,), 2: (0, 2), 3: (1,), 4: (0, 2), 5: (1,)}
+    # every 2: hypotheses 0 and 2 on even frames, 1 and 3 on odd ones
+    assert due == {1: (1, 3), 2: (0, 2), 3: (1, 3), 4: (0, 2), 5: (1, 3)}
     for key in ((2, "process"), (2, "thread")):
         for a, b in zip(runs[1, "process"], runs[key]):
             for x, y in zip(a, b):
                 assert x == y if isinstance(x, tuple) else torch.equal(x, y), key
     est3, kinds3, kept3 = runs[1, "process"][2][:3]
-    assert kinds3 == ("mirror_left",) and int(kept3[0]) == 0
+    assert kinds3 == ("mirror_left", "model_right") and int(kept3[0]) == 0
     assert abs(float(est3[0, names.index("left_hip_x")] - pose[names.index("left_hip_x")])) < 0.3
     with pytest.raises(ValueError, match="hypothesis_start"):
         TrackerConfig(hypothesis_start="later")
-    tracker = Tracker(rig, cams, TrackerConfig(leg_hypothesis_every=5, leg_hypotheses=kinds), renderer=renderer)
+    tracker = Tracker(rig, cams, TrackerConfig(leg_hypothesis_every=5, leg_hypotheses=kinds[:3]), renderer=renderer)
     assert [tracker.hypotheses_due(t) for t in range(1, 6)] == [(), (), (), (), (0, 1, 2)]
     with pytest.raises(ValueError, match="positions"):
         tracker.choose_leg_hypothesis(pose[None], (3,))

@@ -29,6 +29,7 @@ import sys
 import traceback
 from multiprocessing.connection import Connection
 from pathlib import Path
+from typing import Optional
 
 import torch
 
@@ -115,7 +116,10 @@ class HypothesisProcess:
         tracker: the calling ``Tracker``; the worker builds a shadow of its rig, cameras and configs.
 
     ``submit(tracker, starts)`` sends the frame's state and the start poses (each (B, P)) and returns at once;
-    ``results()`` waits for their (pose (B, P), score (B,)) in order. One job at a time.
+    ``results()`` waits for their (pose (B, P), score (B,)) in order. One job at a time. ``submit(tracker, poses,
+    kinds)``: the worker makes each start itself, leg hypothesis ``kinds[i]`` from ``poses[i]``
+    (``Tracker.leg_hypothesis``, the same start poses), so that the caller does not wait for them (the
+    "uncrossed" start is an LM fit of its own).
     """
 
     def __init__(self, tracker):
@@ -136,11 +140,16 @@ class HypothesisProcess:
         _send(self.conn, ("init", (tracker.rig, r.cams, tracker.cfg, r.cfg, r.colour.cfg), torch.get_num_threads()))
         self.pending = False
 
-    def submit(self, tracker, starts: list) -> None:
+    def submit(self, tracker, starts: list, kinds: Optional[list] = None) -> None:
         if self.pending:
             raise RuntimeError("HypothesisProcess.submit: the last job's results were not collected")
+        if kinds is not None and len(kinds) != len(starts):
+            raise ValueError(f"HypothesisProcess.submit: {len(kinds)} kinds for {len(starts)} poses")
+        # the pose model (~80 kB pickled) travels with the jobs that start from it only
+        model = tracker.pose_model if kinds and any(k.startswith("model_") for k in kinds) else None
         try:
-            _send(self.conn, ("solve", frame_state(tracker), list(starts)))
+            _send(self.conn, ("solve", frame_state(tracker), list(starts), None if kinds is None else list(kinds),
+                              model))
         except OSError:
             self._exited()
         self.pending = True
@@ -194,9 +203,12 @@ def main(argv: list) -> int:
                 break
             if msg[0] == "close":
                 break
-            _, state, starts = msg
+            _, state, starts, kinds, model = msg
             try:
                 load_state(shadow, state)
+                if kinds is not None:
+                    shadow.pose_model = model
+                    starts = [shadow.leg_hypothesis(k, p) for k, p in zip(kinds, starts)]
                 out = [shadow.solve_and_score(p) for p in starts]
             except Exception:  # the caller raises it with this traceback
                 _send(conn, ("error", traceback.format_exc()))

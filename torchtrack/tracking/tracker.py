@@ -271,10 +271,14 @@ class Tracker:
         if kind == "uncrossed":
             return uncrossed_legs(self.rig, pose, self.lower, self.upper)
         if kind.startswith("model_"):
-            if self.pose_model is None:
-                raise ValueError(f"tracker.leg_hypotheses: {kind!r} needs the pose model (Tracker.pose_model)")
+            self._check_pose_model(kind)
             return model_leg(self.rig, pose, kind.split("_")[1], self.pose_model, self.lower, self.upper)
         return mirrored_leg(self.rig, pose, kind.split("_")[1], self.lower, self.upper)
+
+    def _check_pose_model(self, kind: str) -> None:
+        """ValueError where hypothesis ``kind`` starts from the pose model and the tracker has none."""
+        if kind.startswith("model_") and self.pose_model is None:
+            raise ValueError(f"tracker.leg_hypotheses: {kind!r} needs the pose model (Tracker.pose_model)")
 
     def try_leg_hypotheses(self, pose: torch.Tensor) -> tuple[torch.Tensor, float]:
         """``choose_leg_hypothesis``'s pose (B, P) and the fraction of problems that switched (``pose`` and 0
@@ -375,15 +379,18 @@ class Tracker:
         take them now and solve them while this process tracks the frame from the same ``start``. Returns the job
         for ``end_leg_hypotheses``."""
         which = self._which(which)
-        starts = [self.leg_hypothesis(self.cfg.leg_hypotheses[j], start) for j in which]
+        kinds = [self.cfg.leg_hypotheses[j] for j in which]
         if not self._in_processes():
-            return which, starts, []
+            return which, [self.leg_hypothesis(kind, start) for kind in kinds], []
+        for kind in kinds:                      # its error here rather than from the process
+            self._check_pose_model(kind)
         self._start_processes()
         self.region.prepare_cells(start)        # the cells the frame's first render (at ``start``) would make
-        procs = self._processes[:min(self.cfg.workers - 1, len(starts))]
-        for k, proc in enumerate(procs):
-            proc.submit(self, starts[k::len(procs)])
-        return which, starts, procs
+        procs = self._processes[:min(self.cfg.workers - 1, len(kinds))]
+        for k, proc in enumerate(procs):        # each process makes its start poses (leg_hypothesis) itself
+            mine = kinds[k::len(procs)]
+            proc.submit(self, [start] * len(mine), mine)
+        return which, None, procs
 
     def end_leg_hypotheses(self, job: tuple, pose: torch.Tensor, veto: Optional[dict] = None) -> HypothesisChoice:
         """``begin_leg_hypotheses``' hypotheses refined (or their results collected) and the choice between them
@@ -394,7 +401,7 @@ class Tracker:
         score = self.region.image_score(pose)        # while the processes finish theirs
         shares = [proc.results() for proc in procs]
         n = len(procs)
-        return self._choose(pose, which, [shares[i % n][i // n] for i in range(len(starts))], score, veto)
+        return self._choose(pose, which, [shares[i % n][i // n] for i in range(len(which))], score, veto)
 
     def _side_by_side(self, starts: list) -> list:
         """``solve_and_score`` of every start, in order, on ``workers`` solvers: start i on solver i mod workers,
