@@ -20,7 +20,8 @@ against the defaults); ``--baseline-set KEY=VALUE`` changes one of the baseline 
 the same code).
 
 Each run is a fresh subprocess (its peak RSS is its own plus that of its tracker's hypothesis processes) that reads
-the frames as ``pipeline.track_pass`` does, one ahead in a thread (``Stepper``). Further runs: ``--batch B`` (B
+the frames as ``pipeline.track_pass`` does, one ahead in a thread (``Stepper``); an unpaired run also reports its
+CPU per frame, of its own threads and of its hypothesis processes, and the cores they kept busy. Further runs: ``--batch B`` (B
 copies of the sequence in one batched solve, fewer frames), ``--recording DIR`` (a user's recording at its working
 scale with configs/recording.toml's tracker settings), and of this checkout only ``--scaling`` (the rendered rig
 scene of ``scene`` with 1, 2, 4, 8 views at 656×490 and 4 views at 0.5×, 1×, 2× that size). ``--profile-frames``
@@ -176,6 +177,20 @@ def peak_rss_mb(tracker) -> float:
     return total
 
 
+def cpu_seconds(tracker) -> dict:
+    """CPU seconds so far of this process (all its threads: the frame's, its tail's, the reader's, Mesa's) and of
+    the tracker's hypothesis processes (Linux's /proc; 0 where unreadable, and for older checkouts)."""
+    t = os.times()
+    hyp = 0.0
+    for proc in getattr(tracker, "_processes", []):
+        try:
+            fields = Path(f"/proc/{proc.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            hyp += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")     # utime + stime
+        except (OSError, ValueError, IndexError):
+            pass
+    return {"this_process": t.user + t.system, "hypothesis_processes": hyp}
+
+
 def paired_worker(spec: dict) -> None:
     """Track on request: each line "a b" on stdin tracks frames a..b−1 (in order, from where the last request
     ended) and answers one JSON line with their ms; the driver alternates two such workers (``paired``)."""
@@ -201,15 +216,22 @@ def run_worker(spec: dict) -> dict:
         prof = cProfile.Profile()
     ms, iters, stages = [], [], []
     step = Stepper(tracker, batch, spec["frames"])
+    cpu0 = wall0 = None
     for t in range(1, spec["frames"]):
-        if prof is not None and t == 3:
-            prof.enable()
+        if t == 3:       # the hypothesis process has started by now: frame 1 waited for its first answer
+            if prof is not None:
+                prof.enable()
+            cpu0, wall0 = cpu_seconds(tracker), time.perf_counter()
         _, info = step(t)
         if t > 2:
             ms.append(info.ms)
             iters.append(float(info.lm_iterations.float().mean()))
             stages.append(info.timing)
+    cpu1, wall1 = cpu_seconds(tracker), time.perf_counter()
     out = {"B": B, "frames_timed": len(ms), "ms": ms, "lm_iterations_per_frame": statistics.mean(iters),
+           # CPU per frame of the timed frames (reading the next frames included), and the cores they kept busy
+           "cpu_ms_per_frame": {k: 1000 * (cpu1[k] - cpu0[k]) / len(ms) for k in cpu0},
+           "cores_busy": sum(cpu1[k] - cpu0[k] for k in cpu0) / (wall1 - wall0),
            "stage_ms_mean": {k: statistics.mean(s.get(k, 0.0) for s in stages) for k in stages[0]},
            "peak_rss_mb": peak_rss_mb(tracker),
            "images": f"{len(cams)} views {cams[0].width}x{cams[0].height}"}
@@ -372,6 +394,8 @@ def line(name: str, r: dict) -> str:
     return (f"{name}: {r['mean_ms_per_frame']:.0f} ms/frame mean, {r['median_ms_per_frame']:.0f} median, "
             f"{r['p95_ms_per_frame']:.0f} p95 ({r['mean_ms_per_frame_per_problem']:.0f} per problem at B={r['B']}), "
             f"{r['lm_iterations_per_frame']:.1f} LM iterations/frame, peak RSS {r['peak_rss_mb']:.0f} MB, "
+            + (f"CPU {r['cpu_ms_per_frame']['this_process']:.0f} + {r['cpu_ms_per_frame']['hypothesis_processes']:.0f}"
+               f" ms/frame ({r['cores_busy']:.2f} cores busy), " if "cpu_ms_per_frame" in r else "") +
             f"{r['images']} ({r['wall_s']:.0f} s)")
 
 
