@@ -6,7 +6,8 @@ interpreter of its own (docs/results.md, "Speed of the initial step"). ``Hypothe
 process (``main``), which builds a shadow ``Tracker`` of the same rig, cameras and configs (with its own renderer)
 and then, per job, takes the frame's state — the colour cells of the images (the images themselves only where
 they are not quantised yet), the colour histograms, the frame's modalities and the solver settings — and start
-poses, and answers each start's ``Tracker.solve_and_score``. It runs with the caller's number of torch threads
+poses (or poses and leg-hypothesis kinds, whose start poses it makes itself: ``Tracker.leg_hypothesis``, with the
+pose model where a kind needs it), and answers each start's ``Tracker.solve_and_score``. It runs with the caller's number of torch threads
 on the same inputs, so its results are the ones the calling process would get (``tests/test_tracker.py``).
 
 The frame's modalities (priors, the temporal term, the pose model) travel as copies, pickled with the tracker's

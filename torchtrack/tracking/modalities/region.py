@@ -313,7 +313,7 @@ def line_distribution(b_idx, c_idx, bc, lab, in_model, out_model, bg_row, uv, nr
     pf = (hf / (hf + hb)).clamp(posterior_clip, 1 - posterior_clip)
     logit = torch.where(usable, torch.log(pf) - torch.log1p(-pf), torch.zeros_like(pf))
     # segment log-odds: product of the s pixel likelihoods (P samples stand for s pixels)
-    seg = small_sum(logit.reshape(M, 2 * n_seg, P)) * (s_line[:, None] / P)            # (M, 2n)
+    seg = small_sum(logit.reshape(M, 2 * n_seg, P)) * (s_line[:, None] / P)         # (M, 2n)
     pseg = torch.sigmoid(seg)
     x = i - n_seg + 0.5                                                             # segment centres
     d = torch.arange(-(n_seg - 1), n_seg, dtype=torch.float32)                      # candidate boundaries
@@ -739,7 +739,7 @@ class RegionModality(Modality):
         projection gives the normal at another pose."""
         c_idx, uvf, nrm, X0 = lines.c_idx, lines.uv, lines.nrm, lines.X0
         Kinv, Rt, Cc = self._Kinv[c_idx], self._Rt[c_idx], self._centers[c_idx]
-        z = small_sum((X0 - Cc) * Rt[:, :, 2], 1, keepdim=True)                          # camera depth of X0
+        z = small_sum((X0 - Cc) * Rt[:, :, 2], 1, keepdim=True)                     # camera depth of X0
         px = torch.cat([uvf + nrm, torch.ones_like(uvf[:, :1])], 1)
         X1 = Cc + (Rt @ (Kinv @ px[..., None]))[..., 0] * z
         T = self.rig.link_transforms(pose.detach().float())[lines.b_idx, self.body_links[lines.lab]]   # (M, 4, 4)
@@ -818,7 +818,7 @@ def contour_residuals(rig, pose: torch.Tensor, link: torch.Tensor, local: torch.
     rvec = torch.linalg.cross(X, n, dim=-1) - m                                     # Eq. 3, (B, N, 3)
     if normal:
         a = torch.linalg.cross(e, n, dim=-1)
-        r = s * small_sum(a * rvec)                                                  # (B, N)
+        r = s * small_sum(a * rvec)                                                 # (B, N)
         return r, (None if Je is None else s[..., None] * Je)
     r = (s[..., None] * rvec).reshape(B, -1)
     J = None
