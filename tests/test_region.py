@@ -333,6 +333,23 @@ def test_dilate3_is_a_3x3_max_filter():
     assert torch.equal(dilate3(m), ref)
 
 
+@pytest.mark.parametrize("shape", [(4, 3, 300, 260), (12, 3, 290, 270), (2, 3, 100, 90)])
+@pytest.mark.parametrize("sigma", [1.0, 2.0])
+def test_the_banded_blur_is_kornias_to_the_bit(shape, sigma):
+    """The images' blur runs band by band (several bands of rows and of images here, with the y-taps' halo
+    between them); kornia's blur gives the same values, also for an image small enough for kornia's own
+    convolution path."""
+    import kornia
+
+    from torchtrack.tracking.colour import gaussian_blur
+
+    g = torch.Generator().manual_seed(int(sigma) + shape[0])
+    x = torch.randint(0, 256, shape, generator=g).float() / 255.0
+    k = 2 * int(round(2.5 * sigma)) + 1
+    want = kornia.filters.gaussian_blur2d(x, (k, k), (sigma, sigma), border_type="replicate")
+    assert torch.equal(gaussian_blur(x, k, sigma), want)
+
+
 def test_renders_of_a_frame_are_reused_for_the_same_pose_and_margin(scene):
     """The tracked pose is scored, checked and split for the colours from one render: a second ``render`` at
     the same pose and margin returns the kept one, another pose or margin renders anew, and new images drop

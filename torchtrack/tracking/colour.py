@@ -45,6 +45,7 @@ Shapes: B problems, C cameras, images (B, C, H, W, 3) uint8, labels (B, C, H, W)
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass
 
 import kornia
@@ -96,6 +97,47 @@ class ColourConfig:
                 raise ValueError(f"colour.{k} must lie in (0, 1], got {getattr(self, k)}")
 
 
+_BAND_FLOATS = 1 << 18   # floats of one band of the blur (1 MB): it stays in the CPU's cache through the taps
+
+
+def gaussian_blur(x: torch.Tensor, k: int, sigma: float) -> torch.Tensor:
+    """``kornia.filters.gaussian_blur2d(x, (k, k), (σ, σ), border_type="replicate")`` of x (N, C, H, W) float.
+
+    Where kornia takes its CPU path for large images (weighted slices of the padded image, the k x-taps and then
+    the k y-taps, each a pass over all N images), the same taps in the same order, band by band: a few images and
+    rows at a time, with the y-taps' halo of k // 2 rows, small enough to stay in the cache through the taps. The
+    same values to the bit (``tests/test_region.py``) in about a third of the time that kornia's passes over the
+    whole images spend waiting on memory. Elsewhere kornia itself."""
+    gauss = importlib.import_module("kornia.filters.gaussian")     # the module (``kornia.filters.gaussian`` is
+    if not gauss._gaussian_blur2d_cpu_eligible(x):                  # also a function's name)
+        return kornia.filters.gaussian_blur2d(x, (k, k), (sigma, sigma), border_type="replicate")
+    kernel = kornia.filters.get_gaussian_kernel1d(k, torch.tensor([[float(sigma)]], dtype=x.dtype))   # (1, k)
+    taps = [kernel[:, i, None, None, None] for i in range(k)]
+    N, C, H, W = x.shape
+    r = k // 2
+    padded = F.pad(x, [r, r, 0, 0], mode="replicate")                              # (N, C, H, W + 2r)
+
+    def weighted(src, axis, size):       # Σ_i taps[i] · src shifted by i along axis, as kornia adds them
+        acc = src.narrow(axis, 0, size) * taps[0]
+        for i in range(1, k):
+            acc.addcmul_(src.narrow(axis, i, size), taps[i])
+        return acc
+
+    out = torch.empty_like(x)
+    n = max(1, min(N, _BAND_FLOATS // (C * (W + 2 * r) * 32)))                     # images per band
+    rows = max(1, _BAND_FLOATS // (n * C * (W + 2 * r)))                            # rows per band
+    for i in range(0, N, n):
+        for a in range(0, H, rows):
+            b = min(H, a + rows)
+            lo, hi = max(0, a - r), min(H, b + r)
+            xs = weighted(padded[i:i + n, :, lo:hi], -1, W)                         # the x-taps of rows lo..hi
+            # the y-taps' padding: rows of the neighbouring bands, the image's edge rows where there are none
+            ys = torch.cat([xs[:, :, :1].expand(-1, -1, r - (a - lo), -1), xs,
+                            xs[:, :, -1:].expand(-1, -1, r - (hi - b), -1)], 2)     # (n, C, b − a + 2r, W)
+            out[i:i + n, :, a:b] = weighted(ys, -2, b - a)
+    return out
+
+
 def quantise_images(images: torch.Tensor, cfg: ColourConfig, dtype: torch.dtype = torch.long) -> torch.Tensor:
     """Histogram cell of every pixel.
 
@@ -111,7 +153,7 @@ def quantise_images(images: torch.Tensor, cfg: ColourConfig, dtype: torch.dtype 
     x = images.reshape(-1, H, W, 3).permute(0, 3, 1, 2).contiguous().float() / 255.0   # (N, 3, H, W)
     if cfg.blur_sigma > 0:
         k = 2 * int(round(2.5 * cfg.blur_sigma)) + 1
-        x = kornia.filters.gaussian_blur2d(x, (k, k), (cfg.blur_sigma, cfg.blur_sigma), border_type="replicate")
+        x = gaussian_blur(x, k, cfg.blur_sigma)
     if cfg.space == "lab":
         lab = kornia.color.rgb_to_lab(x.clamp(0, 1))                                 # L ∈ [0,100], a,b ≈ ±128
         x = torch.stack([lab[:, 0] / 100.0, (lab[:, 1] + 128.0) / 256.0, (lab[:, 2] + 128.0) / 256.0], 1)
