@@ -97,7 +97,7 @@ class ColourConfig:
                 raise ValueError(f"colour.{k} must lie in (0, 1], got {getattr(self, k)}")
 
 
-_BAND_FLOATS = 1 << 18   # floats of one band of the blur (1 MB): it stays in the CPU's cache through the taps
+_BAND_FLOATS = 1 << 20   # floats of one band of the blur (4 MB): it stays in the CPU's cache through the taps
 
 
 def gaussian_blur(x: torch.Tensor, k: int, sigma: float) -> torch.Tensor:
