@@ -106,8 +106,9 @@ def gaussian_blur(x: torch.Tensor, k: int, sigma: float) -> torch.Tensor:
     Where kornia takes its CPU path for large images (weighted slices of the padded image, the k x-taps and then
     the k y-taps, each a pass over all N images), the same taps in the same order, band by band: a few images and
     rows at a time, with the y-taps' halo of k // 2 rows, small enough to stay in the cache through the taps. The
-    same values to the bit (``tests/test_region.py``) in about a third of the time that kornia's passes over the
-    whole images spend waiting on memory. Elsewhere kornia itself."""
+    same values to the bit (``tests/test_region.py``), without kornia's passes over all the images waiting on
+    memory (1.19× per frame at B = 8, where the frame waits for the next one's quantisation; docs/results.md).
+    Elsewhere kornia itself."""
     gauss = importlib.import_module("kornia.filters.gaussian")     # the module (``kornia.filters.gaussian`` is
     if not gauss._gaussian_blur2d_cpu_eligible(x):                  # also a function's name)
         return kornia.filters.gaussian_blur2d(x, (k, k), (sigma, sigma), border_type="replicate")
@@ -124,7 +125,7 @@ def gaussian_blur(x: torch.Tensor, k: int, sigma: float) -> torch.Tensor:
         return acc
 
     out = torch.empty_like(x)
-    n = max(1, min(N, _BAND_FLOATS // (C * (W + 2 * r) * 32)))                     # images per band
+    n = max(1, min(N, _BAND_FLOATS // (C * (W + 2 * r) * 32)))     # images per band (at least 32 rows of each)
     rows = max(1, _BAND_FLOATS // (n * C * (W + 2 * r)))                            # rows per band
     for i in range(0, N, n):
         for a in range(0, H, rows):
