@@ -21,11 +21,11 @@ the same code).
 
 Each run is a fresh subprocess (its peak RSS is its own plus that of its tracker's hypothesis processes) that reads
 the frames as ``pipeline.track_pass`` does, one ahead in a thread (``Stepper``); an unpaired run also reports its
-CPU per frame, of its own threads and of its hypothesis processes, and the cores they kept busy. Further runs: ``--batch B`` (B
-copies of the sequence in one batched solve, fewer frames), ``--recording DIR`` (a user's recording at its working
-scale with configs/recording.toml's tracker settings), and of this checkout only ``--scaling`` (the rendered rig
-scene of ``scene`` with 1, 2, 4, 8 views at 656×490 and 4 views at 0.5×, 1×, 2× that size). ``--profile-frames``
-frames of both versions run under cProfile for the top functions.
+CPU per frame, of its own threads and of its hypothesis processes, and the cores they kept busy. Further runs:
+``--batch B`` (B copies of the sequence in one batched solve, fewer frames), ``--recording DIR`` (a user's recording
+at its working scale with configs/recording.toml's tracker settings), and of this checkout only ``--scaling`` (the
+rendered rig scene of ``scene`` with 1, 2, 4, 8 views at 656×490 and 4 views at 0.5×, 1×, 2× that size).
+``--profile-frames`` frames of both versions run under cProfile for the top functions.
 """
 
 from __future__ import annotations

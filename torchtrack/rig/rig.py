@@ -102,7 +102,7 @@ class _TreeKinematics:
         self._cast: dict = {}
 
     def _constants(self, dtype):
-        """The frames' constants in ``dtype``: static (F, 4, 4), axis (F, 3), [a]x, a aᵀ − I (F, 3, 3), I₃, and the
+        """The frames' constants in ``dtype``: static (F, 4, 4), axis (F, 3), [a]x, a aᵀ − I (F, 3, 3), I₃, the
         transforms' last row (1, 1, 1, 4) and the identity (1, 1, 4, 4) (made once: a few ATen calls fewer per
         call)."""
         if dtype not in self._cast:

@@ -7,8 +7,9 @@ process (``main``), which builds a shadow ``Tracker`` of the same rig, cameras a
 and then, per job, takes the frame's state — the colour cells of the images (the images themselves only where
 they are not quantised yet), the colour histograms, the frame's modalities and the solver settings — and start
 poses (or poses and leg-hypothesis kinds, whose start poses it makes itself: ``Tracker.leg_hypothesis``, with the
-pose model where a kind needs it), and answers each start's ``Tracker.solve_and_score``. It runs with the caller's number of torch threads
-on the same inputs, so its results are the ones the calling process would get (``tests/test_tracker.py``).
+pose model where a kind needs it), and answers each start's ``Tracker.solve_and_score``. It runs with the caller's
+number of torch threads on the same inputs, so its results are the ones the calling process would get
+(``tests/test_tracker.py``).
 
 The frame's modalities (priors, the temporal term, the pose model) travel as copies, pickled with the tracker's
 region modality and rig as references (``dump_modalities``): the receiver puts its own in. The tracker solves
