@@ -174,7 +174,7 @@ class CameraSet:
         self._K64 = torch.stack([c._K64 for c in cameras])
         self._R64 = torch.stack([c._R64 for c in cameras])
         self._t64 = torch.stack([c._t64 for c in cameras])
-        self._Kinv64 = torch.linalg.inv(self._K64)
+        self._Kinv64 = torch.stack([c._Kinv64 for c in cameras])
         self.K, self.R, self.t = self._K64.float(), self._R64.float(), self._t64.float()
         self.centers = torch.stack([c.center for c in cameras])
 

@@ -3,7 +3,7 @@
 ``small_sum``: a sum over a dimension of two to four entries (the x, y, z of a point, a 3×3 row) as one add per
 entry. ATen's reduction kernel adds so few entries one after another, so the values are the same to the bit, but
 its set-up costs more than the adds: on the CPU, summing the last dimension of (1440, 3) float64 products takes
-~43 µs against ~11 µs, of (1440, 3, 3) ~116 µs against ~15 µs (``tests/test_core.py`` checks the equality).
+~43 µs against ~11 µs, of (1440, 3, 3) ~116 µs against ~15 µs (``tests/test_tensors.py`` checks the equality).
 """
 
 from __future__ import annotations

@@ -98,6 +98,9 @@ class ColourConfig:
 
 
 _BAND_FLOATS = 1 << 20   # floats of one band of the blur (4 MB): it stays in the CPU's cache through the taps
+# kornia's Gaussian module, for its test of when its blur takes its CPU path (``kornia.filters.gaussian`` is also a
+# function's name, so the module is looked up by name)
+_KORNIA_GAUSSIAN = importlib.import_module("kornia.filters.gaussian")
 
 
 def gaussian_blur(x: torch.Tensor, k: int, sigma: float) -> torch.Tensor:
@@ -109,8 +112,7 @@ def gaussian_blur(x: torch.Tensor, k: int, sigma: float) -> torch.Tensor:
     same values to the bit (``tests/test_region.py``), without kornia's passes over all the images waiting on
     memory (1.19× per frame at B = 8, where the frame waits for the next one's quantisation; docs/results.md).
     Elsewhere kornia itself."""
-    gauss = importlib.import_module("kornia.filters.gaussian")     # the module (``kornia.filters.gaussian`` is
-    if not gauss._gaussian_blur2d_cpu_eligible(x):                  # also a function's name)
+    if not _KORNIA_GAUSSIAN._gaussian_blur2d_cpu_eligible(x):
         return kornia.filters.gaussian_blur2d(x, (k, k), (sigma, sigma), border_type="replicate")
     kernel = kornia.filters.get_gaussian_kernel1d(k, torch.tensor([[float(sigma)]], dtype=x.dtype))   # (1, k)
     taps = [kernel[:, i, None, None, None] for i in range(k)]

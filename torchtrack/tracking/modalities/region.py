@@ -431,7 +431,7 @@ class RegionModality(Modality):
         self.slot_link = torch.arange(L).repeat_interleave(K).repeat(C)             # (N,) compact
         self.slot_rig_link = self.body_links[self.slot_link]                        # (N,) rig link index
         K64, R64 = self.cams._K64, self.cams._R64
-        self._Kinv = torch.linalg.inv(K64).float()                                  # (C, 3, 3)
+        self._Kinv = self.cams._Kinv64.float()                                      # (C, 3, 3)
         self._Rt = R64.transpose(1, 2).float()                                      # (C, 3, 3) camera -> world
         self._centers = self.cams.centers.float()                                   # (C, 3)
         self._focal = ((K64[:, 0, 0] + K64[:, 1, 1]) / 2).float()                   # (C,)
