@@ -350,6 +350,33 @@ def test_the_banded_blur_is_kornias_to_the_bit(shape, sigma):
     assert torch.equal(gaussian_blur(x, k, sigma), want)
 
 
+@pytest.mark.parametrize("shape", [(40, 260, 270), (3, 300, 250), (2, 100, 90)])
+@pytest.mark.parametrize("sigma,space", [(1.0, "rgb"), (2.0, "rgb"), (0.0, "rgb"), (1.0, "lab")])
+def test_the_banded_quantisation_is_the_whole_images_to_the_bit(shape, sigma, space):
+    """``quantise_images`` converts, blurs and quantises band by band (here several bands of images and of rows
+    for the first shape, of rows for the second; the third is small enough for kornia's convolution path); done
+    on the whole images in one pass each, with kornia's blur, the cells are the same."""
+    import kornia
+
+    g = torch.Generator().manual_seed(shape[0] + int(10 * sigma))
+    img = torch.randint(0, 256, (*shape, 3), generator=g, dtype=torch.uint8)
+    img[0, :40] = 255                                               # bins at both ends, and flat regions
+    img[-1, :, :30] = 0
+    cfg = ColourConfig(blur_sigma=sigma, space=space)
+    x = img.permute(0, 3, 1, 2).contiguous().float() / 255.0
+    if sigma > 0:
+        k = 2 * int(round(2.5 * sigma)) + 1
+        x = kornia.filters.gaussian_blur2d(x, (k, k), (sigma, sigma), border_type="replicate")
+    if space == "lab":
+        lab = kornia.color.rgb_to_lab(x.clamp(0, 1))
+        x = torch.stack([lab[:, 0] / 100.0, (lab[:, 1] + 128.0) / 256.0, (lab[:, 2] + 128.0) / 256.0], 1)
+    q = (x * cfg.bins).to(torch.int16).clamp_(0, cfg.bins - 1)
+    want = (q[:, 0] * cfg.bins + q[:, 1]) * cfg.bins + q[:, 2]
+    got = quantise_images(img, cfg, torch.int16)
+    assert got.dtype == torch.int16 and torch.equal(got, want)
+    assert torch.equal(quantise_images(img.reshape(1, *img.shape), cfg, torch.int16)[0], want)   # leading dims
+
+
 def test_renders_of_a_frame_are_reused_for_the_same_pose_and_margin(scene):
     """The tracked pose is scored, checked and split for the colours from one render: a second ``render`` at
     the same pose and margin returns the kept one, another pose or margin renders anew, and new images drop

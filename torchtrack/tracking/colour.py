@@ -98,9 +98,45 @@ class ColourConfig:
 
 
 _BAND_FLOATS = 1 << 20   # floats of one band of the blur (4 MB): it stays in the CPU's cache through the taps
+_QUANTISE_BAND_FLOATS = 1 << 19   # floats of one band of ``quantise_images`` (2 MB; it holds a few such arrays)
 # kornia's Gaussian module, for its test of when its blur takes its CPU path (``kornia.filters.gaussian`` is also a
 # function's name, so the module is looked up by name)
 _KORNIA_GAUSSIAN = importlib.import_module("kornia.filters.gaussian")
+
+
+def _blur_bands(N: int, C: int, H: int, W: int, r: int, band_floats: int):
+    """The bands of the banded blur of (N, C, H, W) images with y-halo r: (i, j, a, b, lo, hi) for images
+    [i, j) and rows [a, b), whose y-taps need rows [lo, hi) (at least 32 rows of each image per band)."""
+    n = max(1, min(N, band_floats // (C * (W + 2 * r) * 32)))                    # images per band
+    rows = max(1, band_floats // (n * C * (W + 2 * r)))                            # rows per band
+    for i in range(0, N, n):
+        for a in range(0, H, rows):
+            b = min(H, a + rows)
+            yield i, min(N, i + n), a, b, max(0, a - r), min(H, b + r)
+
+
+def _blur_band(x: torch.Tensor, taps: list, a: int, b: int, lo: int, hi: int, H: int) -> torch.Tensor:
+    """Rows [a, b) of the blur of images whose rows [lo, hi) are x (n, C, hi − lo, W) (``_blur_bands``), with
+    kornia's replicate border at rows 0 and H − 1 and at both ends of every row: (n, C, b − a, W)."""
+    k, r, W = len(taps), len(taps) // 2, x.shape[-1]
+
+    def weighted(src, axis, size):       # Σ_i taps[i] · src shifted by i along axis, as kornia adds them
+        acc = src.narrow(axis, 0, size) * taps[0]
+        for i in range(1, k):
+            acc.addcmul_(src.narrow(axis, i, size), taps[i])
+        return acc
+
+    xs = weighted(F.pad(x, [r, r, 0, 0], mode="replicate"), -1, W)                 # the x-taps of rows lo..hi
+    # the y-taps' padding: rows of the neighbouring bands, the image's edge rows where there are none
+    ys = torch.cat([xs[:, :, :1].expand(-1, -1, r - (a - lo), -1), xs,
+                    xs[:, :, -1:].expand(-1, -1, r - (hi - b), -1)], 2)             # (n, C, b − a + 2r, W)
+    return weighted(ys, -2, b - a)
+
+
+def _gaussian_taps(k: int, sigma: float, dtype: torch.dtype) -> list:
+    """kornia's 1-D Gaussian kernel of size k as k (1, 1, 1, 1) taps (broadcast over (N, C, H, W))."""
+    kernel = kornia.filters.get_gaussian_kernel1d(k, torch.tensor([[float(sigma)]], dtype=dtype))      # (1, k)
+    return [kernel[:, i, None, None, None] for i in range(k)]
 
 
 def gaussian_blur(x: torch.Tensor, k: int, sigma: float) -> torch.Tensor:
@@ -110,34 +146,14 @@ def gaussian_blur(x: torch.Tensor, k: int, sigma: float) -> torch.Tensor:
     the k y-taps, each a pass over all N images), the same taps in the same order, band by band: a few images and
     rows at a time, with the y-taps' halo of k // 2 rows, small enough to stay in the cache through the taps. The
     same values to the bit (``tests/test_region.py``), without kornia's passes over all the images waiting on
-    memory (1.19× per frame at B = 8, where the frame waits for the next one's quantisation; docs/results.md).
-    Elsewhere kornia itself."""
+    memory. Elsewhere kornia itself."""
     if not _KORNIA_GAUSSIAN._gaussian_blur2d_cpu_eligible(x):
         return kornia.filters.gaussian_blur2d(x, (k, k), (sigma, sigma), border_type="replicate")
-    kernel = kornia.filters.get_gaussian_kernel1d(k, torch.tensor([[float(sigma)]], dtype=x.dtype))   # (1, k)
-    taps = [kernel[:, i, None, None, None] for i in range(k)]
+    taps = _gaussian_taps(k, sigma, x.dtype)
     N, C, H, W = x.shape
-    r = k // 2
-    padded = F.pad(x, [r, r, 0, 0], mode="replicate")                              # (N, C, H, W + 2r)
-
-    def weighted(src, axis, size):       # Σ_i taps[i] · src shifted by i along axis, as kornia adds them
-        acc = src.narrow(axis, 0, size) * taps[0]
-        for i in range(1, k):
-            acc.addcmul_(src.narrow(axis, i, size), taps[i])
-        return acc
-
     out = torch.empty_like(x)
-    n = max(1, min(N, _BAND_FLOATS // (C * (W + 2 * r) * 32)))     # images per band (at least 32 rows of each)
-    rows = max(1, _BAND_FLOATS // (n * C * (W + 2 * r)))                            # rows per band
-    for i in range(0, N, n):
-        for a in range(0, H, rows):
-            b = min(H, a + rows)
-            lo, hi = max(0, a - r), min(H, b + r)
-            xs = weighted(padded[i:i + n, :, lo:hi], -1, W)                         # the x-taps of rows lo..hi
-            # the y-taps' padding: rows of the neighbouring bands, the image's edge rows where there are none
-            ys = torch.cat([xs[:, :, :1].expand(-1, -1, r - (a - lo), -1), xs,
-                            xs[:, :, -1:].expand(-1, -1, r - (hi - b), -1)], 2)     # (n, C, b − a + 2r, W)
-            out[i:i + n, :, a:b] = weighted(ys, -2, b - a)
+    for i, j, a, b, lo, hi in _blur_bands(N, C, H, W, k // 2, _BAND_FLOATS):
+        out[i:j, :, a:b] = _blur_band(x[i:j, :, lo:hi], taps, a, b, lo, hi, H)
     return out
 
 
@@ -149,20 +165,39 @@ def quantise_images(images: torch.Tensor, cfg: ColourConfig, dtype: torch.dtype 
         dtype: integer type of the result (any that holds bins³ − 1; the tracker uses int16).
     Returns:
         (..., H, W) in [0, bins³): cell index (c0·bins + c1)·bins + c2 of the (blurred) colour.
+
+    In RGB with a blur on kornia's CPU path (``gaussian_blur``), every step from the uint8 pixels to their cells
+    runs band by band (``_blur_bands``): the conversion to float, the blur and the quantisation of a few images
+    and rows at a time, in the cache, instead of a pass over all images for each (the same cells to the bit;
+    ``tests/test_region.py``).
     """
     lead, (H, W) = images.shape[:-3], images.shape[-3:-1]
+    images = images.reshape(-1, H, W, 3)
+    N = images.shape[0]
+    k = 2 * int(round(2.5 * cfg.blur_sigma)) + 1
+    if cfg.blur_sigma > 0 and cfg.space == "rgb" \
+            and _KORNIA_GAUSSIAN._gaussian_blur2d_cpu_eligible(torch.empty(N, 3, H, W)):   # (not filled)
+        taps = _gaussian_taps(k, cfg.blur_sigma, torch.float32)
+        cell = torch.empty((N, H, W), dtype=dtype)
+        for i, j, a, b, lo, hi in _blur_bands(N, 3, H, W, k // 2, _QUANTISE_BAND_FLOATS):
+            x = images[i:j, lo:hi].permute(0, 3, 1, 2).contiguous().float() / 255.0      # (n, 3, hi − lo, W)
+            cell[i:j, a:b] = _cells_of(_blur_band(x, taps, a, b, lo, hi, H), cfg.bins, dtype)
+        return cell.reshape(*lead, H, W)
     # channels first in memory: the blur's padding and the channel arithmetic below are several times slower
     # on the channels-last strides a bare permute leaves (the values are the same)
-    x = images.reshape(-1, H, W, 3).permute(0, 3, 1, 2).contiguous().float() / 255.0   # (N, 3, H, W)
+    x = images.permute(0, 3, 1, 2).contiguous().float() / 255.0                     # (N, 3, H, W)
     if cfg.blur_sigma > 0:
-        k = 2 * int(round(2.5 * cfg.blur_sigma)) + 1
         x = gaussian_blur(x, k, cfg.blur_sigma)
     if cfg.space == "lab":
         lab = kornia.color.rgb_to_lab(x.clamp(0, 1))                                 # L ∈ [0,100], a,b ≈ ±128
         x = torch.stack([lab[:, 0] / 100.0, (lab[:, 1] + 128.0) / 256.0, (lab[:, 2] + 128.0) / 256.0], 1)
-    q = (x * cfg.bins).to(dtype).clamp_(0, cfg.bins - 1)                            # (N, 3, H, W)
-    cell = (q[:, 0] * cfg.bins + q[:, 1]) * cfg.bins + q[:, 2]
-    return cell.reshape(*lead, H, W)
+    return _cells_of(x, cfg.bins, dtype).reshape(*lead, H, W)
+
+
+def _cells_of(x: torch.Tensor, bins: int, dtype: torch.dtype) -> torch.Tensor:
+    """The cells (N, H, W) of colours x (N, 3, H, W) in [0, 1] (outside: the edge bins)."""
+    q = (x * bins).to(dtype).clamp_(0, bins - 1)                                    # (N, 3, H, W)
+    return (q[:, 0] * bins + q[:, 1]) * bins + q[:, 2]
 
 
 def _smooth3d(h: torch.Tensor, bins: int, sigma: float) -> torch.Tensor:
