@@ -118,6 +118,19 @@ def test_histogram_smoothing_is_a_separable_gaussian_with_replicate_border(sigma
     torch.testing.assert_close(_smooth3d(h, bins, sigma), ref)
 
 
+def test_histogram_smoothing_a_few_histograms_at_a_time_is_the_same_to_the_bit(monkeypatch):
+    """``_smooth3d`` smooths the rows in chunks (here 64 of 16³ cells: four chunks, the last one short); all rows
+    at once give the same values."""
+    from torchtrack.tracking import colour
+
+    h = torch.randint(0, 50, (200, 16 ** 3), generator=torch.Generator().manual_seed(2)).float()
+    got = colour._smooth3d(h, 16, 0.5)
+    monkeypatch.setattr(colour, "_SMOOTH_FLOATS", 1 << 30)
+    assert torch.equal(got, colour._smooth3d(h, 16, 0.5))
+    monkeypatch.setattr(colour, "_SMOOTH_FLOATS", 1)                # one row at a time
+    assert torch.equal(got, colour._smooth3d(h, 16, 0.5))
+
+
 def test_nearest_link_at_block_resolution():
     links = torch.full((1, 32, 64), -1)
     links[0, 8:16, 0:8] = 0
@@ -148,21 +161,39 @@ def test_split_pixels_interior_and_band_by_their_definitions():
     assert band[0, 20, 45] and not band[0, 20, 60] and (out[~fg & ~band] == -1).all()
 
 
-def test_colour_counts_are_those_of_the_split():
-    """The estimate's histograms count each used pixel once in its model's row (no smoothing, no prior)."""
-    cfg = ColourConfig(bins=4, blur_sigma=0.0, smooth_sigma=0.0, prior=0.0, bg_band_px=8, local_bg=False)
+@pytest.mark.parametrize("narrow", [False, True])
+def test_colour_counts_are_those_of_the_split(narrow):
+    """The estimate's histograms count each used pixel once in its model's row and, with local rows, each band
+    pixel also in the row of its nearest link (no smoothing, no prior, no pull towards the band: each row its
+    own normalised counts), for every problem and view; int8 labels and int16 cells (the modality's) alike."""
+    cfg = ColourConfig(bins=4, blur_sigma=0.0, smooth_sigma=0.0, prior=0.0, bg_band_px=8, local_prior_px=0.0)
     g = torch.Generator().manual_seed(1)
-    cells = torch.randint(-1, 64, (1, 2, 30, 40), generator=g)
-    groups = torch.full((1, 2, 30, 40), -1)
-    groups[0, :, 8:20, 10:25] = torch.randint(0, 2, (2, 12, 15), generator=g)
-    hist, n = ColourModel(2, cfg).estimate(cells, groups)
-    model = split_pixels(groups.reshape(2, 30, 40), 2, 8)
-    for c in range(2):
-        for r in range(3):
-            sel = (model[c] == r) & (cells[0, c] >= 0)
-            counts = torch.bincount(cells[0, c][sel], minlength=64).float()
-            assert n[0, c, r] == counts.sum()
-            torch.testing.assert_close(hist[0, c, r], counts / counts.sum())
+    B, C, H, W, G, L = 2, 2, 30, 56, 2, 3
+    cells = torch.randint(-1, 64, (B, C, H, W), generator=g)
+    groups = torch.full((B, C, H, W), -1)
+    links = torch.full((B, C, H, W), -1)
+    for b in range(B):
+        for c in range(C):                                        # stripes of links 0, 1, 2, moved per view
+            y, x = 6 + 2 * b + c, 9 + 3 * c
+            links[b, c, y:y + 12, x:x + 30] = (torch.arange(30) // 10)[None].expand(12, 30)
+    links[1, 1, 2:6, 48:54] = 2
+    groups[links >= 0] = links[links >= 0] % G
+    if narrow:
+        cells, groups, links = cells.short(), groups.to(torch.int8), links.to(torch.int8)
+    for n_links in (0, L):
+        local = ColourConfig(**{**cfg.__dict__, "local_bg": n_links > 0})
+        hist, n = ColourModel(G, local, n_links=n_links).estimate(cells, groups, links)
+        assert hist.shape == (B, C, G + 1 + n_links, 64)
+        for b in range(B):
+            for c in range(C):
+                model = split_pixels(groups[b, c][None].long(), G, 8)[0]
+                near = nearest_link(links[b, c][None].long(), L, 8)[0]
+                rows = [model == r for r in range(G + 1)] + [(model == G) & (near == l) for l in range(n_links)]
+                for r, sel in enumerate(rows):
+                    sel = sel & (cells[b, c] >= 0)
+                    counts = torch.bincount(cells[b, c][sel].long(), minlength=64).float()
+                    assert counts.sum() > 0 and n[b, c, r] == counts.sum()
+                    torch.testing.assert_close(hist[b, c, r], counts / counts.sum())
 
 
 def test_local_background_separates_what_a_band_wide_model_mixes():

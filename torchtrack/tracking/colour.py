@@ -99,6 +99,7 @@ class ColourConfig:
 
 _BAND_FLOATS = 1 << 20   # floats of one band of the blur (4 MB): it stays in the CPU's cache through the taps
 _QUANTISE_BAND_FLOATS = 1 << 19   # floats of one band of ``quantise_images`` (2 MB; it holds a few such arrays)
+_SMOOTH_FLOATS = 1 << 18   # floats of the histograms ``_smooth3d`` smooths at a time (1 MB)
 # kornia's Gaussian module, for its test of when its blur takes its CPU path (``kornia.filters.gaussian`` is also a
 # function's name, so the module is looked up by name)
 _KORNIA_GAUSSIAN = importlib.import_module("kornia.filters.gaussian")
@@ -203,7 +204,8 @@ def _cells_of(x: torch.Tensor, bins: int, dtype: torch.dtype) -> torch.Tensor:
 def _smooth3d(h: torch.Tensor, bins: int, sigma: float) -> torch.Tensor:
     """Separable Gaussian smoothing of histograms (N, bins³) viewed as (N, bins, bins, bins), replicate border.
     A 3-tap kernel (σ < 0.75, the default 0.5) runs as a weighted sum of shifted copies (4x cheaper than conv3d
-    here), longer kernels as conv3d."""
+    here), a few histograms at a time (``_SMOOTH_FLOATS``: in the cache through the three axes), longer kernels
+    as conv3d."""
     if sigma <= 0:
         return h
     r = max(1, int(round(2 * sigma)))
@@ -213,11 +215,16 @@ def _smooth3d(h: torch.Tensor, bins: int, sigma: float) -> torch.Tensor:
     if r == 1:
         x = h.reshape(-1, bins, bins, bins)
         k0, k1, k2 = k.tolist()
-        for axis in (1, 2, 3):
-            xp = torch.cat([x.narrow(axis, 0, 1), x, x.narrow(axis, bins - 1, 1)], axis)
-            x = (k0 * xp.narrow(axis, 0, bins)).add_(xp.narrow(axis, 1, bins), alpha=k1) \
-                .add_(xp.narrow(axis, 2, bins), alpha=k2)
-        return x.reshape(h.shape)
+        out = torch.empty_like(x)
+        n = max(1, _SMOOTH_FLOATS // bins ** 3)                                    # histograms at a time
+        for a in range(0, x.shape[0], n):
+            y = x[a:a + n]
+            for axis in (1, 2, 3):
+                yp = torch.cat([y.narrow(axis, 0, 1), y, y.narrow(axis, bins - 1, 1)], axis)
+                y = (k0 * yp.narrow(axis, 0, bins)).add_(yp.narrow(axis, 1, bins), alpha=k1) \
+                    .add_(yp.narrow(axis, 2, bins), alpha=k2)
+            out[a:a + n] = y
+        return out.reshape(h.shape)
     x = h.reshape(-1, 1, bins, bins, bins)
     for shape in ((-1, 1, 1), (1, -1, 1), (1, 1, -1)):
         pad = [0, 0, 0, 0, 0, 0]
@@ -261,12 +268,11 @@ def split_pixels(labels: torch.Tensor, n_groups: int, bg_band_px: int) -> torch.
     # within one block.
     N, H, W = labels.shape
     blk = 8
-    m = fg[:, None].float()
     hb, wb = -(-H // blk), -(-W // blk)
-    coarse = F.max_pool2d(F.pad(m, (0, wb * blk - W, 0, hb * blk - H)), blk)       # (N, 1, hb, wb)
-    r = -(-bg_band_px // blk)
-    coarse = F.max_pool2d(coarse, 2 * r + 1, 1, r)
-    near = coarse.repeat_interleave(blk, 2).repeat_interleave(blk, 3)[:, 0, :H, :W] > 0
+    coarse = F.pad(fg, (0, wb * blk - W, 0, hb * blk - H)).reshape(N, hb, blk, wb, blk).any(4).any(2)
+    r = -(-bg_band_px // blk)                                                       # (2r + 1)² blocks, separably
+    coarse = F.max_pool2d(F.max_pool2d(coarse[:, None].float(), (2 * r + 1, 1), 1, (r, 0)), (1, 2 * r + 1), 1, (0, r))
+    near = _blocks_to_pixels(coarse[:, 0] > 0, blk, H, W)
     off = ~dilate3(fg)
     return torch.where(near & off, torch.full_like(labels, n_groups), out)
 
@@ -278,7 +284,7 @@ def nearest_link(links: torch.Tensor, n_links: int, radius_px: int, blk: int = 8
     Args:
         links: (N, H, W) signed integer link id in [0, n_links) of the visible surface, −1 on background.
     Returns:
-        (N, H, W) long nearest link (a pixel on a link is its own nearest).
+        (N, H, W) nearest link, of links' dtype (a pixel on a link is its own nearest).
     """
     N, H, W = links.shape
     hb, wb = -(-H // blk), -(-W // blk)
@@ -293,8 +299,14 @@ def nearest_link(links: torch.Tensor, n_links: int, radius_px: int, blk: int = 8
         dist = torch.where(occ & (dist == big), r, dist)
     dist = dist.reshape(N, n_links, hb, wb)
     dmin, near = dist.min(1)                                                       # (N, hb, wb)
-    near = torch.where(dmin < big, near, torch.full_like(near, -1))
-    return near.repeat_interleave(blk, 1).repeat_interleave(blk, 2)[:, :H, :W]
+    near = torch.where(dmin < big, near, torch.full_like(near, -1)).to(links.dtype)
+    return _blocks_to_pixels(near, blk, H, W)
+
+
+def _blocks_to_pixels(x: torch.Tensor, blk: int, H: int, W: int) -> torch.Tensor:
+    """Every pixel of (N, H, W) images given the value of its ``blk``×``blk`` block, x (N, ⌈H/blk⌉, ⌈W/blk⌉)."""
+    N, hb, wb = x.shape
+    return x[:, :, None, :, None].expand(N, hb, blk, wb, blk).reshape(N, hb * blk, wb * blk)[:, :H, :W]
 
 
 class ColourModel:
@@ -343,19 +355,25 @@ class ColourModel:
         G, L, K = self.n_groups, self.n_links, self.n_cells
         R = G + 1 + L
         model = split_pixels(labels.reshape(B * C, H, W), G, self.cfg.bg_band_px).reshape(B, C, H * W)
-        base = torch.arange(B * C).reshape(B, C, 1) * R
         cl = cells.reshape(B, C, H * W)
         use = (model >= 0) & (cl >= 0)                                              # cells < 0: not quantised
-        # every pixel is counted, the unused ones in one extra bin that is dropped (cheaper than selecting)
         unused = B * C * R * K
-        idx = [torch.where(use, (base + model) * K + cl, unused).reshape(-1)]
+        itype = torch.int32 if unused < (1 << 31) else torch.long                   # histogram indices
+        row = model.to(itype)
         if L:
             if links is None:
                 raise ValueError("ColourModel.estimate: links are needed for the local background rows")
             near = nearest_link(links.reshape(B * C, H, W), L, self.cfg.bg_band_px).reshape(B, C, H * W)
-            band = use & (model == G) & (near >= 0)
-            idx.append(torch.where(band, (base + G + 1 + near) * K + cl, unused).reshape(-1))
-        counts = torch.bincount(torch.cat(idx), minlength=unused + 1)[:unused].reshape(B * C, R, K).float()
+            # a band pixel near link l is counted in l's local row, row G (band-wide) then gets the sum of the
+            # local rows: one histogram index per pixel
+            row = torch.where((model == G) & (near >= 0), near.to(itype) + (G + 1), row)
+        # every pixel is counted, the unused ones in one extra bin that is dropped (cheaper than selecting)
+        base = torch.arange(0, unused, R * K, dtype=itype).reshape(B, C, 1)
+        idx = torch.where(use, base + row * K + cl, unused).reshape(-1)
+        counts = torch.bincount(idx, minlength=unused + 1)[:unused].reshape(B * C, R, K)
+        if L:
+            counts[:, G] += counts[:, G + 1:].sum(1)                                 # integers: exact
+        counts = counts.float()
         n = counts.sum(-1)
         h = _smooth3d(counts.reshape(-1, K), self.cfg.bins, self.cfg.smooth_sigma).reshape(B * C, R, K)
         h = h / h.sum(-1, keepdim=True).clamp_min(1e-12)
