@@ -466,13 +466,11 @@ def test_hypotheses_solved_side_by_side_equal_one_after_another(scene, parallel)
     tracker.close()
 
 
-def test_hypotheses_from_the_prediction_are_spread_and_solved_while_the_frame_is_tracked(scene, monkeypatch):
+def test_hypotheses_from_the_prediction_are_spread_and_solved_while_the_frame_is_tracked(scene):
     """``hypothesis_start = "prediction"``: hypothesis j on the frames t ≡ j (mod every), started from the frame's
     prediction. Solved in the hypothesis process while the frame is tracked (its frame state handed over before
-    the first render, its big tensors through the shared file or, without one, in the messages) or after it in
-    this process, the poses, choices and scores are the same; a leg lost in the prediction is found again by its
-    mirror hypothesis."""
-    from torchtrack.tracking import parallel as parallel_mod
+    the first render) or after it in this process, the poses, choices and scores are the same; a leg lost
+    in the prediction is found again by its mirror hypothesis."""
     rig, cams, renderer, bg, pose, _ = scene
     names = list(rig.param_names)
     from torchtrack.motion.posemodel import PoseModelConfig, build_pose_model
@@ -481,11 +479,10 @@ def test_hypotheses_from_the_prediction_are_spread_and_solved_while_the_frame_is
     kinds = ("uncrossed", "mirror_left", "mirror_right", "model_right")
     gmm = build_pose_model(PoseModelConfig(clips=("humanoid3d_walk",), components=2, iterations=5))
     runs, due = {}, {}
-    for workers, parallel in ((1, "process"), (2, "process"), (2, "thread"), (2, "process by value")):
-        monkeypatch.setattr(parallel_mod._SharedArena, "available", staticmethod(lambda: parallel == "process"))
+    for workers, parallel in ((1, "process"), (2, "process"), (2, "thread")):
         tc, rc, cc = small_configs(2)
         tc.leg_hypothesis_every, tc.leg_hypotheses, tc.hypothesis_start = 2, kinds, "prediction"
-        tc.workers, tc.parallel = workers, parallel.split()[0]
+        tc.workers, tc.parallel = workers, parallel
         tracker = Tracker(rig, cams, tc, rc, cc, renderer=renderer)
         if workers == 2 and parallel == "process":     # the pose model is needed, and checked, here
             with pytest.raises(ValueError, match="needs the pose model"):
@@ -503,14 +500,12 @@ def test_hypotheses_from_the_prediction_are_spread_and_solved_while_the_frame_is
             hyp = info.hypotheses
             due[t] = hyp.which
             out.append((est, hyp.kinds, hyp.kept, hyp.scores, hyp.score))
-        assert len(tracker._processes) == (workers == 2 and parallel != "thread")
-        if tracker._processes:
-            assert (tracker._processes[0].arena is None) == (parallel == "process by value")
+        assert len(tracker._processes) == (workers == 2 and parallel == "process")
         tracker.close()
         runs[workers, parallel] = out
     # every 2: hypotheses 0 and 2 on even frames, 1 and 3 on odd ones
     assert due == {1: (1, 3), 2: (0, 2), 3: (1, 3), 4: (0, 2), 5: (1, 3)}
-    for key in ((2, "process"), (2, "thread"), (2, "process by value")):
+    for key in ((2, "process"), (2, "thread")):
         for a, b in zip(runs[1, "process"], runs[key]):
             for x, y in zip(a, b):
                 assert x == y if isinstance(x, tuple) else torch.equal(x, y), key

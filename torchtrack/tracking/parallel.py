@@ -17,16 +17,12 @@ hypotheses it keeps in this process on such copies too (``copy_modalities``), so
 changes the state (the correspondences) the frame's own solve left in its modalities.
 
 The two talk over a socket pair (``multiprocessing.connection.Connection``, pickled messages); the worker stops
-at a "close" message or when the caller's end closes (also when the caller exits). Where the system has
-anonymous shared files (``os.memfd_create``: Linux), the frame's big tensors (colour cells, histograms, images)
-go through one such file that both processes map (``_SharedArena``): one copy into it instead of pickling,
-sending, receiving and unpickling them (some 4 MB a frame at B = 1, 30 MB at B = 8); elsewhere in the messages.
+at a "close" message or when the caller's end closes (also when the caller exits).
 """
 
 from __future__ import annotations
 
 import io
-import mmap
 import os
 import pickle
 import socket
@@ -51,68 +47,6 @@ def _send(conn: Connection, msg) -> None:
 
 def _recv(conn: Connection):
     return pickle.loads(conn.recv_bytes())
-
-
-_SHARED_KEYS = ("images", "cells", "hist")   # the frame state's tensors that travel through the arena
-_ALIGN = 64
-
-
-class _SharedArena:
-    """One anonymous shared file (``os.memfd_create``) that both processes map: the caller copies a job's big
-    tensors into it and sends their places (``put``), the worker reads them there without a copy (``get``).
-
-    The caller writes only when it submits a job, after the last job's results came back; the worker reads only
-    while it solves a job: one buffer serves every job. It grows (``os.ftruncate``, a new mapping) when a job
-    needs more; the worker maps it anew when the size it is told changes.
-    """
-
-    def __init__(self, fd: int, size: int = 0):
-        self.fd, self.size, self.buf = fd, 0, None
-        if size:
-            self._map(size)
-
-    @staticmethod
-    def available() -> bool:
-        return hasattr(os, "memfd_create")
-
-    def _map(self, size: int) -> None:
-        # a new mapping; tensors on the old one keep it alive as long as they live
-        self.buf = torch.frombuffer(mmap.mmap(self.fd, size), dtype=torch.uint8)
-        self.size = size
-
-    def put(self, tensors: dict) -> dict:
-        """Copy ``tensors`` (name -> tensor or None) into the arena; returns name -> (offset, dtype, shape) or
-        None, and the arena's size, for ``get``."""
-        places, end = {}, 0
-        for k, t in tensors.items():
-            if t is not None:
-                places[k] = (end, t.dtype, tuple(t.shape))
-                end += -(-t.numel() * t.element_size() // _ALIGN) * _ALIGN
-        if end > self.size:
-            os.ftruncate(self.fd, end)
-            self._map(end)
-        for k, (off, dtype, shape) in places.items():
-            t = tensors[k]
-            self.buf[off:off + t.numel() * t.element_size()].view(dtype).view(shape).copy_(t)
-        return {"size": self.size, "places": {k: places.get(k) for k in tensors}}
-
-    def get(self, where: dict) -> dict:
-        """The tensors of ``put``'s ``where``, as views of the arena (read-only by convention)."""
-        if where["size"] != self.size:
-            self._map(where["size"])
-        out = {}
-        for k, place in where["places"].items():
-            if place is None:
-                out[k] = None
-            else:
-                off, dtype, shape = place
-                n = dtype.itemsize * (int(torch.Size(shape).numel()))
-                out[k] = self.buf[off:off + n].view(dtype).view(shape)
-        return out
-
-    def close(self) -> None:
-        self.buf = None
-        os.close(self.fd)
 
 
 class _ModalityPickler(pickle.Pickler):
@@ -190,7 +124,7 @@ class HypothesisProcess:
     "uncrossed" start is an LM fit of its own).
     """
 
-    def __init__(self, tracker, shared: Optional[bool] = None):
+    def __init__(self, tracker):
         ours, theirs = socket.socketpair()
         root = str(Path(__file__).resolve().parents[2])          # the folder that holds the torchtrack package
         env = dict(os.environ)
@@ -198,20 +132,12 @@ class HypothesisProcess:
         # Mesa's CPU rasteriser draws in the worker's own thread: with this process busy too, its helper threads
         # only compete for the cores (docs/results.md, "Leg hypotheses from the prediction"; a user's value stays)
         env.setdefault("LP_NUM_THREADS", "0")
-        shared = _SharedArena.available() if shared is None else shared
-        arena_fd = os.memfd_create("torchtrack-hypotheses") if shared else -1
-        fds = (theirs.fileno(),) if arena_fd < 0 else (theirs.fileno(), arena_fd)
         try:
-            self.proc = subprocess.Popen([sys.executable, "-c", _WORKER, *map(str, fds)], pass_fds=fds, env=env,
-                                         stdin=subprocess.DEVNULL)
-        except BaseException:
-            if arena_fd >= 0:
-                os.close(arena_fd)
-            raise
+            self.proc = subprocess.Popen([sys.executable, "-c", _WORKER, str(theirs.fileno())],
+                                         pass_fds=(theirs.fileno(),), env=env, stdin=subprocess.DEVNULL)
         finally:
             theirs.close()
         self.conn = Connection(ours.detach())
-        self.arena = _SharedArena(arena_fd) if arena_fd >= 0 else None
         r = tracker.region
         _send(self.conn, ("init", (tracker.rig, r.cams, tracker.cfg, r.cfg, r.colour.cfg), torch.get_num_threads()))
         self.pending = False
@@ -223,11 +149,9 @@ class HypothesisProcess:
             raise ValueError(f"HypothesisProcess.submit: {len(kinds)} kinds for {len(starts)} poses")
         # the pose model (~80 kB pickled) travels with the jobs that start from it only
         model = tracker.pose_model if kinds and any(k.startswith("model_") for k in kinds) else None
-        state = frame_state(tracker)
-        if self.arena is not None:
-            state["shared"] = self.arena.put({k: state.pop(k) for k in _SHARED_KEYS})
         try:
-            _send(self.conn, ("solve", state, list(starts), None if kinds is None else list(kinds), model))
+            _send(self.conn, ("solve", frame_state(tracker), list(starts), None if kinds is None else list(kinds),
+                              model))
         except OSError:
             self._exited()
         self.pending = True
@@ -255,9 +179,6 @@ class HypothesisProcess:
         except (OSError, EOFError, RuntimeError):
             pass
         self.conn.close()
-        if self.arena is not None:
-            self.arena.close()
-            self.arena = None
         try:
             self.proc.wait(timeout=30)
         except subprocess.TimeoutExpired:
@@ -266,10 +187,8 @@ class HypothesisProcess:
 
 
 def main(argv: list) -> int:
-    """The worker process, ``python -c _WORKER FD [ARENA]`` with FD the inherited socket's descriptor and ARENA
-    the shared file's (``_SharedArena``), if any."""
+    """The worker process, ``python -c _WORKER FD`` with FD the inherited socket's descriptor."""
     conn = Connection(int(argv[0]))
-    arena = _SharedArena(int(argv[1])) if len(argv) > 1 else None
     try:
         _, args, threads = _recv(conn)
     except EOFError:
@@ -288,8 +207,6 @@ def main(argv: list) -> int:
                 break
             _, state, starts, kinds, model = msg
             try:
-                if "shared" in state:
-                    state.update(arena.get(state.pop("shared")))
                 load_state(shadow, state)
                 if kinds is not None:
                     shadow.pose_model = model
