@@ -280,36 +280,41 @@ def line_distribution(b_idx, c_idx, bc, lab, in_model, out_model, bg_row, uv, nr
     P = int(n_samples)                                                              # samples per segment
     C, H, W = cells.shape[1:]
     h, w = label.shape[1:]
+    Kc, G1 = hist.shape[-1], hist.shape[2]
+    # pixel and histogram indices in int32 where they fit, gathered by index_select (torch.take needs int64):
+    # half the memory traffic on these (M, S) arrays
+    it = torch.int32 if max(cells.numel(), label.numel(), hist.numel()) < (1 << 31) else torch.long
+
+    def gather(table, idx):                                                         # table.flatten()[idx]
+        return table.reshape(-1).index_select(0, idx.reshape(-1)).reshape(idx.shape)
+
     i = torch.arange(2 * n_seg, dtype=torch.float32)
     p = (torch.arange(P, dtype=torch.float32) + 0.5) / P
     t_unit = (i[:, None] - n_seg + p[None, :]).reshape(-1)                          # (S,) segments from the boundary
     t = 0.5 + t_unit[None, :] * s_line[:, None]                                     # (M, S) px from the pixel centre
-    ui = (uv[:, 0:1] + t * nrm[:, 0:1]).round().long()                              # (M, S) sample pixels
-    vi = (uv[:, 1:2] + t * nrm[:, 1:2]).round().long()
+    ui = (uv[:, 0:1] + t * nrm[:, 0:1]).round().to(it)                              # (M, S) sample pixels
+    vi = (uv[:, 1:2] + t * nrm[:, 1:2]).round().to(it)
     uk, vk = ui.clamp(0, W - 1), vi.clamp(0, H - 1)
     in_img = (uk == ui) & (vk == vi)
-    lin = ((b_idx[:, None] * C + c_idx[:, None]) * H + vk) * W + uk
-    cell = torch.take(cells, lin)                                                   # (M, S), −1 outside the ROI
+    cell = gather(cells, (((b_idx * C + c_idx) * H).to(it)[:, None] + vk) * W + uk)  # (M, S), −1 outside the ROI
     in_img &= cell >= 0
-    cell = cell.clamp_min(0).long()
+    cell = cell.clamp_min(0).to(it)
     # rendered link / group at the samples (outside the crop: background)
-    uc, vc = ui - x0[bc][:, None], vi - y0[bc][:, None]
+    uc, vc = ui - x0[bc].to(it)[:, None], vi - y0[bc].to(it)[:, None]
     uk, vk = uc.clamp(0, w - 1), vc.clamp(0, h - 1)
     in_crop = (uk == uc) & (vk == vc)
-    cidx = (bc[:, None] * h + vk) * w + uk
-    r_lab = torch.where(in_crop, torch.take(label, cidx), -1)
-    r_grp = torch.where(in_crop, torch.take(group_img, cidx), -1)
+    cidx = ((bc * h).to(it)[:, None] + vk) * w + uk
+    r_lab = torch.where(in_crop, gather(label, cidx), -1)
+    r_grp = torch.where(in_crop, gather(group_img, cidx), -1)
     own = r_lab == lab[:, None]
     outer = t_unit[None, :] > 0
     ok_out = own | (r_lab < 0) | (r_grp == out_model[:, None])
     usable = in_img & torch.where(outer, ok_out, own)
     # posterior of the inner model against the outer model, looked up per problem and view
-    Kc, G1 = hist.shape[-1], hist.shape[2]
     base = (b_idx * C + c_idx) * G1
-    flat_h = hist.reshape(-1)
-    hf = torch.take(flat_h, ((base + in_model) * Kc)[:, None] + cell)
+    hf = gather(hist, ((base + in_model) * Kc).to(it)[:, None] + cell)
     out_row = torch.where(out_model == n_groups, bg_row, out_model)
-    hb = torch.take(flat_h, ((base + out_row) * Kc)[:, None] + cell)
+    hb = gather(hist, ((base + out_row) * Kc).to(it)[:, None] + cell)
     pf = (hf / (hf + hb)).clamp(posterior_clip, 1 - posterior_clip)
     logit = torch.where(usable, torch.log(pf) - torch.log1p(-pf), torch.zeros_like(pf))
     # segment log-odds: product of the s pixel likelihoods (P samples stand for s pixels)
