@@ -224,16 +224,21 @@ def contour_pixels(label: torch.Tensor, group: torch.Tensor, depth: torch.Tensor
     for dv, du in _NEIGHBOURS:
         cand |= lp[:, 1 + dv:1 + dv + H, 1 + du:1 + du + W] != label
     flat = (cand & fg).reshape(-1).nonzero().squeeze(1)                            # (M,) into (N, H, W)
-    n, rem = flat // (H * W), flat % (H * W)
+    # indices into the padded copies in int32 where they fit, gathered by index_select (torch.take needs int64)
+    it = torch.int32 if lp.numel() < (1 << 31) else torch.long
+    rem = flat.to(it)
+    n, rem = rem // (H * W), rem % (H * W)
     at = (n * (H + 2) + rem // W + 1) * Wp + rem % W + 1                            # ... into the padded copies
-    lab, dep, grp = torch.take(lp, at), torch.take(dp, at), torch.take(gp, at)
+    lp, dp, gp = lp.reshape(-1), dp.reshape(-1), gp.reshape(-1)
+    lab, dep, grp = lp.index_select(0, at), dp.index_select(0, at), gp.index_select(0, at)
     M = lab.shape[0]
     any_bg = torch.zeros(M, dtype=torch.bool)
     any_far = torch.zeros(M, dtype=torch.bool)
     any_near = torch.zeros(M, dtype=torch.bool)
     far_group = torch.full((M,), n_groups, dtype=label.dtype)
     for off in offsets:
-        nl, nd, ng = torch.take(lp, at + off), torch.take(dp, at + off), torch.take(gp, at + off)
+        nb = at + off
+        nl, nd, ng = lp.index_select(0, nb), dp.index_select(0, nb), gp.index_select(0, nb)
         other = nl != lab
         bg = other & (nl < 0)
         link = other & (nl >= 0)
@@ -560,22 +565,27 @@ class RegionModality(Modality):
         """Every rendered silhouette pixel at ``pose`` (B, P) inside the quantised window: its problem b, camera c,
         body link (compact index) and p_f, its group's posterior against the background next to its link,
         clipped like the line posteriors, under the colour models ``hist`` (default the current ones). Returns
-        four (M,) tensors (p_f float32)."""
+        four (M,) tensors (b, c, link int32, or int64 for tables past 2³¹ entries; p_f float32)."""
         tri, _, y0, x0, _ = self.render_split(pose)
         C, H, W = len(self.cams), self.H, self.W
         h, w = tri.shape[1:]
-        flat = (tri >= 0).reshape(-1).nonzero().squeeze(1)                          # row-major, as nonzero()
-        bc, pix = flat // (h * w), flat % (h * w)
-        v, u = pix // w + y0[bc], pix % w + x0[bc]
-        t = torch.take(tri, flat)
-        cell = torch.take(self.cells, (bc * H + v) * W + u)
-        inside = cell >= 0
-        bc, t, cell = bc[inside], t[inside], cell[inside].long()
         hist = self.colour.hist if hist is None else hist                          # (B, C, R, K)
         R, K = hist.shape[2:]
-        link = self.face_link.index_select(0, t)
-        hf = torch.take(hist, (bc * R + self.face_group.index_select(0, t)) * K + cell)
-        hb = torch.take(hist, (bc * R + self.colour.bg_row(link)) * K + cell)
+        it = torch.int32 if max(self.cells.numel(), tri.numel(), hist.numel()) < (1 << 31) else torch.long
+
+        def gather(table, idx):                                                     # table.flatten()[idx]
+            return table.reshape(-1).index_select(0, idx)
+
+        flat = (tri >= 0).reshape(-1).nonzero().squeeze(1).to(it)                  # row-major, as nonzero()
+        bc, pix = flat // (h * w), flat % (h * w)
+        v, u = pix // w + y0.to(it)[bc], pix % w + x0.to(it)[bc]
+        t = gather(tri, flat)
+        cell = gather(self.cells, (bc * H + v) * W + u)
+        keep = (cell >= 0).nonzero().squeeze(1)                                     # inside the quantised window
+        bc, t, cell = bc.index_select(0, keep), t.index_select(0, keep), cell.index_select(0, keep).to(it)
+        link = self.face_link.index_select(0, t).to(it)
+        hf = gather(hist, (bc * R + self.face_group.index_select(0, t).to(it)) * K + cell)
+        hb = gather(hist, (bc * R + self.colour.bg_row(link)) * K + cell)
         b, c = bc // C, bc % C
         eps = self.cfg.posterior_clip
         return b, c, link, (hf / (hf + hb)).clamp(eps, 1 - eps)
