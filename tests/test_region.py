@@ -258,6 +258,34 @@ def test_lines_find_the_contour_at_the_true_pose_and_point_to_a_shift(scene):
     assert agree > 0.75, f"only {agree:.2f} of the lines move towards the true contour"
 
 
+def test_lines_in_chunks_are_the_lines_of_one_call(scene, monkeypatch):
+    """The line distributions are computed a bounded number of samples at a time (``_LINE_SAMPLES``); in one
+    call (the whole frame's lines) or a few lines per call, every line's mean and spread are the same, here for
+    two problems (one shifted) and a coarse and a fine scale."""
+    from torchtrack.tracking.modalities import region as region_mod
+
+    rig, cams, renderer, bg, pose, img = scene
+    shifted = pose.clone()
+    shifted[0] += 0.03
+    poses = torch.stack([pose, shifted])
+    runs = []
+    for samples in (1 << 30, 16 * 4 * 7):                           # one call; 7 lines per call at scale 4
+        monkeypatch.setattr(region_mod, "_LINE_SAMPLES", samples)
+        mod = RegionModality(rig, cams, small_region_config(), ColourConfig(bg_band_px=12), renderer=renderer)
+        mod.set_images(img[None].expand(2, *img.shape))
+        mod.update_colours(poses, reset=True)
+        out = []
+        for k in (0, 2):
+            mod.set_iteration(k)
+            mod.update_correspondences(poses)
+            out.append((mod.corr.mu, mod.corr.sigma, mod.corr.valid))
+        runs.append(out)
+    assert runs[0][0][2].sum() > 1000
+    for a, b in zip(*runs):
+        for x, y in zip(a, b):
+            assert torch.equal(x, y)
+
+
 def test_the_coarse_mesh_finds_the_contour_of_the_fine_one(scene):
     """``mesh = "coarse"`` renders and fits the rig's shapes in fewer triangles: on images of the fine mesh its
     lines still find the contour where the model is at the true pose."""
