@@ -29,6 +29,7 @@ from PIL import Image
 
 from torchtrack.camera import CameraSet, load_cameras
 from torchtrack.core import InputError, read_json_object
+from torchtrack.core.threads import lower_priority
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _FRAME_FILE = re.compile(r"^(\d{6})\.png$")
@@ -173,7 +174,8 @@ class Dataset:
             for f in [f for f in self._pending if f not in window]:
                 self._pending.pop(f).cancel()
             if self._executor is None:
-                self._executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="torchtrack-frames")
+                self._executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="torchtrack-frames",
+                                                    initializer=lower_priority)
             for f in sorted(window):
                 if f not in self._cache and f not in self._pending:
                     self._pending[f] = self._executor.submit(self._read_frame, f)

@@ -34,6 +34,7 @@ from typing import Callable, Optional, Sequence
 import torch
 
 from torchtrack.core.checks import known_keys
+from torchtrack.core.threads import lower_priority
 from torchtrack.tracking.colour import ColourConfig
 from torchtrack.tracking.hypotheses import mirrored_leg, model_leg, uncrossed_legs
 from torchtrack.tracking.modalities.region import RegionConfig, RegionModality
@@ -576,7 +577,8 @@ class Tracker:
     def _thread(self) -> ThreadPoolExecutor:
         """The one thread that overlaps a frame's tail (``step``)."""
         if self._tail is None:
-            self._tail = ThreadPoolExecutor(max_workers=1, thread_name_prefix="torchtrack-tail")
+            self._tail = ThreadPoolExecutor(max_workers=1, thread_name_prefix="torchtrack-tail",
+                                            initializer=lower_priority)
         return self._tail
 
     def _prepare(self, next_images: Optional[torch.Tensor]) -> None:
