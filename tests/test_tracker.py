@@ -4,6 +4,7 @@ command's outputs (atomic, with an error naming an unreadable frame). Small imag
 import json
 import math
 import os
+import sys
 import threading
 
 import numpy as np
@@ -148,8 +149,14 @@ def test_step_tracks_a_moving_subject_with_constant_velocity(scene):
 def test_next_images_prepared_in_a_thread_change_nothing(scene):
     """``step(next_images=...)``: the next frame's colour cells, quantised in the tail thread at the next
     prediction, are those the next step would make itself, so poses and agreements are the same as without;
-    cells prepared for other images than the step gets are not used."""
+    cells prepared for other images than the step gets are not used. On Linux the tail thread runs at a lower
+    priority (``core.threads.lower_priority``) than the caller."""
+    from torchtrack.core.threads import BACKGROUND_NICE
+
     rig, cams, renderer, bg, pose, _ = scene
+    nice = (lambda: os.getpriority(os.PRIO_PROCESS, threading.get_native_id())) if sys.platform.startswith("linux") \
+        else (lambda: 0)
+    own = nice()
     frames = moving_frames(scene, 5, 0.03, "right_knee", -0.05)
     runs = {}
     for mode in ("plain", "ahead", "wrong"):
@@ -157,7 +164,7 @@ def test_next_images_prepared_in_a_thread_change_nothing(scene):
         tc.leg_hypothesis_every, tc.leg_hypotheses = 2, ("mirror_left",)
         tracker = Tracker(rig, cams, tc, rc, cc, renderer=renderer)
         threads, quantise = [], tracker.region._cells
-        tracker.region._cells = lambda *a: threads.append(threading.current_thread().name) or quantise(*a)
+        tracker.region._cells = lambda *a: threads.append((threading.current_thread().name, nice())) or quantise(*a)
         nxt = (lambda t: None) if mode == "plain" else \
             (lambda t: frames[t + 1] if mode == "ahead" else frames[t + 1].clone())
         tracker.start(pose[None], frames[0], next_images=nxt(0))
@@ -174,7 +181,9 @@ def test_next_images_prepared_in_a_thread_change_nothing(scene):
                 assert torch.equal(hyp.pose, est) and hyp.gain.shape == (1,)
         tracker.close()
         runs[mode] = out
-        tail = [n.startswith("torchtrack-tail") for n in threads]
+        tail = [n.startswith("torchtrack-tail") for n, _ in threads]
+        lowered = min(19, own + BACKGROUND_NICE) if sys.platform.startswith("linux") else own
+        assert [p for _, p in threads] == [lowered if t else own for t in tail], threads
         assert tail == ([False] + [True] * 4 if mode == "ahead" else [False] * 4 if mode == "plain"
                         else [False] + [True, False] * 3 + [True]), (mode, threads)
     for mode in ("ahead", "wrong"):
