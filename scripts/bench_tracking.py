@@ -20,7 +20,8 @@ against the defaults); ``--baseline-set KEY=VALUE`` changes one of the baseline 
 the same code).
 
 Each run is a fresh subprocess (its peak RSS is its own plus that of its tracker's hypothesis processes) that reads
-the frames as ``pipeline.track_pass`` does, one ahead in a thread (``Stepper``); an unpaired run also reports its
+the frames as ``pipeline.track_pass`` does, one ahead in a thread (``Stepper``). The ms per frame are the steps'
+own; the wall time per frame also counts any wait for the reader between them. An unpaired run also reports its
 CPU per frame, of its own threads and of its hypothesis processes, and the cores they kept busy. Further runs:
 ``--batch B`` (B copies of the sequence in one batched solve, fewer frames), ``--recording DIR`` (a user's recording
 at its working scale with configs/recording.toml's tracker settings), and of this checkout only ``--scaling`` (the
@@ -193,17 +194,19 @@ def cpu_seconds(tracker) -> dict:
 
 def paired_worker(spec: dict) -> None:
     """Track on request: each line "a b" on stdin tracks frames a..b−1 (in order, from where the last request
-    ended) and answers one JSON line with their ms; the driver alternates two such workers (``paired``)."""
+    ended) and answers one JSON line with their ms and the wall time of all of them (waits for the reader
+    included); the driver alternates two such workers (``paired``)."""
     tracker, cams, batch = make_tracker(spec)
     step = Stepper(tracker, batch, spec["frames"])
     print(json.dumps({"ready": True}), flush=True)
     for req in sys.stdin:
         a, b = (int(x) for x in req.split())
-        ms = []
+        ms, wall = [], time.perf_counter()
         for t in range(a, b):
             pose, info = step(t)
             ms.append(info.ms)
-        print(json.dumps({"ms": ms, "peak_rss_mb": peak_rss_mb(tracker),
+        wall = 1000 * (time.perf_counter() - wall)
+        print(json.dumps({"ms": ms, "wall_ms": wall, "peak_rss_mb": peak_rss_mb(tracker),
                           "pose": pose.tolist()}), flush=True)
 
 
@@ -232,6 +235,8 @@ def run_worker(spec: dict) -> dict:
            # CPU per frame of the timed frames (reading the next frames included), and the cores they kept busy
            "cpu_ms_per_frame": {k: 1000 * (cpu1[k] - cpu0[k]) / len(ms) for k in cpu0},
            "cores_busy": sum(cpu1[k] - cpu0[k] for k in cpu0) / (wall1 - wall0),
+           # the frames' wall time: their steps and any wait for the reader between them
+           "wall_ms_per_frame": 1000 * (wall1 - wall0) / len(ms),
            "stage_ms_mean": {k: statistics.mean(s.get(k, 0.0) for s in stages) for k in stages[0]},
            "peak_rss_mb": peak_rss_mb(tracker),
            "images": f"{len(cams)} views {cams[0].width}x{cams[0].height}"}
@@ -319,6 +324,7 @@ def paired(trees: dict, spec: dict, chunk: int) -> dict:
         for name in procs:                                                          # warm-up
             ask(name, "1 3")
         ms = {name: [] for name in procs}
+        wall = {name: 0.0 for name in procs}
         chunks = []
         order = list(procs)
         for k, a in enumerate(range(3, spec["frames"], chunk)):
@@ -327,6 +333,7 @@ def paired(trees: dict, spec: dict, chunk: int) -> dict:
             for name in (order if k % 2 == 0 else order[::-1]):
                 got[name] = ask(name, f"{a} {b}")
                 ms[name] += got[name]["ms"]
+                wall[name] += got[name]["wall_ms"]
             chunks.append({name: sum(g["ms"]) for name, g in got.items()})
     finally:
         for proc in procs.values():
@@ -337,6 +344,7 @@ def paired(trees: dict, spec: dict, chunk: int) -> dict:
            "last_pose_max_abs_diff": max(abs(x - y) for rx, ry in zip(first, last) for x, y in zip(rx, ry))}
     for name in procs:
         out[name] = summary({"B": spec["B"], "frames_timed": len(ms[name]), "ms": ms[name],
+                             "wall_ms_per_frame": wall[name] / len(ms[name]),
                              "peak_rss_mb": got[name]["peak_rss_mb"]})
     if "baseline" in procs:
         r = sorted(c["baseline"] / c["current"] for c in chunks)
@@ -350,7 +358,8 @@ def paired_lines(label: str, pr: dict) -> str:
     """The console summary of a ``paired`` result."""
     sp = pr["speedup"]
     rows = [f"{label} {name}: {pr[name]['mean_ms_per_frame']:.0f} ms/frame mean, {pr[name]['median_ms_per_frame']:.0f} "
-            f"median, {pr[name]['p95_ms_per_frame']:.0f} p95, peak RSS {pr[name]['peak_rss_mb']:.0f} MB"
+            f"median, {pr[name]['p95_ms_per_frame']:.0f} p95, wall {pr[name]['wall_ms_per_frame']:.0f} ms/frame, "
+            f"peak RSS {pr[name]['peak_rss_mb']:.0f} MB"
             for name in ("current", "baseline")]
     rows.append(f"{label}: the last frame's poses differ by at most {pr['last_pose_max_abs_diff']:.3g}; speed-up "
                 f"(baseline / this, per chunk of {pr['chunk_frames']} frames): median {sp['median_chunk']:.2f}x, "
@@ -393,7 +402,8 @@ def drop_worktree(path: Path) -> None:
 def line(name: str, r: dict) -> str:
     return (f"{name}: {r['mean_ms_per_frame']:.0f} ms/frame mean, {r['median_ms_per_frame']:.0f} median, "
             f"{r['p95_ms_per_frame']:.0f} p95 ({r['mean_ms_per_frame_per_problem']:.0f} per problem at B={r['B']}), "
-            f"{r['lm_iterations_per_frame']:.1f} LM iterations/frame, peak RSS {r['peak_rss_mb']:.0f} MB, "
+            f"{r['lm_iterations_per_frame']:.1f} LM iterations/frame, wall {r['wall_ms_per_frame']:.0f} ms/frame, "
+            f"peak RSS {r['peak_rss_mb']:.0f} MB, "
             + (f"CPU {r['cpu_ms_per_frame']['this_process']:.0f} + {r['cpu_ms_per_frame']['hypothesis_processes']:.0f}"
                f" ms/frame ({r['cores_busy']:.2f} cores busy), " if "cpu_ms_per_frame" in r else "") +
             f"{r['images']} ({r['wall_s']:.0f} s)")

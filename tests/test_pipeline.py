@@ -713,6 +713,7 @@ def test_bench_tracking_paired_workers_take_turns_on_the_same_frames():
     assert len(out["chunks"]) == 2 and all(set(c) == {"current", "baseline"} for c in out["chunks"])
     for name in ("current", "baseline"):
         assert out[name]["frames_timed"] == 6 and out[name]["mean_ms_per_frame"] > 0
+        assert out[name]["wall_ms_per_frame"] >= out[name]["mean_ms_per_frame"]     # the steps and the waits
     assert out["last_pose_max_abs_diff"] == 0.0
     assert out["speedup"]["total"] > 0
     # --set goes to this checkout's tracker, --baseline-set to the baseline's
