@@ -34,3 +34,10 @@ def test_small_sum_of_a_non_contiguous_view():
     x = torch.randn(4, 3, 6, dtype=torch.float64).transpose(1, 2)        # (4, 6, 3), strided
     assert torch.equal(small_sum(x), x.sum(-1))
     assert torch.equal(small_sum(x, 1), x.sum(1))                        # 6 entries: torch.sum itself
+
+
+def test_index_dtype_is_int32_while_every_table_fits():
+    from torchtrack.core import index_dtype
+
+    assert index_dtype(1) == torch.int32 and index_dtype((1 << 31) - 1) == torch.int32
+    assert index_dtype(1 << 31) == torch.int64 and index_dtype(10, 1 << 31, 5) == torch.int64

@@ -4,6 +4,9 @@
 entry. ATen's reduction kernel adds so few entries one after another, so the values are the same to the bit, but
 its set-up costs more than the adds: on the CPU, summing the last dimension of (1440, 3) float64 products takes
 ~43 µs against ~11 µs, of (1440, 3, 3) ~116 µs against ~15 µs (``tests/test_tensors.py`` checks the equality).
+
+``index_dtype``: int32 for indices into tables that it can address (half the memory traffic of int64 on the
+tracker's (lines × samples) index arrays; ``index_select`` takes them, ``torch.take`` does not), int64 beyond.
 """
 
 from __future__ import annotations
@@ -24,3 +27,8 @@ def small_sum(x: torch.Tensor, dim: int = -1, keepdim: bool = False) -> torch.Te
     for p in parts[2:]:
         acc = acc + p
     return acc.unsqueeze(dim) if keepdim else acc
+
+
+def index_dtype(*numels: int) -> torch.dtype:
+    """torch.int32 where every table of these numbers of entries can be indexed by it, else torch.int64."""
+    return torch.int32 if max(numels) < (1 << 31) else torch.long

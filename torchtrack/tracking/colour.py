@@ -52,6 +52,8 @@ import kornia
 import torch
 import torch.nn.functional as F
 
+from torchtrack.core import index_dtype
+
 COLOUR_SPACES = ("rgb", "lab")
 
 
@@ -358,7 +360,7 @@ class ColourModel:
         cl = cells.reshape(B, C, H * W)
         use = (model >= 0) & (cl >= 0)                                              # cells < 0: not quantised
         unused = B * C * R * K
-        itype = torch.int32 if unused < (1 << 31) else torch.long                   # histogram indices
+        itype = index_dtype(unused + 1)                                             # histogram indices
         row = model.to(itype)
         if L:
             if links is None:

@@ -57,7 +57,7 @@ import torch
 import torch.nn.functional as F
 
 from torchtrack.camera import CameraSet
-from torchtrack.core import small_sum
+from torchtrack.core import index_dtype, small_sum
 from torchtrack.core.kernels import kernel
 from torchtrack.render import Renderer, surface_points
 from torchtrack.rig.mesh import MESH_DETAILS
@@ -225,13 +225,10 @@ def contour_pixels(label: torch.Tensor, group: torch.Tensor, depth: torch.Tensor
     for dv, du in _NEIGHBOURS:
         cand |= lp[:, 1 + dv:1 + dv + H, 1 + du:1 + du + W] != label
     flat = (cand & fg).reshape(-1).nonzero().squeeze(1)                            # (M,) into (N, H, W)
-    # indices into the padded copies in int32 where they fit, gathered by index_select (torch.take needs int64)
-    it = torch.int32 if lp.numel() < (1 << 31) else torch.long
-    rem = flat.to(it)
-    n, rem = rem // (H * W), rem % (H * W)
+    pix = flat.to(index_dtype(lp.numel()))                                          # int32 where it fits (``_take``)
+    n, rem = pix // (H * W), pix % (H * W)
     at = (n * (H + 2) + rem // W + 1) * Wp + rem % W + 1                            # ... into the padded copies
-    lp, dp, gp = lp.reshape(-1), dp.reshape(-1), gp.reshape(-1)
-    lab, dep, grp = lp.index_select(0, at), dp.index_select(0, at), gp.index_select(0, at)
+    lab, dep, grp = _take(lp, at), _take(dp, at), _take(gp, at)
     M = lab.shape[0]
     any_bg = torch.zeros(M, dtype=torch.bool)
     any_far = torch.zeros(M, dtype=torch.bool)
@@ -239,7 +236,7 @@ def contour_pixels(label: torch.Tensor, group: torch.Tensor, depth: torch.Tensor
     far_group = torch.full((M,), n_groups, dtype=label.dtype)
     for off in offsets:
         nb = at + off
-        nl, nd, ng = lp.index_select(0, nb), dp.index_select(0, nb), gp.index_select(0, nb)
+        nl, nd, ng = _take(lp, nb), _take(dp, nb), _take(gp, nb)
         other = nl != lab
         bg = other & (nl < 0)
         link = other & (nl >= 0)
@@ -287,13 +284,7 @@ def line_distribution(b_idx, c_idx, bc, lab, in_model, out_model, bg_row, uv, nr
     C, H, W = cells.shape[1:]
     h, w = label.shape[1:]
     Kc, G1 = hist.shape[-1], hist.shape[2]
-    # pixel and histogram indices in int32 where they fit, gathered by index_select (torch.take needs int64):
-    # half the memory traffic on these (M, S) arrays
-    it = torch.int32 if max(cells.numel(), label.numel(), hist.numel()) < (1 << 31) else torch.long
-
-    def gather(table, idx):                                                         # table.flatten()[idx]
-        return table.reshape(-1).index_select(0, idx.reshape(-1)).reshape(idx.shape)
-
+    it = index_dtype(cells.numel(), label.numel(), hist.numel())                    # pixel and histogram indices
     i = torch.arange(2 * n_seg, dtype=torch.float32)
     p = (torch.arange(P, dtype=torch.float32) + 0.5) / P
     t_unit = (i[:, None] - n_seg + p[None, :]).reshape(-1)                          # (S,) segments from the boundary
@@ -302,7 +293,7 @@ def line_distribution(b_idx, c_idx, bc, lab, in_model, out_model, bg_row, uv, nr
     vi = (uv[:, 1:2] + t * nrm[:, 1:2]).round().to(it)
     uk, vk = ui.clamp(0, W - 1), vi.clamp(0, H - 1)
     in_img = (uk == ui) & (vk == vi)
-    cell = gather(cells, (((b_idx * C + c_idx) * H).to(it)[:, None] + vk) * W + uk)  # (M, S), −1 outside the ROI
+    cell = _take(cells, (((b_idx * C + c_idx) * H).to(it)[:, None] + vk) * W + uk)   # (M, S), −1 outside the ROI
     in_img &= cell >= 0
     cell = cell.clamp_min(0).to(it)
     # rendered link / group at the samples (outside the crop: background)
@@ -310,17 +301,17 @@ def line_distribution(b_idx, c_idx, bc, lab, in_model, out_model, bg_row, uv, nr
     uk, vk = uc.clamp(0, w - 1), vc.clamp(0, h - 1)
     in_crop = (uk == uc) & (vk == vc)
     cidx = ((bc * h).to(it)[:, None] + vk) * w + uk
-    r_lab = torch.where(in_crop, gather(label, cidx), -1)
-    r_grp = torch.where(in_crop, gather(group_img, cidx), -1)
+    r_lab = torch.where(in_crop, _take(label, cidx), -1)
+    r_grp = torch.where(in_crop, _take(group_img, cidx), -1)
     own = r_lab == lab[:, None]
     outer = t_unit[None, :] > 0
     ok_out = own | (r_lab < 0) | (r_grp == out_model[:, None])
     usable = in_img & torch.where(outer, ok_out, own)
     # posterior of the inner model against the outer model, looked up per problem and view
     base = (b_idx * C + c_idx) * G1
-    hf = gather(hist, ((base + in_model) * Kc).to(it)[:, None] + cell)
+    hf = _take(hist, ((base + in_model) * Kc).to(it)[:, None] + cell)
     out_row = torch.where(out_model == n_groups, bg_row, out_model)
-    hb = gather(hist, ((base + out_row) * Kc).to(it)[:, None] + cell)
+    hb = _take(hist, ((base + out_row) * Kc).to(it)[:, None] + cell)
     pf = (hf / (hf + hb)).clamp(posterior_clip, 1 - posterior_clip)
     logit = torch.where(usable, torch.log(pf) - torch.log1p(-pf), torch.zeros_like(pf))
     # segment log-odds: product of the s pixel likelihoods (P samples stand for s pixels)
@@ -367,11 +358,17 @@ def line_targets(uv, nrm, mu, var, ok, X0, cam, Kinv, Rt, centers, focal, sigma_
     return n_q, m_q, e, scale, weight
 
 
+def _take(table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``torch.take(table, idx)`` for int32 or int64 indices idx (any shape): one ``index_select`` of the flattened
+    table (``torch.take`` needs int64 indices; int32 ones halve the memory traffic of the index arithmetic,
+    ``core.index_dtype``)."""
+    return table.reshape(-1).index_select(0, idx.reshape(-1)).reshape(idx.shape)
+
+
 def _per_pixel(table: torch.Tensor, tri: torch.Tensor) -> torch.Tensor:
     """``table[tri + 1]`` for a render's triangle ids tri (any shape, int32, −1 = background) and a per-triangle
-    table whose first entry is the background's: one gather by int32 indices (cheaper than ``torch.take``, which
-    needs them as int64)."""
-    return table.index_select(0, (tri + 1).reshape(-1)).reshape(tri.shape)
+    table whose first entry is the background's."""
+    return _take(table, tri + 1)
 
 
 def _crops(x: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor, w: int, h: int) -> torch.Tensor:
@@ -572,21 +569,17 @@ class RegionModality(Modality):
         h, w = tri.shape[1:]
         hist = self.colour.hist if hist is None else hist                          # (B, C, R, K)
         R, K = hist.shape[2:]
-        it = torch.int32 if max(self.cells.numel(), tri.numel(), hist.numel()) < (1 << 31) else torch.long
-
-        def gather(table, idx):                                                     # table.flatten()[idx]
-            return table.reshape(-1).index_select(0, idx)
-
+        it = index_dtype(self.cells.numel(), tri.numel(), hist.numel())             # int32 where it fits (``_take``)
         flat = (tri >= 0).reshape(-1).nonzero().squeeze(1).to(it)                  # row-major, as nonzero()
         bc, pix = flat // (h * w), flat % (h * w)
         v, u = pix // w + y0.to(it)[bc], pix % w + x0.to(it)[bc]
-        t = gather(tri, flat)
-        cell = gather(self.cells, (bc * H + v) * W + u)
+        t = _take(tri, flat)
+        cell = _take(self.cells, (bc * H + v) * W + u)
         keep = (cell >= 0).nonzero().squeeze(1)                                     # inside the quantised window
         bc, t, cell = bc.index_select(0, keep), t.index_select(0, keep), cell.index_select(0, keep).to(it)
         link = self.face_link.index_select(0, t).to(it)
-        hf = gather(hist, (bc * R + self.face_group.index_select(0, t).to(it)) * K + cell)
-        hb = gather(hist, (bc * R + self.colour.bg_row(link)) * K + cell)
+        hf = _take(hist, (bc * R + self.face_group.index_select(0, t).to(it)) * K + cell)
+        hb = _take(hist, (bc * R + self.colour.bg_row(link)) * K + cell)
         b, c = bc // C, bc % C
         eps = self.cfg.posterior_clip
         return b, c, link, (hf / (hf + hb)).clamp(eps, 1 - eps)
@@ -736,13 +729,11 @@ class RegionModality(Modality):
         uvf = torch.stack([u, v], 1).float()
         tri_sel = torch.take(tri, flat)
         mesh_v = self.mesh.vertices.float()
-        if B == 1:
-            sp = surface_points(self.cams, c_idx, uvf, tri_sel, verts[0], self.faces)
-        else:   # all problems in one call: problem b's triangles index its own copy of the vertices
-            Fc, V = self.faces.shape[0], verts.shape[1]
-            faces_b = (self.faces[None] + V * torch.arange(B)[:, None, None]).reshape(-1, 3)
-            tri_b = torch.where(tri_sel >= 0, tri_sel + Fc * b_idx.to(tri_sel.dtype), tri_sel)
-            sp = surface_points(self.cams, c_idx, uvf, tri_b, verts.reshape(-1, 3), faces_b)
+        # all problems in one call: problem b's triangles index its own copy of the vertices
+        Fc, V = self.faces.shape[0], verts.shape[1]
+        faces_b = (self.faces[None] + V * torch.arange(B)[:, None, None]).reshape(-1, 3)
+        tri_b = torch.where(tri_sel >= 0, tri_sel + Fc * b_idx.to(tri_sel.dtype), tri_sel)
+        sp = surface_points(self.cams, c_idx, uvf, tri_b, verts.reshape(-1, 3), faces_b)
         X0 = sp.X
         local = small_sum(sp.bary[:, :, None] * mesh_v[self.faces[tri_sel]], 1)
         ok &= sp.valid
