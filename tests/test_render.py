@@ -8,7 +8,6 @@ import trimesh
 from torchtrack.camera import Camera, look_at
 from torchtrack.core import InputError
 from torchtrack.render import Renderer, surface_points
-from torchtrack.render.renderer import OUTPUTS
 
 W, H = 160, 120
 
@@ -205,66 +204,6 @@ def test_window_equals_crop_of_full_render(renderer, figure):
         renderer.render(verts, faces, cams, window=(x0, y0, W, h))                # reaches past the border
     with pytest.raises(InputError, match="window"):
         renderer.render(verts, faces, cams, window=(x0[:1], y0, w, h))
-
-
-def _posed(verts, k):
-    """The figure turned by 0.3·k rad about z and moved by 4 cm·k: another problem of a batch."""
-    a = 0.3 * k
-    R = torch.tensor([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
-    return verts @ R.T + torch.tensor([0.04 * k, -0.03 * k, 0.0])
-
-
-@pytest.mark.parametrize("cull", [False, True])
-def test_batched_render_equals_one_render_per_mesh(renderer, figure, monkeypatch, cull):
-    """B meshes in one call give, to the bit, the B one-mesh renders concatenated: with a window per view, with
-    back-face culling, with per-mesh colours and backgrounds, and with more framebuffer passes than slots
-    (so that a slot is read back and drawn into again within the call) and one view per pass."""
-    import torchtrack.render.renderer as rmod
-
-    _, verts, faces = figure
-    cams = cameras()
-    B = 3
-    vb = torch.stack([_posed(verts, k) for k in range(B)])
-    torch.manual_seed(1)
-    colors = torch.rand(B, len(verts), 3)
-    bg = torch.randint(0, 256, (B * 2, H, W, 3), dtype=torch.uint8)
-    x0, y0 = torch.tensor([37, 0, 12, 50, 0, 70]), torch.tensor([11, 60, 0, 30, 5, 60])
-    for slots, views in ((8, renderer.max_views), (2, 1)):
-        monkeypatch.setattr(rmod, "_FRAMEBUFFER_SLOTS", slots)
-        monkeypatch.setattr(renderer, "max_views", views)
-        one = [renderer.render(vb[k], faces, cams, colors=colors[k], background=bg[2 * k:2 * k + 2],
-                               cull_back_faces=cull) for k in range(B)]
-        win = [renderer.render(vb[k], faces, cams, outputs=("depth", "tri_id"), cull_back_faces=cull,
-                               window=(x0[2 * k:2 * k + 2], y0[2 * k:2 * k + 2], 90, 60)) for k in range(B)]
-        full = renderer.render(vb, faces, cams, colors=colors, background=bg, cull_back_faces=cull)
-        part = renderer.render(vb, faces, cams, outputs=("depth", "tri_id"), cull_back_faces=cull,
-                               window=(x0, y0, 90, 60))
-        for k in OUTPUTS:
-            assert torch.equal(full[k], torch.cat([o[k] for o in one])), (slots, k)
-        for k in ("depth", "tri_id"):
-            assert torch.equal(part[k], torch.cat([o[k] for o in win])), (slots, k)
-    assert all((o["tri_id"] >= 0).any() for o in win)
-    assert not torch.equal(one[0]["tri_id"], one[1]["tri_id"])                  # the problems differ
-    # one mesh as a batch of one is the plain call
-    assert torch.equal(renderer.render(vb[:1], faces, cams, outputs=("tri_id",))["tri_id"],
-                       renderer.render(vb[0], faces, cams, outputs=("tri_id",))["tri_id"])
-
-
-def test_batched_render_validation(renderer, figure):
-    _, verts, faces = figure
-    cams = cameras()
-    vb = torch.stack([verts, _posed(verts, 1)])
-    with pytest.raises(InputError, match="colors"):
-        renderer.render(vb, faces, cams, colors=torch.rand(3, len(verts), 3))
-    with pytest.raises(InputError, match="background"):
-        renderer.render(vb, faces, cams, background=torch.zeros(2, H, W, 3, dtype=torch.uint8))
-    with pytest.raises(InputError, match="window"):
-        renderer.render(vb, faces, cams, window=(torch.zeros(2, dtype=torch.long), torch.zeros(2, dtype=torch.long),
-                                                 10, 10))
-    with pytest.raises(InputError, match="vertices"):
-        renderer.render(vb[:0], faces, cams)
-    with pytest.raises(InputError, match="vertices"):
-        renderer.render(torch.stack([verts, verts * float("nan")]), faces, cams)
 
 
 def test_render_validation(renderer, figure):

@@ -23,7 +23,6 @@ from torchtrack.camera import Camera, CameraSet
 from torchtrack.core import InputError, small_sum
 
 OUTPUTS = ("rgb", "mask", "depth", "tri_id")
-_FRAMEBUFFER_SLOTS = 8          # framebuffers of a batched render waiting for their read-back at most
 
 _VERTEX_SHADER = """
 #version 330
@@ -148,7 +147,7 @@ class Renderer:
         self._vaos: dict[tuple, moderngl.VertexArray] = {}
         self._buffers: dict[str, moderngl.Buffer] = {}
         self._fb_views = 0
-        self._attachments: dict[tuple, moderngl.Renderbuffer | moderngl.Texture] = {}   # (name, slot)
+        self._attachments: dict[str, moderngl.Renderbuffer | moderngl.Texture] = {}
         self._fbos: dict[tuple, moderngl.Framebuffer] = {}
         self._view_cache: tuple = (None, None)         # (calibration bytes, view matrices) of the last cameras
 
@@ -158,28 +157,22 @@ class Renderer:
                normals: torch.Tensor | None = None, outputs: Sequence[str] = OUTPUTS,
                window: tuple[torch.Tensor, torch.Tensor, int, int] | None = None,
                cull_back_faces: bool = False) -> dict[str, torch.Tensor]:
-        """Render the mesh into every camera, or only into one window of each; or B meshes of the same faces.
+        """Render the mesh into every camera, or only into one window of each.
 
         Args:
-            vertices: (V, 3) world coordinates, or (B, V, 3): B meshes (the problems of a batch), each into every
-                camera. The outputs are then (B·C, ...), problem-major, and equal to B calls of one mesh each,
-                concatenated: every problem is drawn into a framebuffer of its own with the same viewports, and all
-                are read back after all the draws (``_FRAMEBUFFER_SLOTS`` at a time), so the rasteriser works on
-                one problem while the next is set up instead of stopping at every read-back.
-            faces: (F, 3) vertex indices (triangle id = row index).
+            vertices: (V, 3) world coordinates.  faces: (F, 3) vertex indices (triangle id = row index).
             cameras: C cameras of size (width, height).
-            colors: (V, 3) or (B, V, 3) per-vertex colours in [0, 1] (default mid grey); used for "rgb" only.
-            background: (C, H, W, 3), or (B·C, H, W, 3) for B meshes, uint8 images behind the mesh in "rgb"
-                (default black).
-            normals: (V, 3) or (B, V, 3) vertex normals for shading (default: area-weighted from the mesh).
+            colors: (V, 3) per-vertex colours in [0, 1] (default mid grey); used for "rgb" only.
+            background: (C, H, W, 3) uint8 images behind the mesh in "rgb" (default black).
+            normals: (V, 3) vertex normals for shading (default: area-weighted from the mesh).
             outputs: any of "rgb", "mask", "depth", "tri_id"; only these are computed.
-            window: optional (x0, y0, w, h) with x0, y0 (C,), or (B·C,) for B meshes: render and read back only
-                pixels u ∈ [x0, x0 + w), v ∈ [y0, y0 + h) of each view (one window size for all, inside the
-                image). The outputs are then (C, h, w) crops of the full render, at a fraction of the rasterisation
-                and read-back cost (the tracker's windows around the silhouettes). Equal to the full render's
-                crops but for a few pixels on triangle edges: the rasteriser's sub-pixel snapping depends on the
-                viewport offset (7 of 606 264 window pixels differed on four S4-synth views). The same window and
-                view order give the same pixels every time.
+            window: optional (x0 (C,), y0 (C,), w, h): render and read back only pixels u ∈ [x0, x0 + w),
+                v ∈ [y0, y0 + h) of view c (one window size for all views, inside the image). The outputs are
+                then (C, h, w) crops of the full render, at a fraction of the rasterisation and read-back cost
+                (the tracker's windows around the silhouettes). Equal to the full render's crops but for a few
+                pixels on triangle edges: the rasteriser's sub-pixel snapping depends on the viewport offset (7
+                of 606 264 window pixels differed on four S4-synth views). The same window and view order give
+                the same pixels every time.
             cull_back_faces: draw into each view only the triangles that face its camera, (X_c − v0)·n > 0 with
                 n = (v1 − v0) × (v2 − v0) (counter-clockwise = outward, as trimesh builds them). For a closed,
                 outward-oriented mesh seen from outside this changes no pixel and halves the triangles the
@@ -187,7 +180,7 @@ class Renderer:
         Returns: dict with the requested of
             rgb (C, H, W, 3) uint8, mask (C, H, W) bool, depth (C, H, W) float32 z_cam in metres (+inf on
             background), tri_id (C, H, W) int32 (−1 on background). Row = v, column = u. With ``window``,
-            H, W are its h, w; for B meshes, C is B·C.
+            H, W are its h, w.
         """
         if self.ctx is None:
             raise RuntimeError("Renderer.render: this renderer was released")
@@ -201,117 +194,86 @@ class Renderer:
             if (cam.width, cam.height) != (W, H):
                 raise InputError(None, f"cameras[{c}]", f"image size {cam.width}×{cam.height} differs from the "
                                                         f"renderer's {W}×{H}")
-        batched = isinstance(vertices, torch.Tensor) and vertices.ndim == 3
-        meshes = list(vertices.unbind(0)) if batched else [vertices]
-        B = len(meshes)
-        if B == 0:
-            raise InputError(None, "vertices", "expected at least one mesh, got (0, V, 3)")
-        checked = [_check_mesh(v, faces) for v in meshes]
-        meshes, faces = [v for v, _ in checked], checked[0][1]
-        x0s, y0s, w, h = self._check_window(window, B * C)
+        vertices, faces = _check_mesh(vertices, faces)
+        x0s, y0s, w, h = self._check_window(window, C)
         if background is not None and window is not None:
             raise InputError(None, "background", "a background cannot be combined with a window")
-        V = meshes[0].shape[0]
+        V = vertices.shape[0]
         want_rgb = "rgb" in outputs
         want_depth = "depth" in outputs
         want_tri = "tri_id" in outputs or ("mask" in outputs and not want_rgb and not want_depth)
         if want_rgb:
-            colors = _per_mesh(colors, B, V, "colors", default=0.6, lo=0.0, hi=1.0)
-            normals = [vertex_normals(v, faces) for v in meshes] if normals is None \
-                else _per_mesh(normals, B, V, "normals")
+            colors = _check_vertex_array(colors, V, "colors", default=0.6, lo=0.0, hi=1.0)
+            normals = vertex_normals(vertices, faces) if normals is None else _check_vertex_array(normals, V,
+                                                                                                   "normals")
             if background is not None:
                 if not isinstance(background, torch.Tensor) or background.dtype != torch.uint8 \
-                        or tuple(background.shape) != (B * C, H, W, 3):
-                    raise InputError(None, "background", f"expected a uint8 tensor of shape {(B * C, H, W, 3)}, "
-                                                         f"got {getattr(background, 'dtype', type(background))} "
+                        or tuple(background.shape) != (C, H, W, 3):
+                    raise InputError(None, "background", f"expected a uint8 tensor of shape {(C, H, W, 3)}, got "
+                                                         f"{getattr(background, 'dtype', type(background))} "
                                                          f"{tuple(getattr(background, 'shape', ()))}")
         kinds = tuple(k for k, flag in (("rgb", want_rgb), ("tri", want_tri), ("depth", want_depth)) if flag)
 
-        # one upload of every mesh: problem b's vertices follow problem b − 1's, its triangles index them
-        draws, uploaded, face_ids = [], [], []       # (first, count) per (problem, view); triangles; their mesh ids
-        first = 0
-        for b, v in enumerate(meshes):
-            if cull_back_faces:
-                v0, v1, v2 = v.index_select(0, faces.reshape(-1)).reshape(-1, 3, 3).unbind(1)
-                n = torch.linalg.cross(v1 - v0, v2 - v0, dim=-1)                        # (F, 3)
-                front = (n @ cams.centers.to(n.dtype).T - small_sum(n * v0, keepdim=True)).T > 0   # (C, F)
-                counts = front.sum(1).tolist()
-                ids = front.nonzero()[:, 1]                  # view-major, as the draws take them
-                sel = faces.index_select(0, ids)
-            else:
-                counts, ids, sel = [faces.shape[0]] * C, None, faces
-            for c in range(C):
-                draws.append((first + (sum(counts[:c]) if cull_back_faces else 0), counts[c]))
-            first += sel.shape[0]
-            uploaded.append(sel if b == 0 else sel + b * V)
-            face_ids.append(ids if ids is not None else torch.arange(faces.shape[0]))
-        one = B == 1
+        draws = [(0, faces.shape[0])] * C                    # (first triangle, count) per view
+        face_ids = None                                      # uploaded triangle -> mesh triangle (culled)
+        if cull_back_faces:
+            v0, v1, v2 = vertices.index_select(0, faces.reshape(-1)).reshape(-1, 3, 3).unbind(1)
+            n = torch.linalg.cross(v1 - v0, v2 - v0, dim=-1)                            # (F, 3)
+            front = (n @ cams.centers.to(n.dtype).T - small_sum(n * v0, keepdim=True)).T > 0   # (C, F)
+            counts = front.sum(1).tolist()
+            draws = [(sum(counts[:c]), counts[c]) for c in range(C)]
+            face_ids = front.nonzero()[:, 1]                 # view-major, as the draws take them
+            faces = faces.index_select(0, face_ids)
         # this renderer's context made current for the GL calls (another renderer created in this thread since
         # would otherwise take them)
         with self.ctx:
-            self._upload(meshes[0] if one else torch.cat(meshes), uploaded[0] if one else torch.cat(uploaded),
-                         None if not want_rgb else normals[0] if one else torch.cat(normals),
-                         None if not want_rgb else colors[0] if one else torch.cat(colors))
+            self._upload(vertices, faces, normals if want_rgb else None, colors if want_rgb else None)
             prog = self._program(kinds)
             vao = self._vao(kinds, prog)
             mvp, z_row = self._view_matrices(cams)
 
             np_dtype = {"f1": np.uint8, "i4": np.int32, "f4": np.float32}
             spec = {name: (comps, dtype) for name, comps, dtype in _ATTACHMENTS}
-            raw = {k: np.empty((B * C, h, w, spec[k][0]), dtype=np_dtype[spec[k][1]]) for k in kinds}
-            views = min(C, self.max_views)
-            pending: dict[int, tuple[int, int]] = {}         # framebuffer slot -> (first output view, views)
-
-            def read(slot: int) -> None:
-                at, n = pending.pop(slot)
-                fbo = self._framebuffer(kinds, views, slot)
-                for a, k in enumerate(kinds):
-                    comps, dtype = spec[k]
-                    fbo.read_into(raw[k][at:at + n], viewport=(0, 0, w, n * h), components=comps, attachment=a,
-                                  dtype=dtype, alignment=1)
-
-            passes = [(b, start) for b in range(B) for start in range(0, C, self.max_views)]
-            for p, (b, start) in enumerate(passes):
-                slot = p % _FRAMEBUFFER_SLOTS
-                if slot in pending:
-                    read(slot)
+            raw = {k: np.empty((C, h, w, spec[k][0]), dtype=np_dtype[spec[k][1]]) for k in kinds}
+            for start in range(0, C, self.max_views):
                 n = min(self.max_views, C - start)
-                fbo = self._framebuffer(kinds, views, slot)
+                fbo = self._framebuffer(kinds, min(C, self.max_views))
                 fbo.use()
                 fbo.scissor = None if window is None else (0, 0, w, n * h)     # clear only what is read back
                 fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
                 if want_rgb and background is not None:
                     # The background goes straight into the colour attachment (alpha 0 = not the mesh).
                     bg = np.zeros((n, H, W, 4), dtype=np.uint8)
-                    bg[..., :3] = background[b * C + start:b * C + start + n].numpy()
-                    self._attachments[("rgb", slot)].write(bg, viewport=(0, 0, W, n * H))
+                    bg[..., :3] = background[start:start + n].numpy()
+                    self._attachments["rgb"].write(bg, viewport=(0, 0, W, n * H))
                 for i in range(n):
-                    c, k = start + i, b * C + start + i
+                    c = start + i
                     # view c's pixel (x0 + j, y0 + i') lands at framebuffer pixel (j, i·h + i'): shift the viewport
-                    fbo.viewport = (-x0s[k], i * h - y0s[k], W, H)
+                    fbo.viewport = (-x0s[c], i * h - y0s[c], W, H)
                     fbo.scissor = (0, i * h, w, h)
                     prog["mvp"].write(mvp[c].T.contiguous().numpy().tobytes())
                     if want_tri:
-                        prog["id_offset"].value = draws[k][0]
+                        prog["id_offset"].value = draws[c][0]
                     if want_depth:
                         prog["z_row"].value = tuple(z_row[c].tolist())
                     if want_rgb:
                         prog["cam_center"].value = tuple(cams.centers[c].tolist())
-                    at, count = draws[k]
+                    first, count = draws[c]
                     if count:
-                        vao.render(moderngl.TRIANGLES, vertices=count * 3, first=at * 3)
+                        vao.render(moderngl.TRIANGLES, vertices=count * 3, first=first * 3)
                 fbo.scissor = None
-                pending[slot] = (b * C + start, n)
-            for slot in sorted(pending, key=lambda s: pending[s][0]):
-                read(slot)
+                for a, k in enumerate(kinds):
+                    comps, dtype = spec[k]
+                    fbo.read_into(raw[k][start:start + n], viewport=(0, 0, w, n * h), components=comps, attachment=a,
+                                  dtype=dtype, alignment=1)
         raw = {k: torch.from_numpy(v) for k, v in raw.items()}
 
         if want_tri:
-            if not cull_back_faces and one:
+            if face_ids is None:
                 tri = raw["tri"][..., 0].sub_(1)
             else:                                            # uploaded triangle + 1 -> the mesh's triangle
                 ids = raw["tri"][..., 0]
-                lut = torch.cat([face_ids[0].new_tensor([-1]), *face_ids]).to(torch.int32)
+                lut = torch.cat([face_ids.new_tensor([-1]), face_ids]).to(torch.int32)
                 tri = lut.index_select(0, ids.reshape(-1)).reshape(ids.shape)
             mask = tri >= 0
         elif want_rgb:
@@ -424,9 +386,7 @@ class Renderer:
             if data is not None:
                 self._buffers[key].write(data.contiguous().numpy().tobytes())
 
-    def _framebuffer(self, kinds, views: int, slot: int = 0) -> moderngl.Framebuffer:
-        """The framebuffer of ``kinds`` for ``views`` stacked views in ``slot`` (each slot has attachments of its
-        own, so that several can wait for their read-back)."""
+    def _framebuffer(self, kinds, views: int) -> moderngl.Framebuffer:
         if views != self._fb_views:                      # a new number of views: reallocate everything
             for obj in list(self._fbos.values()) + list(self._attachments.values()):
                 obj.release()
@@ -434,17 +394,16 @@ class Renderer:
             self._attachments.clear()
             self._fb_views = views
         size = (self.width, self.height * views)
-        if (kinds, slot) not in self._fbos:
+        if kinds not in self._fbos:
             for name, comps, dtype in _ATTACHMENTS:
-                if name in kinds and (name, slot) not in self._attachments:
+                if name in kinds and name not in self._attachments:
                     make = self.ctx.texture if name == "rgb" else self.ctx.renderbuffer   # rgb: writable
-                    self._attachments[(name, slot)] = make(size, components=comps, dtype=dtype)
-            if ("zbuf", slot) not in self._attachments:
-                self._attachments[("zbuf", slot)] = self.ctx.depth_renderbuffer(size)
-            self._fbos[(kinds, slot)] = self.ctx.framebuffer(
-                color_attachments=[self._attachments[(k, slot)] for k in kinds],
-                depth_attachment=self._attachments[("zbuf", slot)])
-        return self._fbos[(kinds, slot)]
+                    self._attachments[name] = make(size, components=comps, dtype=dtype)
+            if "zbuf" not in self._attachments:
+                self._attachments["zbuf"] = self.ctx.depth_renderbuffer(size)
+            self._fbos[kinds] = self.ctx.framebuffer(color_attachments=[self._attachments[k] for k in kinds],
+                                                     depth_attachment=self._attachments["zbuf"])
+        return self._fbos[kinds]
 
 
 def _check_mesh(vertices, faces) -> tuple[torch.Tensor, torch.Tensor]:
@@ -474,12 +433,3 @@ def _check_vertex_array(x, V, field, default=None, lo=None, hi=None) -> torch.Te
     if lo is not None and (x.min() < lo or x.max() > hi):
         raise InputError(None, field, f"values must lie in [{lo}, {hi}]")
     return x.detach().cpu()
-
-
-def _per_mesh(x, B: int, V: int, field: str, default=None, lo=None, hi=None) -> list[torch.Tensor]:
-    """``_check_vertex_array`` of (V, 3), shared by B meshes, or of each of (B, V, 3): a list of B (V, 3)."""
-    if isinstance(x, torch.Tensor) and x.ndim == 3:
-        if x.shape[0] != B:
-            raise InputError(None, field, f"expected {B} meshes' arrays (B, V, 3), got {tuple(x.shape)}")
-        return [_check_vertex_array(a, V, field, default, lo, hi) for a in x.unbind(0)]
-    return [_check_vertex_array(x, V, field, default, lo, hi)] * B

@@ -536,11 +536,19 @@ class RegionModality(Modality):
                 return out
         verts = self.mesh_vertices(pose)                                            # (B, V, 3)
         self._ensure_cells(verts)
+        C = len(self.cams)
         x0, y0, w, h = self._windows(verts, margin)
         outputs = ("depth", "tri_id") if depth else ("tri_id",)
-        r = self.renderer.render(verts, self.faces, self.cams, outputs=outputs, window=(x0, y0, w, h),
-                                 cull_back_faces=True)              # the rig mesh is closed and outward
-        out = (r["tri_id"], r.get("depth"), y0, x0, verts)
+        tris, depths = [], []
+        for b in range(pose.shape[0]):
+            win = (x0[b * C:(b + 1) * C], y0[b * C:(b + 1) * C], w, h)
+            out = self.renderer.render(verts[b], self.faces, self.cams, outputs=outputs, window=win,
+                                       cull_back_faces=True)       # the rig mesh is closed and outward
+            tris.append(out["tri_id"])
+            depths.append(out.get("depth"))
+        one = len(tris) == 1                                                        # B = 1: no copy
+        depth_out = None if not depth else depths[0] if one else torch.cat(depths)
+        out = (tris[0] if one else torch.cat(tris), depth_out, y0, x0, verts)
         self._renders = [*self._renders[-(_RENDERS_KEPT - 1):], (pose.clone(), margin, out)]
         return out
 
