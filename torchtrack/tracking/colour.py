@@ -118,9 +118,10 @@ def _blur_bands(N: int, C: int, H: int, W: int, r: int, band_floats: int):
             yield i, min(N, i + n), a, b, max(0, a - r), min(H, b + r)
 
 
-def _blur_band(x: torch.Tensor, taps: list, a: int, b: int, lo: int, hi: int, H: int) -> torch.Tensor:
+def _blur_band(x: torch.Tensor, taps: list, a: int, b: int, lo: int, hi: int) -> torch.Tensor:
     """Rows [a, b) of the blur of images whose rows [lo, hi) are x (n, C, hi − lo, W) (``_blur_bands``), with
-    kornia's replicate border at rows 0 and H − 1 and at both ends of every row: (n, C, b − a, W)."""
+    kornia's replicate border at both ends of every row and at the image's first and last rows (where the band's
+    halo is cut short, a − lo < r or hi − b < r): (n, C, b − a, W)."""
     k, r, W = len(taps), len(taps) // 2, x.shape[-1]
 
     def weighted(src, axis, size):       # Σ_i taps[i] · src shifted by i along axis, as kornia adds them
@@ -156,7 +157,7 @@ def gaussian_blur(x: torch.Tensor, k: int, sigma: float) -> torch.Tensor:
     N, C, H, W = x.shape
     out = torch.empty_like(x)
     for i, j, a, b, lo, hi in _blur_bands(N, C, H, W, k // 2, _BAND_FLOATS):
-        out[i:j, :, a:b] = _blur_band(x[i:j, :, lo:hi], taps, a, b, lo, hi, H)
+        out[i:j, :, a:b] = _blur_band(x[i:j, :, lo:hi], taps, a, b, lo, hi)
     return out
 
 
@@ -184,7 +185,7 @@ def quantise_images(images: torch.Tensor, cfg: ColourConfig, dtype: torch.dtype 
         cell = torch.empty((N, H, W), dtype=dtype)
         for i, j, a, b, lo, hi in _blur_bands(N, 3, H, W, k // 2, _QUANTISE_BAND_FLOATS):
             x = images[i:j, lo:hi].permute(0, 3, 1, 2).contiguous().float() / 255.0      # (n, 3, hi − lo, W)
-            cell[i:j, a:b] = _cells_of(_blur_band(x, taps, a, b, lo, hi, H), cfg.bins, dtype)
+            cell[i:j, a:b] = _cells_of(_blur_band(x, taps, a, b, lo, hi), cfg.bins, dtype)
         return cell.reshape(*lead, H, W)
     # channels first in memory: the blur's padding and the channel arithmetic below are several times slower
     # on the channels-last strides a bare permute leaves (the values are the same)
